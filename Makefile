@@ -1,0 +1,29 @@
+# Set-up is part of every target: a fresh clone needs only `make test` or `make demo`.
+PYTHON ?= python3
+VENV ?= .venv
+PY := $(VENV)/bin/python
+TORCH_CPU := torch==2.13.0
+STAMP := $(VENV)/.sb3-dfbt-installed
+
+.PHONY: test demo benchmark clean
+
+$(STAMP): pyproject.toml
+	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	@$(PY) -c 'import sys; assert sys.version_info >= (3, 11), "sb3-dfbt needs Python >= 3.11; run make PYTHON=python3.11"'
+	# CPU torch only where the venv has none: a user's own (CUDA) build is kept.
+	@$(PY) -c 'import torch' 2>/dev/null || $(PY) -m pip install $(TORCH_CPU)
+	$(PY) -m pip install -e ".[test]"
+	@touch $@
+
+# pytest exits 5 when it collects no tests: that is not a failure of the set-up.
+test: $(STAMP)
+	$(PY) -m pytest -n 2 $(PYTEST_ARGS); rc=$$?; if [ $$rc -eq 5 ]; then exit 0; fi; exit $$rc
+
+demo: $(STAMP)
+	$(VENV)/bin/sb3-dfbt demo
+
+benchmark: $(STAMP)
+	$(PY) benchmarks/wrapper_overhead.py
+
+clean:
+	rm -rf $(VENV) .pytest_cache .hypothesis

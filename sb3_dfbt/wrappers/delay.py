@@ -1,0 +1,256 @@
+"""Delayed observations with an action/reward window: the agent sees the world late.
+
+Timing (see ``DESIGN.md``): ``t`` counts steps since reset, ``d_t`` is the effective delay,
+the agent observes ``s_{t-d_t}`` together with the ``d_t`` actions and rewards taken since.
+"""
+
+from __future__ import annotations
+
+import numbers
+from typing import Any, Literal, SupportsFloat
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+
+__all__ = ["DelayedObservation", "flatten_delayed_observation", "parse_delay"]
+
+Arrival = Literal["ordered", "independent"]
+WINDOW_KEYS = ("observation", "actions", "rewards", "mask", "delay")
+# Delays are drawn in blocks: one generator call per step would dominate the wrapper's cost.
+_DRAW_BLOCK = 512
+
+
+def _is_int(value: Any) -> bool:
+    return isinstance(value, numbers.Integral) and not isinstance(value, bool)
+
+
+def parse_delay(delay: int | tuple[int, int] | list[int]) -> tuple[int, int]:
+    """Return ``(low, high)`` for a constant delay ``Δ`` or a range ``(low, high)``.
+
+    Raises ``TypeError``/``ValueError`` with the accepted forms when ``delay`` is not one.
+    """
+    usage = "use an int >= 1 (constant delay) or a pair (low, high) with 0 <= low <= high and high >= 1"
+    if _is_int(delay):
+        if delay < 1:
+            raise ValueError(f"delay={delay!r} is not a delay: {usage}.")
+        return int(delay), int(delay)
+    if isinstance(delay, (tuple, list)):
+        if len(delay) != 2 or not all(_is_int(v) for v in delay):
+            raise TypeError(f"delay={delay!r} must hold exactly two ints: {usage}.")
+        low, high = int(delay[0]), int(delay[1])
+        if low < 0 or low > high or high < 1:
+            raise ValueError(f"delay={delay!r} is not a valid range: {usage}.")
+        return low, high
+    raise TypeError(f"delay={delay!r} has type {type(delay).__name__}: {usage}.")
+
+
+def flatten_delayed_observation(obs: dict[str, np.ndarray]) -> np.ndarray:
+    """Concatenate a (batched) Dict observation of :class:`DelayedObservation` into one float32 vector.
+
+    The layout is observation, actions (row-major), rewards, mask, delay: the same as
+    ``flatten=True``. Leading batch dimensions are kept: ``obs["mask"]`` of shape
+    ``(..., H)`` gives a result of shape ``(..., n)``.
+    """
+    batch_shape = np.shape(obs["mask"])[:-1]
+    parts = [np.reshape(obs[key], (*batch_shape, -1)).astype(np.float32, copy=False) for key in WINDOW_KEYS]
+    return np.concatenate(parts, axis=-1)
+
+
+class DelayedObservation(gym.Wrapper, gym.utils.RecordConstructorArgs):
+    """Observe the state ``d_t`` steps late, with the actions and rewards taken since.
+
+    Each step returns a Dict with ``"observation"`` = ``s_{t-d_t}``, ``"actions"`` (H, act_dim)
+    whose row ``i < d_t`` is ``a_{t-d_t+i}``, ``"rewards"`` (H,) likewise, ``"mask"`` (H,) = 1 on
+    those rows and ``"delay"`` = ``[d_t]``; the rows after ``d_t`` are zeros. ``H`` is the
+    largest delay the wrapper produces. ``flatten=True`` returns the same numbers concatenated
+    into one Box (the augmented state of A-SAC).
+
+    Args:
+        env: the environment to delay; wrap outside ``TimeLimit`` so episode ends are seen.
+            Its observation and action spaces must be ``Box``.
+        delay: ``Δ >= 1`` for a constant delay, or ``(low, high)`` for delays drawn uniformly
+            from ``low..high`` (both included).
+        arrival: ``"ordered"``: each state gets a latency when produced and the agent sees the
+            freshest state that has arrived (never goes backwards). ``"independent"``: ``d_t``
+            is drawn afresh each step (the observed state may go backwards).
+        flatten: return one flat ``Box`` instead of the Dict.
+        privileged_info: also put the true current state in ``info["true_observation"]``
+            (for evaluation and tests only).
+
+    Rewards, ``terminated`` and ``truncated`` are not delayed. ``info`` carries ``"delay"``,
+    ``"observed_index"``, the states delivered this step (``"arrived_indices"``,
+    ``"arrived_observations"``) and, on the last step, the ones that never arrived
+    (``"pending_indices"``, ``"pending_observations"``).
+
+    Example:
+        >>> import gymnasium as gym
+        >>> from sb3_dfbt import DelayedObservation
+        >>> env = DelayedObservation(gym.make("Pendulum-v1"), delay=(1, 8))
+        >>> obs, info = env.reset(seed=0)
+        >>> sorted(obs)
+        ['actions', 'delay', 'mask', 'observation', 'rewards']
+        >>> obs["actions"].shape, info["delay"], info["observed_index"]
+        ((8, 1), 0, 0)
+        >>> obs, reward, terminated, truncated, info = env.step(env.action_space.sample())
+        >>> info["delay"], info["observed_index"], obs["mask"].sum()
+        (1, 0, np.float32(1.0))
+    """
+
+    def __init__(
+        self,
+        env: gym.Env,
+        delay: int | tuple[int, int] | list[int],
+        *,
+        arrival: Arrival = "ordered",
+        flatten: bool = False,
+        privileged_info: bool = False,
+    ) -> None:
+        gym.utils.RecordConstructorArgs.__init__(
+            self, delay=delay, arrival=arrival, flatten=flatten, privileged_info=privileged_info
+        )
+        gym.Wrapper.__init__(self, env)
+        self.delay_low, self.delay_high = parse_delay(delay)
+        if arrival not in ("ordered", "independent"):
+            raise ValueError(f"arrival={arrival!r}: use 'ordered' (network-like) or 'independent' (redrawn each step).")
+        for name, space in (("observation", env.observation_space), ("action", env.action_space)):
+            if not isinstance(space, spaces.Box):
+                raise TypeError(
+                    f"DelayedObservation supports Box {name} spaces only, got {space}. "
+                    f"Wrap the env first, e.g. with gymnasium.wrappers.FlattenObservation or a discretising wrapper."
+                )
+        self.arrival: Arrival = arrival
+        self.flatten = bool(flatten)
+        self.privileged_info = bool(privileged_info)
+        self.horizon = self.delay_high
+        self.act_dim = int(np.prod(env.action_space.shape))
+
+        base_obs: spaces.Box = env.observation_space
+        act: spaces.Box = env.action_space
+        H = self.horizon
+        act_low = np.minimum(act.low.reshape(-1), 0.0).astype(np.float32)
+        act_high = np.maximum(act.high.reshape(-1), 0.0).astype(np.float32)
+        self.dict_observation_space = spaces.Dict(
+            {
+                "observation": base_obs,
+                "actions": spaces.Box(np.tile(act_low, (H, 1)), np.tile(act_high, (H, 1)), dtype=np.float32),
+                "rewards": spaces.Box(-np.inf, np.inf, (H,), np.float32),
+                "mask": spaces.Box(0.0, 1.0, (H,), np.float32),
+                "delay": spaces.Box(0.0, float(H), (1,), np.float32),
+            }
+        )
+        if self.flatten:
+            lows = flatten_delayed_observation({k: s.low for k, s in self.dict_observation_space.items()})
+            highs = flatten_delayed_observation({k: s.high for k, s in self.dict_observation_space.items()})
+            self.observation_space = spaces.Box(lows, highs, dtype=np.float32)
+        else:
+            self.observation_space = self.dict_observation_space
+
+        self._rng: np.random.Generator | None = None
+        self._draws = np.empty(0, dtype=np.int64)
+        self._draw_pos = 0
+        self._needs_reset = True
+        # The last H+1 states (the observed one is never older) and the last H actions/rewards,
+        # mirrored so that any run of the most recent d <= H entries is one contiguous slice.
+        self._states = np.zeros((H + 1, *base_obs.shape), dtype=base_obs.dtype)
+        self._actions = np.zeros((2 * H, self.act_dim), dtype=np.float32)
+        self._rewards = np.zeros(2 * H, dtype=np.float32)
+
+    # -- delays -------------------------------------------------------------------------------
+    def _draw(self) -> int:
+        """Next latency (ordered) or delay (independent) from the wrapper's own generator."""
+        if self.delay_low == self.delay_high:
+            return self.delay_low
+        if self._draw_pos == len(self._draws):
+            assert self._rng is not None
+            self._draws = self._rng.integers(self.delay_low, self.delay_high + 1, size=_DRAW_BLOCK)
+            self._draw_pos = 0
+        value = int(self._draws[self._draw_pos])
+        self._draw_pos += 1
+        return value
+
+    # -- gymnasium API ------------------------------------------------------------------------
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+        obs, info = self.env.reset(seed=seed, options=options)
+        if seed is not None or self._rng is None:
+            # A stream of its own, so delays do not depend on how much randomness the env uses.
+            entropy = None if seed is None else [int(seed), 0xDE1A7]
+            self._rng = np.random.default_rng(entropy)
+            self._draw_pos = len(self._draws)
+        self._t = 0
+        self._observed = 0
+        self._states[0] = obs
+        self._undelivered: dict[int, np.ndarray] = {}
+        self._arrivals: dict[int, list[int]] = {}  # arrival time -> state indices (ordered mode)
+        self._needs_reset = False
+        arrived = (np.zeros(1, dtype=np.int64), np.asarray(obs)[None].copy())
+        return self._observation(), self._info(info, obs, arrived)
+
+    def step(self, action):
+        if self._needs_reset:
+            raise RuntimeError(
+                "DelayedObservation.step() called before reset() or after the episode ended; call reset() first."
+            )
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        t = self._t = self._t + 1
+        H = self.horizon
+        slot = (t - 1) % H
+        flat_action = np.asarray(action, dtype=np.float32).reshape(-1)
+        self._actions[slot] = self._actions[slot + H] = flat_action
+        self._rewards[slot] = self._rewards[slot + H] = float(reward)
+        self._states[t % (H + 1)] = obs
+
+        self._undelivered[t] = np.array(obs)
+        if self.arrival == "ordered":
+            # s_t gets its own latency now; the freshest arrived state is the one observed.
+            self._arrivals.setdefault(t + self._draw(), []).append(t)
+            arrived_idx = self._arrivals.pop(t, [])
+            if arrived_idx:
+                self._observed = max(self._observed, arrived_idx[-1])
+        else:
+            self._observed = t - min(self._draw(), t)
+            arrived_idx = [self._observed] if self._observed in self._undelivered else []
+        arrived_obs = [self._undelivered.pop(k) for k in arrived_idx]
+        arrived = (np.asarray(arrived_idx, dtype=np.int64), self._stack(arrived_obs))
+
+        info = self._info(info, obs, arrived)
+        if terminated or truncated:
+            self._needs_reset = True
+            info["pending_indices"] = np.fromiter(self._undelivered, dtype=np.int64, count=len(self._undelivered))
+            info["pending_observations"] = self._stack(list(self._undelivered.values()))
+            self._undelivered = {}
+        return self._observation(), reward, terminated, truncated, info
+
+    # -- helpers ------------------------------------------------------------------------------
+    def _stack(self, rows: list[np.ndarray]) -> np.ndarray:
+        shape = self.env.observation_space.shape
+        if not rows:
+            return np.zeros((0, *shape), dtype=self.env.observation_space.dtype)
+        return np.stack([np.asarray(r) for r in rows])
+
+    def _info(self, info: dict[str, Any], obs: Any, arrived: tuple[np.ndarray, np.ndarray]) -> dict[str, Any]:
+        info = dict(info)
+        info["delay"] = self._t - self._observed
+        info["observed_index"] = self._observed
+        info["arrived_indices"], info["arrived_observations"] = arrived
+        if self.privileged_info:
+            info["true_observation"] = np.array(obs)
+        return info
+
+    def _observation(self) -> dict[str, np.ndarray] | np.ndarray:
+        H, d = self.horizon, self._t - self._observed
+        end = self._t % H + H  # one past a_{t-1} in the mirrored buffers
+        actions = np.zeros((H, self.act_dim), dtype=np.float32)
+        rewards = np.zeros(H, dtype=np.float32)
+        mask = np.zeros(H, dtype=np.float32)
+        actions[:d] = self._actions[end - d : end]
+        rewards[:d] = self._rewards[end - d : end]
+        mask[:d] = 1.0
+        obs = {
+            "observation": self._states[self._observed % (H + 1)].copy(),
+            "actions": actions,
+            "rewards": rewards,
+            "mask": mask,
+            "delay": np.array([d], dtype=np.float32),
+        }
+        return flatten_delayed_observation(obs) if self.flatten else obs
