@@ -24,10 +24,10 @@ CASES = [
 @pytest.mark.parametrize("env_id", ["Pendulum-v1", "HalfCheetah-v5"])
 @pytest.mark.parametrize("kwargs", CASES, ids=lambda k: "-".join(f"{v}" for v in k.values()))
 def test_env_checkers_pass(env_id, kwargs):
-    env = DelayedObservation(gym.make(env_id), **kwargs)
-    gym_check_env(env, skip_render_check=True)
     with warnings.catch_warnings():
-        warnings.simplefilter("ignore")  # SB3 warns about unbounded reward windows; that is by design
+        # Both checkers warn about unbounded reward windows and the base envs' own spaces: by design.
+        warnings.simplefilter("ignore")
+        gym_check_env(DelayedObservation(gym.make(env_id), **kwargs), skip_render_check=True)
         sb3_check_env(DelayedObservation(gym.make(env_id), **kwargs), warn=False)
 
 
