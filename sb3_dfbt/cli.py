@@ -1,9 +1,120 @@
-"""The ``sb3-dfbt`` command line."""
+"""The ``sb3-dfbt`` command line: collect, pretrain, eval-belief, demo."""
 
 from __future__ import annotations
 
 import argparse
+import json
 from collections.abc import Sequence
+from pathlib import Path
+
+
+def _config_value(text: str):
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError:
+        return text
+
+
+def parse_config(pairs: Sequence[str]) -> dict:
+    config = {}
+    for pair in pairs:
+        key, sep, value = pair.partition("=")
+        if not sep or not key:
+            raise SystemExit(f"--config expects key=value pairs, got {pair!r}")
+        config[key] = _config_value(value)
+    return config
+
+
+def dataset_name(env_id: str, kind: str) -> str:
+    return f"sb3-dfbt/{env_id.split('-')[0].lower()}-{kind}-v0"
+
+
+def _collect(args: argparse.Namespace) -> int:
+    from sb3_dfbt.data import collect_mixed, collect_random, write_minari_dataset
+
+    progress = not args.no_progress
+    if args.kind == "random":
+        parts = {"random": collect_random(args.env, args.random_steps, args.seed, progress)}
+    else:
+        mixed = collect_mixed(
+            args.env,
+            random_steps=args.random_steps if args.kind == "mixed" else 0,
+            sac_steps=args.sac_steps,
+            policy_steps=args.policy_steps if args.kind in ("mixed", "policy") else 0,
+            seed=args.seed,
+            progress=progress,
+        )
+        parts = {"replay": mixed.replay} if args.kind == "replay" else {"policy": mixed.policy}
+        if args.kind == "mixed":
+            parts = {"random": mixed.random, "replay": mixed.replay, "policy": mixed.policy, "mixed": mixed.mixed}
+        if mixed.info.get("policy_mean_return") is not None:
+            print(f"trained policy: mean return {mixed.info['policy_mean_return']:.1f} over its complete episodes")
+    for kind, episodes in parts.items():
+        dataset_id = dataset_name(args.env, kind) if args.name is None or kind != args.kind else args.name
+        path = write_minari_dataset(
+            dataset_id, episodes, args.env, root=args.root, algorithm_name=f"sb3-dfbt collect {kind}", overwrite=args.overwrite
+        )
+        print(f"{dataset_id}: {len(episodes)} episodes, {sum(len(e) for e in episodes)} steps -> {path}")
+    return 0
+
+
+def _pretrain(args: argparse.Namespace) -> int:
+    import torch
+
+    from sb3_dfbt.belief import PAPER_CONFIG, make_belief, train_belief
+    from sb3_dfbt.data import NormStats, WindowDataset, load_episodes, split_episodes
+
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    episodes, meta = load_episodes(args.dataset, root=args.root)
+    train_eps, val_eps = split_episodes(episodes, args.val_fraction, args.seed)
+    config = parse_config(args.config)
+    if args.paper_size:
+        config = {**PAPER_CONFIG, **config}
+    stats = NormStats.from_episodes(train_eps)
+    obs_dim, act_dim = train_eps[0].observations.shape[1], train_eps[0].actions.shape[1]
+    model = make_belief(args.model, obs_dim, act_dim, args.horizon, stats, **config)
+    result = train_belief(
+        model,
+        WindowDataset(train_eps, args.horizon),
+        WindowDataset(val_eps, args.horizon) if val_eps else None,
+        max_updates=args.updates,
+        time_budget_s=None if args.minutes is None else 60.0 * args.minutes,
+        batch_size=args.batch_size,
+        lr=args.lr,
+        seed=args.seed,
+        checkpoint_path=args.out,
+        log_dir=args.log_dir,
+        metadata=dict(
+            dataset=str(args.dataset),
+            dataset_root=None if args.root is None else str(args.root),
+            env_id=meta["env_id"],
+            val_fraction=args.val_fraction,
+            split_seed=args.seed,
+        ),
+    )
+    best = "n/a" if result.best_val_mse is None else f"{result.best_val_mse:.4f}"
+    guess = "n/a" if result.no_change_val_mse is None else f"{result.no_change_val_mse:.4f}"
+    print(
+        f"{type(model).__name__}: {result.updates} updates in {result.train_seconds:.0f} s; "
+        f"best validation forecast MSE {best} (state-does-not-change guess: {guess}) -> {args.out}"
+    )
+    return 0
+
+
+def _eval_belief(args: argparse.Namespace) -> int:
+    from sb3_dfbt.belief.evaluate import evaluate_checkpoints
+
+    evaluate_checkpoints(
+        args.checkpoints,
+        dataset=args.dataset,
+        root=args.root,
+        horizons=args.horizons,
+        n_windows=args.windows,
+        out_dir=args.out,
+        latency_delays=args.latency,
+    )
+    return 0
 
 
 def _demo(args: argparse.Namespace) -> int:
@@ -16,6 +127,52 @@ def _demo(args: argparse.Namespace) -> int:
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="sb3-dfbt", description="Reinforcement learning with delayed observations.")
     sub = parser.add_subparsers(dest="command", required=True, metavar="command")
+
+    collect = sub.add_parser("collect", help="collect an offline dataset (Minari format) with no network")
+    collect.add_argument("--env", required=True, help="Gymnasium env id, e.g. HalfCheetah-v5")
+    collect.add_argument(
+        "--kind",
+        choices=["random", "replay", "policy", "mixed"],
+        default="mixed",
+        help="random actions, a SAC run's replay buffer, trained-policy rollouts, or all three (also written separately)",
+    )
+    collect.add_argument("--random-steps", type=int, default=20_000)
+    collect.add_argument("--sac-steps", type=int, default=40_000, help="length of the SAC run behind replay/policy data")
+    collect.add_argument("--policy-steps", type=int, default=20_000)
+    collect.add_argument("--seed", type=int, default=0)
+    collect.add_argument("--root", type=Path, help="datasets folder (default: $MINARI_DATASETS_PATH or ~/.minari/datasets)")
+    collect.add_argument("--name", help="dataset id for --kind (default sb3-dfbt/<env>-<kind>-v0)")
+    collect.add_argument("--overwrite", action="store_true", help="replace a dataset of the same id")
+    collect.add_argument("--no-progress", action="store_true")
+    collect.set_defaults(func=_collect)
+
+    pre = sub.add_parser("pretrain", help="train a belief model on a Minari dataset and save a checkpoint")
+    pre.add_argument("--dataset", required=True, help="Minari dataset id or folder")
+    pre.add_argument("--root", type=Path, help="datasets folder for ids")
+    pre.add_argument("--model", default="dfbt", help="dfbt, mlp (DATS-like), rnn (D-Dreamer-like), ar (D-SAC-like)")
+    pre.add_argument("--horizon", type=int, required=True, help="largest delay the belief must serve")
+    pre.add_argument("--out", type=Path, required=True, help="checkpoint file to write")
+    pre.add_argument("--updates", type=int, default=5_000, help="gradient updates (with --minutes: whichever ends first)")
+    pre.add_argument("--minutes", type=float, help="wall-clock training budget")
+    pre.add_argument("--batch-size", type=int, default=64)
+    pre.add_argument("--lr", type=float, default=1e-3)
+    pre.add_argument("--val-fraction", type=float, default=0.1, help="share of episodes held out")
+    pre.add_argument("--seed", type=int, default=0)
+    pre.add_argument("--config", nargs="*", default=[], metavar="KEY=VALUE", help="model config, e.g. d_model=64 use_rewards=false")
+    pre.add_argument("--paper-size", action="store_true", help="DFBT at the paper's size (256 wide, 10 layers, dropout 0.1)")
+    pre.add_argument("--threads", type=int, help="torch CPU threads")
+    pre.add_argument("--log-dir", type=Path, help="TensorBoard folder")
+    pre.set_defaults(func=_pretrain)
+
+    ev = sub.add_parser("eval-belief", help="L1 forecast error per horizon on held-out episodes: table and plot")
+    ev.add_argument("checkpoints", nargs="+", type=Path)
+    ev.add_argument("--dataset", help="Minari dataset id or folder (default: the one the first checkpoint was trained on)")
+    ev.add_argument("--root", type=Path)
+    ev.add_argument("--horizons", type=int, nargs="+", default=[1, 8, 32, 64, 128])
+    ev.add_argument("--windows", type=int, default=2048, help="held-out windows to score")
+    ev.add_argument("--latency", type=int, nargs="*", default=[8, 32, 128], help="delays for the batch-1 latency column")
+    ev.add_argument("--out", type=Path, default=Path("belief_eval"), help="folder for the table, CSV and plot")
+    ev.set_defaults(func=_eval_belief)
 
     demo = sub.add_parser("demo", help="delayed rollouts on Pendulum-v1 and a short A-SAC run, with a summary table")
     demo.add_argument("--env", default="Pendulum-v1", help="Gymnasium env id (Box spaces)")

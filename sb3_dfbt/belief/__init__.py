@@ -1,0 +1,25 @@
+"""Belief models over delayed observations: DFBT and the recursive baselines.
+
+Every belief is built as ``Model(obs_dim, act_dim, horizon, **config)`` and forecasts with
+``forecast(observation, actions, rewards, mask) -> (B, L, obs_dim)``.
+"""
+
+from sb3_dfbt.belief.base import BeliefModel
+from sb3_dfbt.belief.checkpoint import load_belief, save_belief
+from sb3_dfbt.belief.dfbt import DFBT, PAPER_CONFIG
+from sb3_dfbt.belief.recursive import AutoregressiveTransformer, RecurrentBelief, RecursiveMLP
+from sb3_dfbt.belief.train import TrainResult, make_belief, train_belief
+
+__all__ = [
+    "DFBT",
+    "PAPER_CONFIG",
+    "AutoregressiveTransformer",
+    "BeliefModel",
+    "RecurrentBelief",
+    "RecursiveMLP",
+    "TrainResult",
+    "load_belief",
+    "make_belief",
+    "save_belief",
+    "train_belief",
+]

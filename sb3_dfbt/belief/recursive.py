@@ -1,0 +1,149 @@
+"""Recursive baselines: one-step models rolled out Δ times, each step feeding on the last.
+
+Our own re-implementations of the comparisons in the DFBT paper, trained the way their
+papers train them and rolled out step by step at inference, so errors compound:
+
+- :class:`RecursiveMLP` (DATS-like): a one-step dynamics MLP, ŝ_{j+1} = ŝ_j + f(ŝ_j, a_j).
+- :class:`RecurrentBelief` (D-Dreamer-like): a recurrent state-space model; trained with
+  the posterior on observed states plus a KL to the prior, rolled out with the prior.
+- :class:`AutoregressiveTransformer` (D-SAC-like): a causal transformer over (s_j, a_j)
+  tokens trained one step ahead with teacher forcing, rolled out on its own predictions.
+
+None of them reads rewards: that is how these methods work, and it is why DFBT is reported
+with and without reward tokens.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from sb3_dfbt.belief.base import BeliefModel
+from sb3_dfbt.belief.layers import CausalBlock, masked_mean, mlp
+
+
+class RecursiveMLP(BeliefModel):
+    default_config = dict(hidden=256, n_layers=3)
+    train_length = 8  # one-step training: a window is just several transitions in a row
+
+    def __init__(self, obs_dim: int, act_dim: int, horizon: int, **config: Any):
+        super().__init__(obs_dim, act_dim, horizon, **config)
+        c = self.config
+        self.net = mlp([obs_dim + act_dim] + [c["hidden"]] * c["n_layers"] + [obs_dim])
+        nn.init.zeros_(self.net[-1].weight)  # start at "the state does not change"
+        nn.init.zeros_(self.net[-1].bias)
+
+    def step(self, s: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
+        return s + self.net(torch.cat([s, a], dim=-1))  # ŝ_{j+1} = ŝ_j + f(ŝ_j, a_j)
+
+    def _forecast_normalized(self, s, a, r, mask):
+        out = []
+        for i in range(a.shape[1]):
+            s = self.step(s, a[:, i])
+            out.append(s)
+        return torch.stack(out, dim=1)
+
+    def loss(self, batch):
+        states = self.normalize_states(batch["states"])
+        a = (batch["actions"] - self.act_mean) / self.act_std
+        pred = self.step(states[:, :-1], a)  # every (s_j, a_j) -> s_{j+1} pair of the window
+        return masked_mean(((pred - states[:, 1:]) ** 2).mean(-1), batch["mask"])
+
+
+class RecurrentBelief(BeliefModel):
+    default_config = dict(deter=128, stoch=16, hidden=128, kl_scale=1.0, free_nats=0.1)
+    train_length = 32  # Dreamer trains on sequences of tens of steps
+
+    def __init__(self, obs_dim: int, act_dim: int, horizon: int, **config: Any):
+        super().__init__(obs_dim, act_dim, horizon, **config)
+        c = self.config
+        H, Z, D = c["hidden"], c["stoch"], c["deter"]
+        self.embed = mlp([obs_dim, H, H], nn.ELU)
+        self.img_in = nn.Sequential(nn.Linear(Z + act_dim, H), nn.ELU())
+        self.gru = nn.GRUCell(H, D)
+        self.prior_net = mlp([D, H, 2 * Z], nn.ELU)
+        self.post_net = mlp([D + H, H, 2 * Z], nn.ELU)
+        self.decoder = mlp([D + Z, H, H, obs_dim], nn.ELU)
+
+    @staticmethod
+    def _gaussian(params: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        mean, std = params.chunk(2, dim=-1)
+        return mean, F.softplus(std) + 0.1
+
+    def _posterior(self, h: torch.Tensor, s: torch.Tensor):
+        return self._gaussian(self.post_net(torch.cat([h, self.embed(s)], dim=-1)))
+
+    def _decode(self, h: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
+        return self.decoder(torch.cat([h, z], dim=-1))
+
+    def _forecast_normalized(self, s, a, r, mask):
+        h = s.new_zeros(s.shape[0], self.config["deter"])
+        z, _ = self._posterior(h, s)  # the observed state is the last one the model can condition on
+        out = []
+        for i in range(a.shape[1]):
+            h = self.gru(self.img_in(torch.cat([z, a[:, i]], dim=-1)), h)
+            z, _ = self._gaussian(self.prior_net(h))  # open loop: the prior's mean
+            out.append(self._decode(h, z))
+        return torch.stack(out, dim=1)
+
+    def loss(self, batch):
+        states = self.normalize_states(batch["states"])
+        a = (batch["actions"] - self.act_mean) / self.act_std
+        mask = batch["mask"]
+        h = states.new_zeros(states.shape[0], self.config["deter"])
+        mean, std = self._posterior(h, states[:, 0])
+        z = mean + std * torch.randn_like(std)
+        recon = [((self._decode(h, z) - states[:, 0]) ** 2).mean(-1)]
+        kls = []
+        for i in range(a.shape[1]):
+            h = self.gru(self.img_in(torch.cat([z, a[:, i]], dim=-1)), h)
+            prior = torch.distributions.Normal(*self._gaussian(self.prior_net(h)))
+            post_mean, post_std = self._posterior(h, states[:, i + 1])
+            z = post_mean + post_std * torch.randn_like(post_std)
+            recon.append(((self._decode(h, z) - states[:, i + 1]) ** 2).mean(-1))
+            kl = torch.distributions.kl_divergence(torch.distributions.Normal(post_mean, post_std), prior).sum(-1)
+            kls.append(kl.clamp_min(self.config["free_nats"]))
+        full_mask = torch.cat([torch.ones_like(mask[:, :1]), mask], dim=1)
+        return masked_mean(torch.stack(recon, 1), full_mask) + self.config["kl_scale"] * masked_mean(
+            torch.stack(kls, 1), mask
+        )
+
+
+class AutoregressiveTransformer(BeliefModel):
+    default_config = dict(d_model=128, n_layers=3, n_heads=4, ff_mult=4, dropout=0.0)
+
+    def __init__(self, obs_dim: int, act_dim: int, horizon: int, **config: Any):
+        super().__init__(obs_dim, act_dim, horizon, **config)
+        c = self.config
+        d = c["d_model"]
+        self.state_in = nn.Linear(obs_dim, d)
+        self.action_in = nn.Linear(act_dim, d, bias=False)
+        self.position = nn.Parameter(torch.randn(horizon, d) * 0.02)
+        self.blocks = nn.ModuleList(CausalBlock(d, c["n_heads"], c["dropout"], c["ff_mult"]) for _ in range(c["n_layers"]))
+        self.ln_out = nn.LayerNorm(d)
+        self.head = nn.Linear(d, obs_dim)
+        nn.init.zeros_(self.head.weight)
+        nn.init.zeros_(self.head.bias)
+
+    def _next_states(self, states: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
+        """Token j = (s_j, a_j); output j is ŝ_{j+1} = s_j + g(tokens 0..j)."""
+        x = self.state_in(states) + self.action_in(a) + self.position[: a.shape[1]]
+        for block in self.blocks:
+            x = block(x)
+        return states + self.head(self.ln_out(x))
+
+    def _forecast_normalized(self, s, a, r, mask):
+        states = s[:, None]
+        for j in range(a.shape[1]):  # each step feeds the model its own previous predictions
+            nxt = self._next_states(states, a[:, : j + 1])[:, -1:]
+            states = torch.cat([states, nxt], dim=1)
+        return states[:, 1:]
+
+    def loss(self, batch):
+        states = self.normalize_states(batch["states"])
+        a = (batch["actions"] - self.act_mean) / self.act_std
+        pred = self._next_states(states[:, :-1], a)  # teacher forcing: true states as inputs
+        return masked_mean(((pred - states[:, 1:]) ** 2).mean(-1), batch["mask"])

@@ -1,0 +1,198 @@
+"""Pretraining a belief on offline windows: AdamW, warm-up + cosine schedule, validation,
+best-checkpoint keeping, TensorBoard scalars, progress bar, seeds.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+import os
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import torch
+
+from sb3_dfbt.belief.base import BeliefModel
+from sb3_dfbt.data.windows import NormStats, WindowDataset
+
+#: Names accepted by ``make_belief`` and ``sb3-dfbt pretrain --model``.
+MODEL_NAMES = {
+    "dfbt": "DFBT",
+    "mlp": "RecursiveMLP",
+    "rnn": "RecurrentBelief",
+    "ar": "AutoregressiveTransformer",
+}
+
+
+def make_belief(
+    name: str, obs_dim: int, act_dim: int, horizon: int, stats: NormStats | None = None, **config: Any
+) -> BeliefModel:
+    """Build a belief by short name (``dfbt``, ``mlp``, ``rnn``, ``ar``) or class name."""
+    from sb3_dfbt.belief.checkpoint import belief_classes
+
+    classes = belief_classes()
+    cls_name = MODEL_NAMES.get(name, name)
+    if cls_name not in classes:
+        raise ValueError(f"unknown belief {name!r}; choose one of {sorted(MODEL_NAMES)} or {sorted(classes)}")
+    model = classes[cls_name](obs_dim, act_dim, horizon, **config)
+    if stats is not None:
+        model.set_normalization(stats)
+    return model
+
+
+def to_tensors(batch: dict[str, np.ndarray], device: torch.device | str = "cpu") -> dict[str, torch.Tensor]:
+    return {k: torch.as_tensor(v, device=device) for k, v in batch.items()}
+
+
+@torch.no_grad()
+def validation_mse(model: BeliefModel, data: WindowDataset, starts: np.ndarray, batch_size: int = 256) -> float:
+    """Forecast MSE (normalised units) over the model's full horizon, averaged over valid rows."""
+    was_training = model.training
+    model.eval()
+    total, count = 0.0, 0.0
+    for i in range(0, len(starts), batch_size):
+        batch = to_tensors(data.batch(starts[i : i + batch_size], min(model.horizon, data.horizon)))
+        n = float(batch["mask"].sum())
+        total += float(model.forecast_mse(batch)) * n
+        count += n
+    model.train(was_training)
+    return total / max(count, 1.0)
+
+
+def no_change_mse(model: BeliefModel, data: WindowDataset, starts: np.ndarray) -> float:
+    """The same yardstick for the guess "the state does not change" (ŝ_{k+i} = s_k)."""
+    batch = to_tensors(data.batch(starts, min(model.horizon, data.horizon)))
+    err = ((model.normalize_states(batch["targets"]) - model.normalize_states(batch["observation"])[:, None]) ** 2).mean(-1)
+    return float((err * batch["mask"]).sum() / batch["mask"].sum().clamp_min(1.0))
+
+
+@dataclass
+class TrainResult:
+    updates: int
+    train_seconds: float
+    best_val_mse: float | None
+    best_update: int
+    no_change_val_mse: float | None
+    history: list[dict[str, float]] = field(default_factory=list)
+
+
+def train_belief(
+    model: BeliefModel,
+    train: WindowDataset,
+    val: WindowDataset | None = None,
+    *,
+    max_updates: int | None = 5_000,
+    time_budget_s: float | None = None,
+    batch_size: int = 64,
+    lr: float = 1e-3,
+    weight_decay: float = 1e-4,
+    warmup_updates: int = 200,
+    grad_clip: float = 1.0,
+    window_length: int | None = None,
+    evaluations: int = 10,
+    val_windows: int = 512,
+    seed: int = 0,
+    checkpoint_path: str | os.PathLike | None = None,
+    log_dir: str | os.PathLike | None = None,
+    progress: bool = True,
+    metadata: dict[str, Any] | None = None,
+) -> TrainResult:
+    """Train ``model`` with its own objective until ``max_updates`` or ``time_budget_s`` (whichever first).
+
+    The time budget counts training only: validation pauses the clock, so a model whose
+    forecasts are slow to evaluate is not charged for it. The best weights on validation
+    (forecast MSE over the full horizon) are kept, loaded back at the end and, with
+    ``checkpoint_path``, written there each time they improve.
+    """
+    if max_updates is None and time_budget_s is None:
+        raise ValueError("give max_updates, time_budget_s or both")
+    torch.manual_seed(seed)
+    rng = np.random.default_rng(seed)
+    if max_updates is not None:
+        warmup_updates = max(1, min(warmup_updates, max_updates // 10))
+    length = min(window_length or model.train_length or model.horizon, model.horizon, train.horizon)
+    opt = torch.optim.AdamW(model.parameters(), lr=lr, weight_decay=weight_decay, betas=(0.9, 0.999))
+    val_starts = val.fixed_starts(val_windows, seed) if val is not None and len(val) else None
+    baseline = no_change_mse(model, val, val_starts) if val_starts is not None else None
+    writer = None
+    if log_dir is not None:
+        from torch.utils.tensorboard import SummaryWriter
+
+        writer = SummaryWriter(str(log_dir))
+
+    from tqdm.auto import tqdm
+
+    bar = tqdm(
+        total=max_updates if time_budget_s is None else round(time_budget_s),
+        unit="upd" if time_budget_s is None else "s",
+        desc=f"pretrain {type(model).__name__}",
+        disable=not progress,
+    )
+
+    def fraction_done(updates: int, seconds: float) -> float:
+        parts = []
+        if max_updates is not None:
+            parts.append(updates / max_updates)
+        if time_budget_s is not None:
+            parts.append(seconds / time_budget_s)
+        return max(parts)
+
+    result = TrainResult(0, 0.0, None, 0, baseline)
+    best_state = None
+    next_eval, updates, train_seconds = 1.0 / evaluations, 0, 0.0
+    model.train()
+    while fraction_done(updates, train_seconds) < 1.0:
+        start = time.perf_counter()
+        frac = fraction_done(updates, train_seconds)
+        # Linear warm-up, then cosine decay over the budget (in updates or in seconds).
+        scale = min(1.0, (updates + 1) / warmup_updates) * 0.5 * (1.0 + math.cos(math.pi * frac))
+        for group in opt.param_groups:
+            group["lr"] = lr * scale
+        loss = model.loss(to_tensors(train.sample(batch_size, rng, length)))
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(model.parameters(), grad_clip)
+        opt.step()
+        loss_value = loss.item()
+        updates += 1
+        elapsed = time.perf_counter() - start
+        train_seconds += elapsed
+        bar.update(1 if time_budget_s is None else elapsed)
+        if writer is not None and updates % 20 == 0:
+            writer.add_scalar("train/loss", loss_value, updates)
+            writer.add_scalar("train/lr", lr * scale, updates)
+        frac = fraction_done(updates, train_seconds)
+        if val_starts is not None and (frac >= next_eval or frac >= 1.0):
+            next_eval += 1.0 / evaluations
+            val_mse = validation_mse(model, val, val_starts)
+            result.history.append(dict(update=updates, seconds=train_seconds, train_loss=loss_value, val_mse=val_mse))
+            if writer is not None:
+                writer.add_scalar("val/forecast_mse", val_mse, updates)
+            bar.set_postfix(loss=f"{loss_value:.4f}", val=f"{val_mse:.4f}", refresh=False)
+            if result.best_val_mse is None or val_mse < result.best_val_mse:
+                result.best_val_mse, result.best_update = val_mse, updates
+                best_state = copy.deepcopy(model.state_dict())
+                if checkpoint_path is not None:
+                    model.save(checkpoint_path, _metadata(metadata, updates, train_seconds, val_mse, baseline))
+    bar.close()
+    if writer is not None:
+        writer.close()
+    result.updates, result.train_seconds = updates, train_seconds
+    if best_state is not None:
+        model.load_state_dict(best_state)
+    elif checkpoint_path is not None:
+        model.save(checkpoint_path, _metadata(metadata, updates, train_seconds, None, baseline))
+    model.eval()
+    return result
+
+
+def _metadata(extra: dict[str, Any] | None, updates: int, seconds: float, val_mse: float | None, baseline: float | None):
+    return {
+        **(extra or {}),
+        "updates": updates,
+        "train_seconds": round(seconds, 2),
+        "val_forecast_mse": val_mse,
+        "no_change_val_mse": baseline,
+    }

@@ -1,0 +1,150 @@
+"""Collect D4RL-style offline datasets with no network: random, replay, policy and mixed data.
+
+D4RL's MuJoCo datasets come in kinds: uniform-random actions, the full replay buffer of a
+SAC run ("replay": from random to trained), and rollouts of trained policies
+("medium"/"expert"). DFBT's paper pretrains on a random + medium + expert mixture; here
+``collect_mixed`` builds random + replay + policy from one SAC run on this machine.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+
+from sb3_dfbt.data.episodes import Episode
+
+
+class EpisodeRecorder(gym.Wrapper):
+    """Record every transition the wrapped env makes as :class:`Episode` objects.
+
+    Put it directly around the env an SB3 algorithm trains on: what it records is exactly the
+    algorithm's replay data, in order, with episode boundaries.
+    """
+
+    def __init__(self, env: gym.Env):
+        super().__init__(env)
+        self.episodes: list[Episode] = []
+        self._obs: list[np.ndarray] = []
+
+    def reset(self, **kwargs):
+        self._close_partial()
+        obs, info = self.env.reset(**kwargs)
+        self._obs, self._actions, self._rewards = [np.array(obs)], [], []
+        return obs, info
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        self._obs.append(np.array(obs))
+        self._actions.append(np.array(action, dtype=np.float32))
+        self._rewards.append(float(reward))
+        if terminated or truncated:
+            self._finish(terminated, truncated)
+        return obs, reward, terminated, truncated, info
+
+    def _finish(self, terminated: bool, truncated: bool) -> None:
+        self.episodes.append(Episode(np.stack(self._obs), np.stack(self._actions), np.array(self._rewards), terminated, truncated))
+        self._obs = []
+
+    def _close_partial(self) -> None:
+        """An episode cut short (budget reached, reset mid-way) is kept, marked truncated."""
+        if len(self._obs) > 1:
+            self._finish(False, True)
+        self._obs = []
+
+    def finish(self) -> list[Episode]:
+        self._close_partial()
+        return self.episodes
+
+
+def _progress(total: int, desc: str, enabled: bool):
+    from tqdm.auto import tqdm
+
+    return tqdm(total=total, desc=desc, disable=not enabled, unit="step")
+
+
+def rollouts(
+    env_id: str, steps: int, policy, seed: int = 0, progress: bool = True, desc: str = "rollouts"
+) -> tuple[list[Episode], int]:
+    """Episodes of ``policy(obs) -> action`` for ``steps`` transitions, and how many of them ended
+    on their own (the last one is cut by the budget, marked truncated, unless the budget hit an end)."""
+    env = EpisodeRecorder(gym.make(env_id))
+    env.action_space.seed(seed)
+    obs, _ = env.reset(seed=seed)
+    episode = 0
+    with _progress(steps, desc, progress) as bar:
+        for _ in range(steps):
+            obs, _, terminated, truncated, _ = env.step(policy(obs))
+            bar.update(1)
+            if terminated or truncated:
+                episode += 1
+                obs, _ = env.reset(seed=seed + episode)
+    return env.finish(), episode
+
+
+def collect_random(env_id: str, steps: int, seed: int = 0, progress: bool = True) -> list[Episode]:
+    """Uniform-random actions (D4RL "random")."""
+    space = gym.make(env_id).action_space
+    space.seed(seed)
+    return rollouts(env_id, steps, lambda _obs: space.sample(), seed, progress, desc=f"{env_id} random")[0]
+
+
+def train_sac_and_record(env_id: str, steps: int, seed: int = 0, progress: bool = True, **sac_kwargs: Any):
+    """Train SB3 SAC for ``steps`` steps; return its replay data as episodes and the trained model."""
+    from stable_baselines3 import SAC
+
+    env = EpisodeRecorder(gym.make(env_id))
+    model = SAC("MlpPolicy", env, seed=seed, verbose=0, **sac_kwargs)
+    model.learn(steps, progress_bar=progress)
+    return env.finish(), model
+
+
+def collect_policy(env_id: str, model, steps: int, seed: int = 0, deterministic: bool = False, progress: bool = True) -> list[Episode]:
+    """Rollouts of a trained SB3 policy (D4RL "medium"/"expert" style; stochastic by default for coverage)."""
+    return _policy_rollouts(env_id, model, steps, seed, deterministic, progress)[0]
+
+
+def _policy_rollouts(env_id: str, model, steps: int, seed: int, deterministic: bool, progress: bool):
+    policy = lambda obs: model.predict(obs, deterministic=deterministic)[0]  # noqa: E731
+    return rollouts(env_id, steps, policy, seed, progress, desc=f"{env_id} policy")
+
+
+@dataclass
+class MixedDataset:
+    """The parts of a mixed collection, each a list of episodes, plus how they were made."""
+
+    random: list[Episode]
+    replay: list[Episode]
+    policy: list[Episode]
+    info: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def mixed(self) -> list[Episode]:
+        return self.random + self.replay + self.policy
+
+
+def collect_mixed(
+    env_id: str,
+    random_steps: int = 20_000,
+    sac_steps: int = 40_000,
+    policy_steps: int = 20_000,
+    seed: int = 0,
+    progress: bool = True,
+    **sac_kwargs: Any,
+) -> MixedDataset:
+    """Random + SAC replay + trained-policy rollouts, the local stand-in for D4RL's mixtures."""
+    random = collect_random(env_id, random_steps, seed, progress) if random_steps else []
+    replay, model = train_sac_and_record(env_id, sac_steps, seed + 1, progress, **sac_kwargs)
+    policy, complete = _policy_rollouts(env_id, model, policy_steps, seed + 2, False, progress) if policy_steps else ([], 0)
+    returns = [float(ep.rewards.sum()) for ep in policy[:complete]]
+    info = dict(
+        env_id=env_id,
+        random_steps=random_steps,
+        sac_steps=sac_steps,
+        policy_steps=policy_steps,
+        seed=seed,
+        policy_mean_return=float(np.mean(returns)) if returns else None,
+    )
+    return MixedDataset(random, replay, policy, info)

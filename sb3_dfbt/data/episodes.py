@@ -1,0 +1,61 @@
+"""Episodes: the unit of offline data. Windows are cut inside one episode, never across two."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass
+class Episode:
+    """One trajectory: ``observations`` s_0..s_T (T+1 rows), ``actions`` and ``rewards`` a_0..a_{T-1}."""
+
+    observations: np.ndarray
+    actions: np.ndarray
+    rewards: np.ndarray
+    terminated: bool = False
+    truncated: bool = False
+
+    def __post_init__(self) -> None:
+        self.observations = np.asarray(self.observations)
+        self.actions = np.asarray(self.actions).reshape(len(self.actions), -1)
+        self.rewards = np.asarray(self.rewards, dtype=np.float64).reshape(-1)
+        if self.observations.ndim != 2:
+            raise ValueError(f"observations must be (T+1, obs_dim), got shape {self.observations.shape}")
+        T = len(self.actions)
+        if len(self.observations) != T + 1 or len(self.rewards) != T:
+            raise ValueError(
+                f"an episode of {T} steps needs {T + 1} observations and {T} rewards, "
+                f"got {len(self.observations)} and {len(self.rewards)}"
+            )
+
+    def __len__(self) -> int:
+        return len(self.actions)
+
+
+def split_episodes(
+    episodes: list[Episode], val_fraction: float = 0.1, seed: int = 0
+) -> tuple[list[Episode], list[Episode]]:
+    """Hold out whole episodes (never a piece of one) for validation, chosen by ``seed``.
+
+    The held-out part gets about ``val_fraction`` of the transitions, and at least one episode
+    when there are two or more.
+    """
+    if not 0.0 <= val_fraction < 1.0:
+        raise ValueError(f"val_fraction={val_fraction} must be in [0, 1)")
+    if val_fraction == 0.0 or len(episodes) < 2:
+        return list(episodes), []
+    order = np.random.default_rng(seed).permutation(len(episodes))
+    target = val_fraction * sum(len(e) for e in episodes)
+    val_ids, held = [], 0
+    for i in order:
+        if held >= target and val_ids:
+            break
+        val_ids.append(int(i))
+        held += len(episodes[i])
+    if len(val_ids) == len(episodes):
+        val_ids.pop()
+    chosen = set(val_ids)
+    train = [e for i, e in enumerate(episodes) if i not in chosen]
+    return train, [episodes[i] for i in sorted(chosen)]

@@ -1,0 +1,225 @@
+"""Belief models: the forecast contract, causality, checkpoints, and that training helps."""
+
+from __future__ import annotations
+
+import os
+import pickle
+
+import numpy as np
+import pytest
+import torch
+
+from sb3_dfbt.belief import (
+    DFBT,
+    PAPER_CONFIG,
+    AutoregressiveTransformer,
+    RecurrentBelief,
+    RecursiveMLP,
+    load_belief,
+    make_belief,
+    train_belief,
+)
+from sb3_dfbt.data import NormStats, WindowDataset, collect_random, split_episodes
+
+OBS, ACT, H = 5, 2, 12
+SMALL = {
+    DFBT: dict(d_model=32, n_layers=2, n_heads=2),
+    RecursiveMLP: dict(hidden=32),
+    RecurrentBelief: dict(deter=32, stoch=4, hidden=32),
+    AutoregressiveTransformer: dict(d_model=32, n_layers=2, n_heads=2),
+}
+MODELS = list(SMALL)
+
+
+def build(cls, **extra):
+    torch.manual_seed(0)
+    model = cls(OBS, ACT, H, **{**SMALL[cls], **extra}).eval()
+    # Non-trivial weights everywhere (heads start at zero by design) and non-trivial statistics.
+    with torch.no_grad():
+        for p in model.parameters():
+            p.add_(0.1 * torch.randn_like(p))
+        model.obs_mean.copy_(torch.linspace(-1, 1, OBS))
+        model.obs_std.copy_(torch.linspace(0.5, 2, OBS))
+        model.rew_std.fill_(3.0)
+    return model
+
+
+def window(B=3, L=H, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    return (
+        torch.randn(B, OBS, generator=g),
+        torch.randn(B, L, ACT, generator=g),
+        torch.randn(B, L, generator=g),
+        torch.ones(B, L),
+    )
+
+
+@pytest.mark.parametrize("cls", MODELS)
+def test_forecast_shape_and_attributes(cls):
+    model = build(cls)
+    assert (model.obs_dim, model.act_dim, model.horizon) == (OBS, ACT, H)
+    obs, actions, rewards, mask = window()
+    with torch.no_grad():
+        out = model.forecast(obs, actions, rewards, mask)
+    assert out.shape == (3, H, OBS) and torch.isfinite(out).all()
+    assert model.forecast(obs, actions[:, :0], rewards[:, :0], mask[:, :0]).shape == (3, 0, OBS)
+
+
+@pytest.mark.parametrize("cls", MODELS)
+def test_forecast_i_ignores_what_comes_after_i(cls):
+    model = build(cls)
+    obs, actions, rewards, mask = window()
+    i = 4
+    changed_a, changed_r, changed_m = actions.clone(), rewards.clone(), mask.clone()
+    changed_a[:, i + 1 :] = 9.0
+    changed_r[:, i + 1 :] = -9.0
+    changed_m[:, i + 1 :] = 0.0
+    with torch.no_grad():
+        base = model.forecast(obs, actions, rewards, mask)
+        other = model.forecast(obs, changed_a, changed_r, changed_m)
+    torch.testing.assert_close(base[:, : i + 1], other[:, : i + 1])
+    assert not torch.allclose(base[:, i + 1 :], other[:, i + 1 :]), "later actions should matter"
+
+
+@pytest.mark.parametrize("cls", MODELS)
+def test_shorter_window_gives_the_same_first_forecasts(cls):
+    model = build(cls)
+    obs, actions, rewards, mask = window()
+    with torch.no_grad():
+        full = model.forecast(obs, actions, rewards, mask)
+        short = model.forecast(obs, actions[:, :5], rewards[:, :5], mask[:, :5])
+    torch.testing.assert_close(full[:, :5], short)
+
+
+@pytest.mark.parametrize("cls", MODELS)
+def test_bad_windows_and_config_are_refused(cls):
+    model = build(cls)
+    obs, actions, rewards, mask = window(L=H)
+    too_long = torch.zeros(3, H + 1, ACT)
+    with pytest.raises(ValueError, match="horizon"):
+        model.forecast(obs, too_long, torch.zeros(3, H + 1), torch.ones(3, H + 1))
+    with pytest.raises(ValueError, match="expects observation"):
+        model.forecast(obs[:, :2], actions, rewards, mask)
+    with pytest.raises(TypeError, match="unknown config"):
+        cls(OBS, ACT, H, no_such_knob=1)
+
+
+def test_rewards_are_used_by_dfbt_only_when_asked():
+    obs, actions, rewards, mask = window()
+    for use_rewards in (True, False):
+        model = build(DFBT, use_rewards=use_rewards)
+        with torch.no_grad():
+            moved = model.forecast(obs, actions, rewards + 1.0, mask) - model.forecast(obs, actions, rewards, mask)
+        assert (moved.abs().max() > 1e-4) == use_rewards
+    # The recursive baselines never read rewards.
+    for cls in (RecursiveMLP, RecurrentBelief, AutoregressiveTransformer):
+        model = build(cls)
+        with torch.no_grad():
+            torch.testing.assert_close(model.forecast(obs, actions, rewards + 1, mask), model.forecast(obs, actions, rewards, mask))
+
+
+def test_paper_size_is_one_config_away():
+    model = DFBT(17, 6, 128, **PAPER_CONFIG)
+    assert len(model.blocks) == 10 and model.config["d_model"] == 256 and model.config["dropout"] == 0.1
+    assert model.blocks[0].n_heads == 4
+
+
+@pytest.mark.parametrize("cls", MODELS)
+def test_save_load_round_trip(cls, tmp_path):
+    model = build(cls)
+    path = tmp_path / "belief.pt"
+    model.save(path, {"note": "round trip"})
+    loaded = load_belief(path, obs_dim=OBS, act_dim=ACT, min_horizon=H)
+    assert type(loaded) is cls and loaded.config == model.config and not loaded.training
+    assert loaded.checkpoint_metadata["note"] == "round trip"
+    torch.testing.assert_close(loaded.obs_std, model.obs_std)
+    obs, actions, rewards, mask = window()
+    with torch.no_grad():
+        torch.testing.assert_close(loaded.forecast(obs, actions, rewards, mask), model.forecast(obs, actions, rewards, mask))
+    assert [p.name for p in tmp_path.iterdir()] == ["belief.pt"], "temporary file left behind"
+
+
+class _RunsCode:
+    def __reduce__(self):
+        return (os.system, (f"touch {self.marker}",))
+
+
+def test_checkpoint_that_would_run_code_is_refused(tmp_path):
+    marker = tmp_path / "pwned"
+    evil = _RunsCode()
+    evil.marker = marker
+    path = tmp_path / "evil.pt"
+    torch.save({"format": "sb3-dfbt-belief", "model": "DFBT", "payload": evil}, path)
+    with pytest.raises(ValueError, match="refusing to load"):
+        load_belief(path)
+    assert not marker.exists(), "loading executed code from the file"
+    with open(tmp_path / "evil.pkl", "wb") as f:
+        pickle.dump(evil, f)
+    with pytest.raises(ValueError, match=r"evil\.pkl"):
+        load_belief(tmp_path / "evil.pkl")
+    assert not marker.exists()
+
+
+def test_junk_foreign_and_mismatched_checkpoints_are_refused(tmp_path):
+    junk = tmp_path / "junk.pt"
+    junk.write_bytes(b"definitely not a checkpoint")
+    with pytest.raises(ValueError, match=r"junk\.pt.*not a sb3-dfbt belief"):
+        load_belief(junk)
+    foreign = tmp_path / "foreign.pt"
+    torch.save({"weights": torch.zeros(3)}, foreign)
+    with pytest.raises(ValueError, match="format marker"):
+        load_belief(foreign)
+    with pytest.raises(FileNotFoundError, match="sb3-dfbt pretrain"):
+        load_belief(tmp_path / "missing.pt")
+    path = tmp_path / "dfbt.pt"
+    build(DFBT).save(path)
+    with pytest.raises(ValueError, match="obs_dim=5 but the env has obs_dim=17"):
+        load_belief(path, obs_dim=17)
+    with pytest.raises(ValueError, match="act_dim"):
+        load_belief(path, act_dim=6)
+    with pytest.raises(ValueError, match="--horizon 32"):
+        load_belief(path, min_horizon=32)
+    tampered = torch.load(path, weights_only=True)
+    tampered["config"]["d_model"] = 64
+    torch.save(tampered, tmp_path / "tampered.pt")
+    with pytest.raises(ValueError, match="do not match"):
+        load_belief(tmp_path / "tampered.pt")
+
+
+@pytest.fixture(scope="module")
+def pendulum_windows():
+    episodes = collect_random("Pendulum-v1", 4000, seed=0, progress=False)
+    train, val = split_episodes(episodes, 0.25, seed=0)
+    return WindowDataset(train, 8), WindowDataset(val, 8), NormStats.from_episodes(train)
+
+
+@pytest.mark.parametrize("name", ["dfbt", "mlp", "rnn", "ar"])
+def test_short_training_beats_the_no_change_guess(name, pendulum_windows, tmp_path):
+    train, val, stats = pendulum_windows
+    small = {"dfbt": SMALL[DFBT], "mlp": SMALL[RecursiveMLP], "rnn": SMALL[RecurrentBelief], "ar": SMALL[AutoregressiveTransformer]}
+    model = make_belief(name, 3, 1, 8, stats, **small[name])
+    path = tmp_path / f"{name}.pt"
+    updates = 400 if name == "rnn" else 150  # the latent model needs longer to start forecasting
+    result = train_belief(model, train, val, max_updates=updates, batch_size=32, val_windows=128, progress=False, checkpoint_path=path, log_dir=tmp_path / "tb", evaluations=3)
+    assert result.updates == updates and len(result.history) == 3
+    assert result.best_val_mse < 0.75 * result.no_change_val_mse
+    reloaded = load_belief(path)
+    assert reloaded.checkpoint_metadata["val_forecast_mse"] == pytest.approx(result.best_val_mse)
+    assert any(p.name.startswith("events") for p in (tmp_path / "tb").iterdir())
+
+
+def test_training_is_reproducible(pendulum_windows):
+    train, val, stats = pendulum_windows
+    losses = []
+    for _ in range(2):
+        torch.manual_seed(0)  # the initial weights; train_belief seeds the rest
+        model = make_belief("dfbt", 3, 1, 8, stats, **SMALL[DFBT])
+        losses.append(train_belief(model, train, val, max_updates=20, batch_size=16, val_windows=64, progress=False, evaluations=1).best_val_mse)
+    assert losses[0] == losses[1]
+
+
+def test_gaussian_head_trains(pendulum_windows):
+    train, val, stats = pendulum_windows
+    model = make_belief("dfbt", 3, 1, 8, stats, head="gaussian", **SMALL[DFBT])
+    result = train_belief(model, train, val, max_updates=100, batch_size=32, val_windows=128, progress=False, evaluations=2)
+    assert np.isfinite(result.best_val_mse) and result.best_val_mse < result.no_change_val_mse
