@@ -155,7 +155,7 @@ def build_parser() -> argparse.ArgumentParser:
     pre.add_argument("--updates", type=int, default=5_000, help="gradient updates (with --minutes: whichever ends first)")
     pre.add_argument("--minutes", type=float, help="wall-clock training budget")
     pre.add_argument("--batch-size", type=int, default=64)
-    pre.add_argument("--lr", type=float, default=1e-3)
+    pre.add_argument("--lr", type=float, help="peak learning rate (default: the model's own, 2e-3 for transformers, 1e-3 else)")
     pre.add_argument("--val-fraction", type=float, default=0.1, help="share of episodes held out")
     pre.add_argument("--seed", type=int, default=0)
     pre.add_argument("--config", nargs="*", default=[], metavar="KEY=VALUE", help="model config, e.g. d_model=64 use_rewards=false")

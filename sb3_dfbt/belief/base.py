@@ -23,6 +23,10 @@ class BeliefModel(nn.Module):
     default_config: ClassVar[dict[str, Any]] = {}
     #: Window length the model trains on; None means its full horizon.
     train_length: ClassVar[int | None] = None
+    #: Train on windows of random length (constant tokens per batch) rather than full ones.
+    random_lengths: ClassVar[bool] = False
+    #: Peak learning rate ``train_belief`` uses unless told otherwise.
+    default_lr: ClassVar[float] = 1e-3
 
     def __init__(self, obs_dim: int, act_dim: int, horizon: int, **config: Any):
         super().__init__()

@@ -11,26 +11,38 @@ from __future__ import annotations
 from typing import Any
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 from sb3_dfbt.belief.base import BeliefModel
 from sb3_dfbt.belief.layers import CausalBlock, masked_mean
 
 #: The paper's size (Wu et al., appendix): pass as ``DFBT(obs_dim, act_dim, horizon, **PAPER_CONFIG)``.
-PAPER_CONFIG: dict[str, Any] = dict(d_model=256, n_layers=10, n_heads=4, dropout=0.1)
+PAPER_CONFIG: dict[str, Any] = dict(d_model=256, n_layers=10, n_heads=4, dropout=0.1, action_kernel=1)
 
 
 class DFBT(BeliefModel):
+    # CPU-sized defaults, chosen by a calibration on HalfCheetah-v5 (see benchmarks/README.md).
     default_config = dict(
-        d_model=128,
-        n_layers=3,
+        d_model=64,
+        n_layers=2,
         n_heads=4,
         ff_mult=4,
         dropout=0.0,
         use_rewards=True,
         head="mse",  # "mse" or "gaussian" (the paper's likelihood form)
         predict_delta=True,  # forecast s_{k+i+1} - s_k: the change, not the state
+        # Token i also sees the action_kernel - 1 actions (and rewards) before a_{k+i}, through a
+        # causal convolution: local dynamics come for free and attention is left the long range.
+        action_kernel=16,
+        # Width of a hidden layer that encodes s_k before it joins every token (0: linear).
+        state_hidden=0,
     )
+
+    # Every prefix of a causal window is a training example; random lengths give the short
+    # horizons many more of them for the same compute.
+    random_lengths = True
+    default_lr = 2e-3
 
     def __init__(self, obs_dim: int, act_dim: int, horizon: int, **config: Any):
         super().__init__(obs_dim, act_dim, horizon, **config)
@@ -38,9 +50,12 @@ class DFBT(BeliefModel):
         if c["head"] not in ("mse", "gaussian"):
             raise ValueError(f"head={c['head']!r}: use 'mse' or 'gaussian'")
         d = c["d_model"]
-        self.state_in = nn.Linear(obs_dim, d)
-        self.action_in = nn.Linear(act_dim, d, bias=False)
-        self.reward_in = nn.Linear(1, d, bias=False) if c["use_rewards"] else None
+        h = int(c["state_hidden"])
+        self.state_in = nn.Linear(obs_dim, d) if h == 0 else nn.Sequential(nn.Linear(obs_dim, h), nn.GELU(), nn.Linear(h, d))
+        self.kernel = int(c["action_kernel"])
+        if self.kernel < 1:
+            raise ValueError(f"action_kernel={self.kernel} must be >= 1")
+        self.window_in = nn.Conv1d(act_dim + int(c["use_rewards"]), d, self.kernel, bias=False)
         self.position = nn.Parameter(torch.randn(horizon, d) * 0.02)
         self.drop = nn.Dropout(c["dropout"])
         self.blocks = nn.ModuleList(CausalBlock(d, c["n_heads"], c["dropout"], c["ff_mult"]) for _ in range(c["n_layers"]))
@@ -51,10 +66,10 @@ class DFBT(BeliefModel):
 
     def _heads(self, s: torch.Tensor, a: torch.Tensor, r: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
         L = a.shape[1]
-        # token_i = W_s s_k + W_a a_{k+i} + W_r r_{k+i} + p_i   (s_k's projection is shared by all tokens)
-        x = self.state_in(s)[:, None] + self.action_in(a) + self.position[:L]
-        if self.reward_in is not None:
-            x = x + self.reward_in(r[..., None])
+        # token_i = W_s s_k + sum_{j<K} W_j [a_{k+i-j}, r_{k+i-j}] + p_i   (rows before the window are 0)
+        inputs = torch.cat([a, r[..., None]], dim=-1) if self.config["use_rewards"] else a
+        inputs = F.pad(inputs.transpose(1, 2), (self.kernel - 1, 0))  # left padding keeps it causal
+        x = self.state_in(s)[:, None] + self.window_in(inputs).transpose(1, 2) + self.position[:L]
         x = self.drop(x)
         for block in self.blocks:
             x = block(x)

@@ -87,7 +87,7 @@ def _threads(n: int):
 
 
 @torch.inference_mode()
-def forecast_latency_ms(model: BeliefModel, delay: int, *, calls: int = 200, warmup: int = 20, threads: int = 1) -> float:
+def forecast_latency_ms(model: BeliefModel, delay: int, *, calls: int = 300, warmup: int = 50, threads: int = 1) -> float:
     """Median wall time (ms) of one batch-1 forecast over a window of ``delay`` steps."""
     model.eval()
     obs = torch.zeros(1, model.obs_dim)

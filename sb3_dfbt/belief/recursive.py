@@ -113,7 +113,9 @@ class RecurrentBelief(BeliefModel):
 
 
 class AutoregressiveTransformer(BeliefModel):
-    default_config = dict(d_model=128, n_layers=3, n_heads=4, ff_mult=4, dropout=0.0)
+    # The same size and learning rate as DFBT's defaults, so the two transformers compare fairly.
+    default_config = dict(d_model=64, n_layers=2, n_heads=4, ff_mult=4, dropout=0.0)
+    default_lr = 2e-3
 
     def __init__(self, obs_dim: int, act_dim: int, horizon: int, **config: Any):
         super().__init__(obs_dim, act_dim, horizon, **config)

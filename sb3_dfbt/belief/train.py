@@ -86,11 +86,12 @@ def train_belief(
     max_updates: int | None = 5_000,
     time_budget_s: float | None = None,
     batch_size: int = 64,
-    lr: float = 1e-3,
+    lr: float | None = None,
     weight_decay: float = 1e-4,
     warmup_updates: int = 200,
     grad_clip: float = 1.0,
     window_length: int | None = None,
+    random_lengths: bool | None = None,
     evaluations: int = 10,
     val_windows: int = 512,
     seed: int = 0,
@@ -106,6 +107,8 @@ def train_belief(
     (forecast MSE over the full horizon) are kept, loaded back at the end and, with
     ``checkpoint_path``, written there each time they improve.
     """
+    lr = model.default_lr if lr is None else lr
+    random_lengths = model.random_lengths if random_lengths is None else random_lengths
     if max_updates is None and time_budget_s is None:
         raise ValueError("give max_updates, time_budget_s or both")
     torch.manual_seed(seed)
@@ -113,6 +116,9 @@ def train_belief(
     if max_updates is not None:
         warmup_updates = max(1, min(warmup_updates, max_updates // 10))
     length = min(window_length or model.train_length or model.horizon, model.horizon, train.horizon)
+    # Random lengths: windows of L = 8, 16, ... up to ``length``, each batch holding the same
+    # number of tokens, so short horizons see many more windows for the same compute.
+    lengths = sorted({min(length, 2**j) for j in range(3, max(3, length.bit_length()) + 1)}) if random_lengths else [length]
     opt = torch.optim.AdamW(model.parameters(), lr=lr, weight_decay=weight_decay, betas=(0.9, 0.999))
     val_starts = val.fixed_starts(val_windows, seed) if val is not None and len(val) else None
     baseline = no_change_mse(model, val, val_starts) if val_starts is not None else None
@@ -150,7 +156,8 @@ def train_belief(
         scale = min(1.0, (updates + 1) / warmup_updates) * 0.5 * (1.0 + math.cos(math.pi * frac))
         for group in opt.param_groups:
             group["lr"] = lr * scale
-        loss = model.loss(to_tensors(train.sample(batch_size, rng, length)))
+        L = lengths[rng.integers(len(lengths))] if len(lengths) > 1 else length
+        loss = model.loss(to_tensors(train.sample(max(1, batch_size * length // L), rng, L)))
         opt.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(model.parameters(), grad_clip)

@@ -1,0 +1,170 @@
+"""Belief accuracy per horizon and latency: DFBT against the recursive baselines.
+
+    python benchmarks/belief_accuracy.py                       # Pendulum-v1, HalfCheetah-v5, Hopper-v5
+    python benchmarks/belief_accuracy.py --tasks Pendulum-v1 --minutes 0.5   # quick look
+
+For each task: one mixed dataset (random + SAC replay + trained-policy rollouts, collected
+here if missing), then every belief trained on it with the same wall-clock budget, seed and
+horizon (128), two at a time on one thread each. Then each is scored on the same held-out
+episodes: L1 error at horizons 1, 8, 32, 64, 128 (raw, normalised, per dimension group) and
+batch-1 latency at delays 8, 32, 128 (one thread, median of 200 calls, measured after all
+training, with nothing else running). Writes ``results/belief_accuracy.md`` and, per task,
+``results/belief_accuracy/<task>/belief_errors.{md,csv,png}``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime as dt
+import os
+import sys
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+RESULTS = HERE / "results"
+HORIZON = 128
+BELIEFS: list[tuple[str, str, dict]] = [
+    ("DFBT", "dfbt", {}),
+    ("DFBT (no rewards)", "dfbt", {"use_rewards": False}),
+    ("RecursiveMLP (DATS-like)", "mlp", {}),
+    ("RecurrentBelief (D-Dreamer-like)", "rnn", {}),
+    ("AutoregressiveTransformer (D-SAC-like)", "ar", {}),
+]
+DATA_BUDGETS = {  # random, SAC-run (replay), policy-rollout steps
+    "Pendulum-v1": (10_000, 10_000, 10_000),
+    "default": (20_000, 30_000, 20_000),
+}
+
+
+def slug(text: str) -> str:
+    return "".join(c if c.isalnum() else "-" for c in text.lower()).strip("-").replace("--", "-")
+
+
+def ensure_dataset(env_id: str, root: Path, seed: int) -> str:
+    from sb3_dfbt.cli import dataset_name
+    from sb3_dfbt.data import collect_mixed, datasets_root, write_minari_dataset
+
+    dataset_id = dataset_name(env_id, "mixed")
+    if (datasets_root(root) / dataset_id / "data" / "metadata.json").is_file():
+        return dataset_id
+    random_steps, sac_steps, policy_steps = DATA_BUDGETS.get(env_id, DATA_BUDGETS["default"])
+    mixed = collect_mixed(env_id, random_steps, sac_steps, policy_steps, seed=seed)
+    for kind in ("random", "replay", "policy", "mixed"):
+        write_minari_dataset(dataset_name(env_id, kind), getattr(mixed, kind), env_id, root=root, overwrite=True)
+    return dataset_id
+
+
+def train_one(env_id: str, dataset_id: str, root: str, label: str, name: str, config: dict, minutes: float, seed: int, out: str):
+    """One training job (runs in a worker process, one thread)."""
+    import torch
+
+    torch.set_num_threads(1)
+    from sb3_dfbt.belief import make_belief, train_belief
+    from sb3_dfbt.data import NormStats, WindowDataset, load_episodes, split_episodes
+
+    episodes, _ = load_episodes(dataset_id, root=root)
+    train_eps, val_eps = split_episodes(episodes, 0.1, seed)
+    stats = NormStats.from_episodes(train_eps)
+    torch.manual_seed(seed)
+    model = make_belief(name, train_eps[0].observations.shape[1], train_eps[0].actions.shape[1], HORIZON, stats, **config)
+    result = train_belief(
+        model,
+        WindowDataset(train_eps, HORIZON),
+        WindowDataset(val_eps, HORIZON),
+        max_updates=None,
+        time_budget_s=60.0 * minutes,
+        seed=seed,
+        checkpoint_path=out,
+        progress=False,
+        metadata=dict(dataset=dataset_id, dataset_root=root, env_id=env_id, val_fraction=0.1, split_seed=seed, label=label),
+    )
+    return env_id, label, result.updates, result.train_seconds
+
+
+def machine() -> str:
+    import platform
+
+    cpu = platform.machine()
+    try:
+        with open("/proc/cpuinfo") as f:
+            cpu = next(line.split(":", 1)[1].strip() for line in f if line.startswith("model name"))
+    except (OSError, StopIteration):
+        pass
+    import torch
+
+    return f"{cpu}, {os.cpu_count()} cores, torch {torch.__version__}"
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--tasks", nargs="+", default=["Pendulum-v1", "HalfCheetah-v5", "Hopper-v5"])
+    parser.add_argument("--minutes", type=float, default=5.0, help="training budget per belief on MuJoCo tasks")
+    parser.add_argument("--pendulum-minutes", type=float, default=1.5, help="training budget per belief on Pendulum-v1")
+    parser.add_argument("--jobs", type=int, default=2, help="beliefs trained at once (one thread each)")
+    parser.add_argument("--windows", type=int, default=1024, help="held-out windows scored per task")
+    parser.add_argument("--data-root", type=Path, default=HERE / "data" / "minari")
+    parser.add_argument("--runs", type=Path, default=HERE / "runs" / "belief_accuracy", help="checkpoints")
+    parser.add_argument("--seed", type=int, default=0)
+    args = parser.parse_args()
+
+    from tqdm.auto import tqdm
+
+    from sb3_dfbt.belief.evaluate import evaluate_checkpoints
+
+    datasets = {env_id: ensure_dataset(env_id, args.data_root, args.seed) for env_id in args.tasks}
+    jobs = []
+    for env_id in args.tasks:
+        minutes = args.pendulum_minutes if env_id.startswith("Pendulum") else args.minutes
+        for label, name, config in BELIEFS:
+            out = args.runs / slug(env_id) / f"{slug(label)}.pt"
+            jobs.append((env_id, datasets[env_id], str(args.data_root), label, name, config, minutes, args.seed, str(out)))
+    updates = {}
+    with ProcessPoolExecutor(max_workers=args.jobs) as pool:
+        futures = [pool.submit(train_one, *job) for job in jobs]
+        for fut in tqdm(as_completed(futures), total=len(futures), desc="training beliefs"):
+            env_id, label, n, seconds = fut.result()
+            updates[(env_id, label)] = (n, seconds)
+
+    sections = []
+    for env_id in args.tasks:
+        task_jobs = [j for j in jobs if j[0] == env_id]
+        out_dir = RESULTS / "belief_accuracy" / slug(env_id)
+        rows = evaluate_checkpoints(
+            [j[-1] for j in task_jobs],
+            labels=[j[3] for j in task_jobs],
+            horizons=[1, 8, 32, 64, 128],
+            n_windows=args.windows,
+            out_dir=out_dir,
+            latency_delays=[8, 32, 128],
+            quiet=True,
+        )
+        table = (out_dir / "belief_errors.md").read_text()
+        minutes = task_jobs[0][6]
+        sections.append(
+            f"## {env_id}\n\nDataset `{datasets[env_id]}` (mixed: random + SAC replay + policy rollouts); "
+            f"{minutes:g} min of training per belief; updates each got: "
+            + ", ".join(f"{r['belief']} {r['updates']}" for r in rows if r.get("updates") is not None)
+            + f".\n\n{table}\n![{env_id}](belief_accuracy/{slug(env_id)}/belief_errors.png)\n"
+        )
+
+    command = "python " + " ".join([os.path.relpath(__file__)] + sys.argv[1:])
+    header = [
+        "# Belief accuracy and latency",
+        "",
+        f"- command: `{command}`",
+        f"- machine: {machine()}",
+        f"- date: {dt.datetime.now(dt.timezone.utc).strftime('%Y-%m-%d %H:%M UTC')}",
+        f"- horizon {HORIZON} for every belief; same data, split, seed and wall-clock budget; {args.jobs} trained at once, one thread each",
+        "- L1 at horizon h: mean absolute error of the forecast of s_{k+h} over held-out windows that reach that far in their episode",
+        "",
+    ]
+    path = RESULTS / "belief_accuracy.md"
+    tmp = path.with_name(".belief_accuracy.md.tmp")
+    tmp.write_text("\n".join(header) + "\n".join(sections))
+    os.replace(tmp, path)
+    print(path.read_text())
+
+
+if __name__ == "__main__":
+    main()
