@@ -1,15 +1,27 @@
 """sb3-dfbt: reinforcement learning with delayed observations for Stable-Baselines3.
 
-Importing the package is cheap (numpy and gymnasium only); torch-based parts load on use.
+Importing the package is cheap (numpy and gymnasium only); the torch-based algorithms load
+on first use.
 """
 
 from importlib.metadata import PackageNotFoundError, version
 
-from sb3_dfbt.wrappers import DelayedObservation, flatten_delayed_observation
+from sb3_dfbt.wrappers import BeliefObservation, DelayedObservation, flatten_delayed_observation
 
 try:
     __version__ = version("sb3-dfbt")
 except PackageNotFoundError:  # running from a source tree that is not installed
     __version__ = "0.0.0"
 
-__all__ = ["DelayedObservation", "flatten_delayed_observation", "__version__"]
+_LAZY = {"DFBTSAC": "sb3_dfbt.dfbt_sac", "BPQL": "sb3_dfbt.bpql"}
+
+
+def __getattr__(name: str):
+    if name in _LAZY:
+        import importlib
+
+        return getattr(importlib.import_module(_LAZY[name]), name)
+    raise AttributeError(f"module 'sb3_dfbt' has no attribute {name!r}")
+
+
+__all__ = ["BPQL", "BeliefObservation", "DFBTSAC", "DelayedObservation", "flatten_delayed_observation", "__version__"]

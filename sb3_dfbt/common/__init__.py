@@ -1,0 +1,1 @@
+"""Machinery shared by the delayed-RL algorithms (DFBT-SAC, BPQL)."""

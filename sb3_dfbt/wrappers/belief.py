@@ -1,0 +1,115 @@
+"""Act on a belief: replace the delayed observation by the forecast of the present state."""
+
+from __future__ import annotations
+
+import os
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+
+from sb3_dfbt.wrappers.delay import DelayedObservation
+
+__all__ = ["BeliefObservation"]
+
+
+def _find_delay_wrapper(env: gym.Env) -> DelayedObservation:
+    inner = env
+    while isinstance(inner, gym.Wrapper):
+        if isinstance(inner, DelayedObservation):
+            return inner
+        inner = inner.env
+    raise TypeError(
+        f"BeliefObservation wraps a DelayedObservation env, got {env}; "
+        "use BeliefObservation(DelayedObservation(env, delay), belief)"
+    )
+
+
+class BeliefObservation(gym.Wrapper, gym.utils.RecordConstructorArgs):
+    """Observe ŝ_t, the belief's forecast of the current state, instead of the delayed Dict x_t.
+
+    ŝ_t is forecast number d_t from x_t (and s_t itself when d_t = 0), so the observation space
+    is the base env's and any SB3 algorithm learns on it unchanged ("SAC on the DFBT belief").
+    ``info["forecast"]`` holds forecasts 1..d_t (shape (d_t, obs_dim)) and
+    ``info["delayed_observation"]`` holds x_t.
+
+    Args:
+        env: a :class:`DelayedObservation` env (not flattened).
+        belief: a belief model, or the path of a belief checkpoint.
+        device: torch device for the belief, ``"auto"`` picks CUDA when available.
+
+    Example:
+        >>> import gymnasium as gym
+        >>> from sb3_dfbt import BeliefObservation, DelayedObservation
+        >>> from sb3_dfbt.belief import DFBT
+        >>> env = BeliefObservation(DelayedObservation(gym.make("Pendulum-v1"), 4), DFBT(3, 1, horizon=8))
+        >>> obs, info = env.reset(seed=0)
+        >>> obs.shape, info["forecast"].shape
+        ((3,), (0, 3))
+        >>> obs, *_, info = env.step(env.action_space.sample())
+        >>> info["forecast"].shape, info["delayed_observation"]["delay"]
+        ((1, 3), array([1.], dtype=float32))
+    """
+
+    def __init__(self, env: gym.Env, belief: Any, device: str = "auto") -> None:
+        gym.utils.RecordConstructorArgs.__init__(self, belief=belief, device=device, _disable_deepcopy=True)
+        gym.Wrapper.__init__(self, env)
+        import torch
+
+        from sb3_dfbt.belief import load_belief
+        from sb3_dfbt.belief.base import BeliefModel
+
+        delayed = _find_delay_wrapper(env)
+        if not isinstance(env.observation_space, gym.spaces.Dict) or delayed.flatten:
+            raise TypeError("BeliefObservation needs the Dict observation: build DelayedObservation with flatten=False")
+        base_space = delayed.dict_observation_space["observation"]
+        if len(base_space.shape) != 1:
+            raise TypeError(f"beliefs forecast flat state vectors; the observation space has shape {base_space.shape}")
+        obs_dim, act_dim = base_space.shape[0], delayed.act_dim
+        if device == "auto":
+            device = "cuda" if torch.cuda.is_available() else "cpu"
+        self.device = torch.device(device)
+        if isinstance(belief, (str, os.PathLike)):
+            belief = load_belief(belief, obs_dim=obs_dim, act_dim=act_dim, min_horizon=delayed.horizon, device=self.device)
+        elif not isinstance(belief, BeliefModel):
+            raise TypeError(f"belief must be a sb3_dfbt belief model or a checkpoint path, got {type(belief).__name__}")
+        if (belief.obs_dim, belief.act_dim) != (obs_dim, act_dim):
+            raise ValueError(
+                f"the belief forecasts obs_dim={belief.obs_dim} from act_dim={belief.act_dim}, but the env has "
+                f"obs_dim={obs_dim}, act_dim={act_dim}: pretrain a belief on data from this env"
+            )
+        if belief.horizon < delayed.horizon:
+            raise ValueError(
+                f"the belief's horizon {belief.horizon} is shorter than the env's largest delay {delayed.horizon}: "
+                f"pretrain one with --horizon {delayed.horizon} or more"
+            )
+        self.belief = belief.to(self.device).eval()
+        self.delayed_env = delayed
+        self.observation_space = base_space
+
+    def forecast(self, x: dict[str, np.ndarray]) -> np.ndarray:
+        """Forecasts 1..d_t of one delayed observation, as an array (d_t, obs_dim)."""
+        import torch
+
+        d = int(round(float(x["delay"][0])))
+        if d == 0:
+            return np.zeros((0, self.belief.obs_dim), dtype=np.float32)
+        with torch.inference_mode():
+            t = {k: torch.as_tensor(np.asarray(x[k][None, ...]), dtype=torch.float32, device=self.device) for k in ("observation", "actions", "rewards", "mask")}
+            out = self.belief.forecast(t["observation"], t["actions"][:, :d], t["rewards"][:, :d], t["mask"][:, :d])
+        return out[0].cpu().numpy()
+
+    def _belief_state(self, x: dict[str, np.ndarray], info: dict[str, Any]) -> np.ndarray:
+        forecasts = self.forecast(x)
+        info["forecast"] = forecasts
+        info["delayed_observation"] = x
+        state = forecasts[-1] if len(forecasts) else x["observation"]
+        return np.asarray(state, dtype=self.observation_space.dtype)
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+        x, info = self.env.reset(seed=seed, options=options)
+        return self._belief_state(x, info), info
+
+    def step(self, action):
+        x, reward, terminated, truncated, info = self.env.step(action)
+        return self._belief_state(x, info), reward, terminated, truncated, info

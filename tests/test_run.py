@@ -1,0 +1,99 @@
+"""sb3-contrib-style run tests for the delayed-RL algorithms."""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch as th
+from counter_env import CounterEnv, reward_for
+from stable_baselines3.common.env_util import make_vec_env
+from test_belief_wrapper import CountingBelief
+
+from sb3_dfbt import DFBTSAC, BeliefObservation, DelayedObservation
+from sb3_dfbt.belief import DFBT
+from sb3_dfbt.common.delay_free import DelayFreeSamples
+
+BELIEF = dict(d_model=16, n_layers=1, n_heads=2)
+
+
+def belief_env(delay=4, arrival="ordered", horizon=8, env_id="Pendulum-v1"):
+    return BeliefObservation(DelayedObservation(gym.make(env_id), delay, arrival=arrival), DFBT(3, 1, horizon, **BELIEF))
+
+
+@pytest.mark.parametrize("n_steps", [1, 8])
+@pytest.mark.parametrize("delay, arrival", [(4, "ordered"), ((1, 8), "ordered"), ((0, 8), "independent")])
+def test_dfbt_sac_runs(n_steps, delay, arrival):
+    model = DFBTSAC("MlpPolicy", belief_env(delay, arrival), n_steps=n_steps, learning_starts=50, batch_size=32, seed=0)
+    model.learn(total_timesteps=150)
+    assert model.replay_buffer.size() > 0
+    assert model.n_steps == n_steps
+
+
+def test_dfbt_sac_with_several_envs_and_gradient_steps():
+    venv = make_vec_env(lambda: belief_env((1, 6)), n_envs=2, seed=0)
+    model = DFBTSAC("MlpPolicy", venv, learning_starts=40, train_freq=2, gradient_steps=2, batch_size=16, seed=0)
+    model.learn(total_timesteps=200)
+    assert model.replay_buffer.size() > 0
+
+
+def test_dfbt_sac_refuses_envs_without_delay_or_belief():
+    with pytest.raises(TypeError, match="BeliefObservation"):
+        DFBTSAC("MlpPolicy", gym.make("Pendulum-v1"))
+    with pytest.raises(TypeError, match="BeliefObservation"):
+        DFBTSAC("MlpPolicy", DelayedObservation(gym.make("Pendulum-v1"), 3, flatten=True))
+
+
+def test_sac_n_step_buffer_is_never_built():
+    model = DFBTSAC("MlpPolicy", belief_env(), n_steps=8, learning_starts=10)
+    assert type(model.replay_buffer).__name__ == "DelayFreeReplayBuffer"
+    assert model.n_steps == 8
+
+
+def _counter_env(delay, arrival="ordered"):
+    env = DelayedObservation(CounterEnv(length=60), delay, arrival=arrival)
+    return BeliefObservation(env, CountingBelief(1, 2, horizon=env.horizon))
+
+
+@pytest.mark.parametrize("delay, arrival", [(6, "ordered"), ((1, 6), "ordered"), ((0, 6), "independent")])
+def test_buffer_rows_match_the_multi_step_equation(delay, arrival):
+    """On the counter env s_k = k, so each row says which states it used."""
+    gamma, N = 0.9, 4
+    model = DFBTSAC("MlpPolicy", _counter_env(delay, arrival), n_steps=N, gamma=gamma, learning_starts=10_000, seed=0)
+    model.learn(total_timesteps=180)  # three 60-step episodes, no gradient step
+    buf = model.replay_buffer
+    size = buf.size()
+    k = buf.observations[:size, 0].astype(int)
+    n = (buf.next_observations[:size, 0] - buf.observations[:size, 0]).astype(int)
+    assert np.all((n >= 1) & (n <= N))
+    np.testing.assert_allclose(buf.discounts[:size, 0], gamma**n, rtol=1e-6)
+    expected = [sum(gamma**i * reward_for(kk + i) for i in range(nn)) for kk, nn in zip(k, n)]
+    np.testing.assert_allclose(buf.rewards[:size, 0], expected, rtol=1e-5)
+    np.testing.assert_array_equal(buf.next_actor_inputs[:size, 0], k + n)  # forecast n of an exact belief
+    np.testing.assert_array_equal(buf.dones[:size, 0] == 1, k + n == 60)  # termination only at the end
+    if delay == 6:  # constant delay: every index exactly once per episode, 3 episodes
+        assert size == 180 and sorted(k) == sorted(list(range(60)) * 3)
+
+
+def test_critic_target_matches_a_hand_computation():
+    model = DFBTSAC("MlpPolicy", belief_env(), gamma=0.9, learning_starts=10, seed=0)
+    th.manual_seed(0)
+    data = DelayFreeSamples(
+        observations=th.randn(3, 3),
+        actions=th.rand(3, 1) * 2 - 1,
+        next_observations=th.randn(3, 3),
+        dones=th.tensor([[0.0], [1.0], [0.0]]),
+        rewards=th.tensor([[1.0], [2.0], [-3.0]]),
+        discounts=th.tensor([[0.9**4], [0.9**2], [0.9]]),
+        next_actor_inputs=th.randn(3, 3),
+    )
+    alpha = th.tensor(0.2)
+    fixed_actions, fixed_logp = th.tensor([[0.5], [-0.25], [0.0]]), th.tensor([-1.0, 0.5, 2.0])
+    model.actor.action_log_prob = lambda inputs: (fixed_actions, fixed_logp)  # a', log π(a'|u) fixed by hand
+    target = model.critic_target_values(data, alpha)
+    q1, q2 = model.critic_target(data.next_observations, fixed_actions)
+    for i in range(3):
+        soft_v = min(float(q1[i]), float(q2[i])) - 0.2 * float(fixed_logp[i])
+        hand = float(data.rewards[i]) + (1 - float(data.dones[i])) * float(data.discounts[i]) * soft_v
+        assert float(target[i]) == pytest.approx(hand, rel=1e-5, abs=1e-6)
+    assert float(target[1]) == pytest.approx(2.0)  # a terminal transition ignores the bootstrap

@@ -1,0 +1,36 @@
+"""sb3-contrib-style save/load tests: same predictions, same parameters, training goes on."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch as th
+from test_run import belief_env
+
+from sb3_dfbt import DFBTSAC
+
+
+@pytest.mark.parametrize("n_steps", [1, 8])
+def test_save_load_round_trip(tmp_path, n_steps):
+    env = belief_env((1, 6))
+    model = DFBTSAC("MlpPolicy", env, n_steps=n_steps, learning_starts=30, batch_size=16, seed=1)
+    model.learn(80)
+    obs = np.stack([env.observation_space.sample() for _ in range(5)])
+    before = model.predict(obs, deterministic=True)[0]
+    params = {k: v.clone() for k, v in model.policy.state_dict().items()}
+    path = tmp_path / "dfbt_sac.zip"
+    model.save(path)
+    model.save_replay_buffer(tmp_path / "buffer.pkl")
+
+    loaded = DFBTSAC.load(path, env=belief_env((1, 6)))
+    assert loaded.n_steps == n_steps and loaded.gamma == model.gamma
+    for k, v in loaded.policy.state_dict().items():
+        th.testing.assert_close(v, params[k])
+    np.testing.assert_allclose(loaded.predict(obs, deterministic=True)[0], before)
+    loaded.load_replay_buffer(tmp_path / "buffer.pkl")
+    assert loaded.replay_buffer.size() == model.replay_buffer.size()
+    loaded.learn(40, reset_num_timesteps=False)  # training continues after loading
+    assert loaded.num_timesteps == model.num_timesteps + 40
+
+    without_env = DFBTSAC.load(path)  # like any SB3 model: predicting needs no env
+    np.testing.assert_allclose(without_env.predict(obs, deterministic=True)[0], before)
