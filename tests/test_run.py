@@ -97,3 +97,43 @@ def test_critic_target_matches_a_hand_computation():
         hand = float(data.rewards[i]) + (1 - float(data.dones[i])) * float(data.discounts[i]) * soft_v
         assert float(target[i]) == pytest.approx(hand, rel=1e-5, abs=1e-6)
     assert float(target[1]) == pytest.approx(2.0)  # a terminal transition ignores the bootstrap
+
+
+@pytest.mark.parametrize("delay, arrival", [(4, "ordered"), ((1, 6), "independent")])
+def test_bpql_runs_on_the_dict_env(delay, arrival):
+    from sb3_dfbt import BPQL
+
+    model = BPQL("MlpPolicy", DelayedObservation(gym.make("Pendulum-v1"), delay, arrival=arrival), learning_starts=50, batch_size=32, seed=0)
+    model.learn(150)
+    assert model.replay_buffer.size() > 0
+    assert model.critic.q_networks[0][0].in_features == 3 + 1  # observed state + action: delay-free
+    assert model.actor.latent_pi[0].in_features == model.observation_space.shape[0]  # augmented state
+
+
+def test_bpql_runs_on_flattened_vector_envs():
+    from sb3_dfbt import BPQL
+
+    venv = make_vec_env(lambda: DelayedObservation(gym.make("Pendulum-v1"), (1, 5), flatten=True), n_envs=2, seed=0)
+    BPQL("MlpPolicy", venv, learning_starts=40, batch_size=16, seed=0).learn(120)
+    with pytest.raises(ValueError, match="1-step"):
+        BPQL("MlpPolicy", venv, n_steps=4)
+    with pytest.raises(TypeError, match="DelayedObservation"):
+        BPQL("MlpPolicy", gym.make("Pendulum-v1"))
+
+
+def test_bpql_rows_pair_observed_states_with_the_agents_next_input():
+    from sb3_dfbt import BPQL
+
+    delay, gamma = 5, 0.9
+    model = BPQL("MlpPolicy", DelayedObservation(CounterEnv(length=60), delay), gamma=gamma, learning_starts=10_000, seed=0)
+    model.learn(120)
+    buf = model.replay_buffer
+    size = buf.size()
+    k = buf.observations[:size, 0].astype(int)
+    assert size == 120 and sorted(k) == sorted(list(range(60)) * 2)
+    np.testing.assert_array_equal(buf.next_observations[:size, 0], k + 1)
+    np.testing.assert_allclose(buf.rewards[:size, 0], [reward_for(kk) for kk in k])
+    np.testing.assert_allclose(buf.discounts[:size, 0], gamma)
+    # x_{k+1}: its observed state is s_{k+1-d_{k+1}} and its delay d_{k+1} = min(k+1, Δ) (last entry).
+    np.testing.assert_array_equal(buf.next_actor_inputs[:size, 0], np.maximum(0, k + 1 - delay))
+    np.testing.assert_array_equal(buf.next_actor_inputs[:size, -1], np.minimum(k + 1, delay))

@@ -34,3 +34,19 @@ def test_save_load_round_trip(tmp_path, n_steps):
 
     without_env = DFBTSAC.load(path)  # like any SB3 model: predicting needs no env
     np.testing.assert_allclose(without_env.predict(obs, deterministic=True)[0], before)
+
+
+def test_bpql_save_load_round_trip(tmp_path):
+    import gymnasium as gym
+
+    from sb3_dfbt import BPQL, DelayedObservation
+
+    make = lambda: DelayedObservation(gym.make("Pendulum-v1"), 4)  # noqa: E731
+    model = BPQL("MlpPolicy", make(), learning_starts=30, batch_size=16, seed=2).learn(80)
+    obs, _ = make().reset(seed=5)
+    before = model.predict(obs, deterministic=True)[0]
+    model.save(tmp_path / "bpql.zip")
+    loaded = BPQL.load(tmp_path / "bpql.zip", env=make())
+    np.testing.assert_allclose(loaded.predict(obs, deterministic=True)[0], before)
+    assert loaded.critic.q_networks[0][0].in_features == 4
+    loaded.learn(30, reset_num_timesteps=False)
