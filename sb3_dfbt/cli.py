@@ -1,4 +1,4 @@
-"""The ``sb3-dfbt`` command line: collect, pretrain, eval-belief, demo."""
+"""The ``sb3-dfbt`` command line: collect, pretrain, eval-belief, evaluate, demo."""
 
 from __future__ import annotations
 
@@ -117,6 +117,52 @@ def _eval_belief(args: argparse.Namespace) -> int:
     return 0
 
 
+def parse_delay_arg(text: str):
+    """``8`` -> 8, ``1,8`` -> (1, 8), ``0`` -> no delay."""
+    parts = [int(p) for p in text.split(",")]
+    return parts[0] if len(parts) == 1 else tuple(parts)
+
+
+def build_eval_env(env_id: str, algo: str, delay, arrival: str = "ordered", belief: str | None = None, flatten: bool = False):
+    """The env each kind of agent acts in: Dict for BPQL, belief states for DFBT-SAC, flat for A-SAC."""
+    import gymnasium as gym
+
+    from sb3_dfbt import BeliefObservation, DelayedObservation
+
+    base = gym.make(env_id)
+    if delay == 0:
+        return base
+    if algo == "dfbt_sac" or (algo == "sac" and belief):
+        if not belief:
+            raise SystemExit("--belief CHECKPOINT is needed: DFBT-SAC acts on a belief's forecasts")
+        return BeliefObservation(DelayedObservation(base, delay, arrival=arrival), belief)
+    if algo == "bpql":
+        return DelayedObservation(base, delay, arrival=arrival)
+    if not flatten:
+        raise SystemExit("plain SAC in a delayed env needs --flatten (A-SAC) or --belief (SAC on a belief)")
+    return DelayedObservation(base, delay, arrival=arrival, flatten=True)
+
+
+def _evaluate(args: argparse.Namespace) -> int:
+    import numpy as np
+    from stable_baselines3 import SAC
+
+    from sb3_dfbt import BPQL, DFBTSAC
+    from sb3_dfbt.evaluation import evaluate_returns, load_references, normalized_return
+
+    algo_cls = {"dfbt_sac": DFBTSAC, "bpql": BPQL, "sac": SAC}[args.algo]
+    env = build_eval_env(args.env, args.algo, parse_delay_arg(args.delay), args.arrival, args.belief, args.flatten)
+    model = algo_cls.load(args.model, env=env if args.algo != "sac" else None)
+    returns = evaluate_returns(model, env, args.episodes, args.seed)
+    line = f"{args.model}: return {np.mean(returns):.1f} ± {np.std(returns):.1f} over {args.episodes} episodes (seeds {args.seed}+)"
+    if args.references:
+        ref = load_references(args.references, args.env)
+        line += f"; normalised {normalized_return(float(np.mean(returns)), ref['random_return'], ref['sac_return']):.3f}"
+        line += f" (R_random {ref['random_return']:.1f}, R_sac {ref['sac_return']:.1f}, measured {ref['measured']['date']})"
+    print(line)
+    return 0
+
+
 def _demo(args: argparse.Namespace) -> int:
     from sb3_dfbt.demo import run_demo
 
@@ -173,6 +219,19 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--latency", type=int, nargs="*", default=[8, 32, 128], help="delays for the batch-1 latency column")
     ev.add_argument("--out", type=Path, default=Path("belief_eval"), help="folder for the table, CSV and plot")
     ev.set_defaults(func=_eval_belief)
+
+    ev2 = sub.add_parser("evaluate", help="return (and normalised return) of a trained agent in the delayed env")
+    ev2.add_argument("model", type=Path, help="saved SB3 model (.zip)")
+    ev2.add_argument("--algo", choices=["dfbt_sac", "bpql", "sac"], required=True)
+    ev2.add_argument("--env", required=True)
+    ev2.add_argument("--delay", default="0", help="Δ, or low,high for U(low, high); 0 = no delay")
+    ev2.add_argument("--arrival", choices=["ordered", "independent"], default="ordered")
+    ev2.add_argument("--belief", help="belief checkpoint (DFBT-SAC, or SAC on a belief)")
+    ev2.add_argument("--flatten", action="store_true", help="the flattened augmented state (A-SAC)")
+    ev2.add_argument("--episodes", type=int, default=10)
+    ev2.add_argument("--seed", type=int, default=10_000, help="first evaluation seed (keep clear of training seeds)")
+    ev2.add_argument("--references", type=Path, help="references JSON (R_random, R_sac) for the normalised return")
+    ev2.set_defaults(func=_evaluate)
 
     demo = sub.add_parser("demo", help="delayed rollouts on Pendulum-v1 and a short A-SAC run, with a summary table")
     demo.add_argument("--env", default="Pendulum-v1", help="Gymnasium env id (Box spaces)")

@@ -1,0 +1,215 @@
+"""Delayed control: DFBT-SAC against the baselines, normalised by delay-free SAC.
+
+    python benchmarks/delayed_control.py                          # Pendulum-v1, Δ = 8 and 16, 3 seeds
+    python benchmarks/delayed_control.py --steps 2000 --seeds 0   # quick look
+
+Methods (same SB3 SAC settings, budget and seeds): DFBT-SAC (N=8), DFBT-SAC(1), A-SAC (SAC
+on the flattened augmented state), BPQL, SAC on a recursive belief (RecursiveMLP), and
+delay-free SAC, which gives the reference R_sac. The beliefs are pretrained on the task's
+mixed dataset (``belief_accuracy.py`` collects it) unless ``--dfbt``/``--recursive`` name
+checkpoints. Evaluation: deterministic actions in the delayed env, seeds 10000+, never the
+training seeds. Writes ``results/delayed_control_<env>.{md,csv}``, learning curves
+``results/delayed_control_<env>.png`` and the references ``results/references.json``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import datetime as dt
+import io
+import os
+import sys
+import time
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from pathlib import Path
+
+import numpy as np
+
+HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE))
+from belief_accuracy import ensure_dataset, machine, slug  # noqa: E402
+
+RESULTS = HERE / "results"
+METHODS = ["DFBT-SAC", "DFBT-SAC(1)", "A-SAC", "BPQL", "SAC on recursive belief"]
+
+
+def make_env(env_id: str, method: str, delay: int | None, beliefs: dict[str, str]):
+    import gymnasium as gym
+
+    from sb3_dfbt import BeliefObservation, DelayedObservation
+
+    base = gym.make(env_id)
+    if method == "SAC (no delay)":
+        return base
+    if method == "A-SAC":
+        return DelayedObservation(base, delay, flatten=True)
+    if method == "BPQL":
+        return DelayedObservation(base, delay)
+    belief = beliefs["recursive"] if method == "SAC on recursive belief" else beliefs["dfbt"]
+    return BeliefObservation(DelayedObservation(base, delay), belief, device="cpu")
+
+
+def make_model(method: str, env, seed: int):
+    from stable_baselines3 import SAC
+
+    from sb3_dfbt import BPQL, DFBTSAC
+
+    if method.startswith("DFBT-SAC"):
+        return DFBTSAC("MlpPolicy", env, n_steps=1 if method.endswith("(1)") else 8, seed=seed)
+    if method == "BPQL":
+        return BPQL("MlpPolicy", env, seed=seed)
+    return SAC("MlpPolicy", env, seed=seed)
+
+
+def run_one(env_id: str, method: str, delay: int | None, seed: int, steps: int, eval_every: int, episodes: int, beliefs: dict[str, str]):
+    """Train one agent with a learning curve; return its final evaluation (runs in a worker)."""
+    import torch
+    from stable_baselines3.common.callbacks import BaseCallback
+
+    from sb3_dfbt.evaluation import EVAL_SEED_OFFSET, evaluate_returns
+
+    torch.set_num_threads(1)
+    model = make_model(method, make_env(env_id, method, delay, beliefs), seed)
+    eval_env = make_env(env_id, method, delay, beliefs)
+    curve: list[tuple[int, float]] = []
+    train_seconds = [0.0]
+
+    class Curve(BaseCallback):
+        def _on_training_start(self) -> None:
+            self.start = time.perf_counter()
+
+        def _on_step(self) -> bool:
+            if self.num_timesteps % eval_every == 0 and self.num_timesteps < steps:
+                train_seconds[0] += time.perf_counter() - self.start
+                curve.append((self.num_timesteps, float(np.mean(evaluate_returns(model, eval_env, 3, EVAL_SEED_OFFSET + 500)))))
+                self.start = time.perf_counter()
+            return True
+
+        def _on_training_end(self) -> None:
+            train_seconds[0] += time.perf_counter() - self.start
+
+    model.learn(steps, callback=Curve())
+    returns = evaluate_returns(model, eval_env, episodes, EVAL_SEED_OFFSET)
+    curve.append((steps, float(np.mean(returns))))
+    return dict(env_id=env_id, method=method, delay=delay, seed=seed, returns=returns, curve=curve, seconds_per_step=train_seconds[0] / steps)
+
+
+def pretrain(env_id: str, dataset_id: str, root: Path, model: str, horizon: int, minutes: float, out: Path, seed: int) -> str:
+    from sb3_dfbt.cli import main as cli
+
+    if not out.is_file():
+        cli(["pretrain", "--dataset", dataset_id, "--root", str(root), "--model", model, "--horizon", str(horizon)]
+            + ["--minutes", str(minutes), "--updates", "1000000000", "--threads", "2", "--seed", str(seed), "--out", str(out)])
+    return str(out)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--env", default="Pendulum-v1")
+    parser.add_argument("--delays", type=int, nargs="+", default=[8, 16])
+    parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    parser.add_argument("--steps", type=int, default=12_000, help="env steps per run")
+    parser.add_argument("--eval-every", type=int, default=2_000)
+    parser.add_argument("--episodes", type=int, default=10, help="final evaluation episodes")
+    parser.add_argument("--jobs", type=int, default=2)
+    parser.add_argument("--dfbt", type=Path, help="DFBT checkpoint (default: pretrain one)")
+    parser.add_argument("--recursive", type=Path, help="RecursiveMLP checkpoint (default: pretrain one)")
+    parser.add_argument("--pretrain-minutes", type=float, default=1.5)
+    parser.add_argument("--data-root", type=Path, default=HERE / "data" / "minari")
+    parser.add_argument("--runs", type=Path, default=HERE / "runs" / "delayed_control")
+    args = parser.parse_args()
+    from tqdm.auto import tqdm
+
+    from sb3_dfbt.evaluation import normalized_return, random_returns, save_references
+
+    horizon = max(args.delays)
+    dataset_id = ensure_dataset(args.env, args.data_root, 0)
+    runs = args.runs / slug(args.env)
+    beliefs = {
+        "dfbt": str(args.dfbt) if args.dfbt else pretrain(args.env, dataset_id, args.data_root, "dfbt", horizon, args.pretrain_minutes, runs / f"dfbt-h{horizon}.pt", 0),
+        "recursive": str(args.recursive) if args.recursive else pretrain(args.env, dataset_id, args.data_root, "mlp", horizon, args.pretrain_minutes, runs / f"mlp-h{horizon}.pt", 0),
+    }
+    jobs = [(args.env, "SAC (no delay)", None, s) for s in args.seeds]
+    jobs += [(args.env, m, d, s) for d in args.delays for m in METHODS for s in args.seeds]
+    results = []
+    with ProcessPoolExecutor(max_workers=args.jobs) as pool:
+        futures = [pool.submit(run_one, *job, args.steps, args.eval_every, args.episodes, beliefs) for job in jobs]
+        for fut in tqdm(as_completed(futures), total=len(futures), desc="training agents"):
+            results.append(fut.result())
+
+    sac = [r for r in results if r["method"] == "SAC (no delay)"]
+    r_sac = float(np.mean([np.mean(r["returns"]) for r in sac]))
+    rand = random_returns(args.env, args.episodes)
+    r_random = float(np.mean(rand))
+    command = "python " + " ".join([os.path.relpath(__file__)] + sys.argv[1:])
+    save_references(
+        RESULTS / "references.json",
+        args.env,
+        rand,
+        [float(np.mean(r["returns"])) for r in sac],
+        dict(command=command, steps=args.steps, seeds=args.seeds, episodes=args.episodes, protocol="deterministic actions, seeds 10000+",
+             sac="SB3 SAC defaults", machine=machine()),
+    )
+
+    rows = []
+    for d in args.delays:
+        for m in METHODS + ["SAC (no delay)"]:
+            rs = [r for r in results if r["method"] == m and (r["delay"] == d or m == "SAC (no delay)")]
+            norm = [normalized_return(float(np.mean(r["returns"])), r_random, r_sac) for r in rs]
+            rows.append(dict(delay=d, method=m, seeds=len(rs), return_mean=float(np.mean([np.mean(r["returns"]) for r in rs])),
+                             norm_mean=float(np.mean(norm)), norm_std=float(np.std(norm)),
+                             ms_per_step=1e3 * float(np.mean([r["seconds_per_step"] for r in rs]))))
+    stem = RESULTS / f"delayed_control_{slug(args.env)}"
+    buf = io.StringIO()
+    writer = csv.DictWriter(buf, fieldnames=list(rows[0]))
+    writer.writeheader()
+    writer.writerows(rows)
+    stem.with_suffix(".csv.tmp").write_text(buf.getvalue())
+    os.replace(stem.with_suffix(".csv.tmp"), stem.with_suffix(".csv"))
+
+    lines = [
+        f"# Delayed control on {args.env}",
+        "",
+        f"- command: `{command}`",
+        f"- machine: {machine()}",
+        f"- date: {dt.datetime.now(dt.timezone.utc).strftime('%Y-%m-%d %H:%M UTC')}",
+        f"- {args.steps} env steps per run, SB3 SAC defaults for every method, seeds {args.seeds}, {args.jobs} runs at once (one thread each)",
+        f"- final score: {args.episodes} deterministic episodes on seeds 10000+; R_random = {r_random:.1f} (uniform actions), R_sac = {r_sac:.1f} (delay-free SAC, same budget and seeds)",
+        f"- beliefs: DFBT `{Path(beliefs['dfbt']).name}`, RecursiveMLP `{Path(beliefs['recursive']).name}` (horizon {horizon}, {args.pretrain_minutes:g} min of pretraining each on `{dataset_id}`)",
+        "- ms/step: training wall time per env step (gradient step included), mean over seeds",
+        "",
+        "| Δ | method | normalised return (mean ± std over seeds) | return | ms/step |",
+        "|---|---|---|---:|---:|",
+    ]
+    lines += [f"| {r['delay']} | {r['method']} | {r['norm_mean']:.2f} ± {r['norm_std']:.2f} | {r['return_mean']:.1f} | {r['ms_per_step']:.1f} |" for r in rows]
+    stem.with_suffix(".md.tmp").write_text("\n".join(lines) + "\n")
+    os.replace(stem.with_suffix(".md.tmp"), stem.with_suffix(".md"))
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from sb3_dfbt.belief.evaluate import save_plot
+
+    fig, axes = plt.subplots(1, len(args.delays), figsize=(5 * len(args.delays), 3.8), squeeze=False)
+    for ax, d in zip(axes[0], args.delays):
+        for m in METHODS + ["SAC (no delay)"]:
+            rs = [r for r in results if r["method"] == m and (r["delay"] == d or m == "SAC (no delay)")]
+            xs = [x for x, _ in rs[0]["curve"]]
+            ys = np.array([[y for _, y in r["curve"]] for r in rs])
+            ax.plot(xs, ys.mean(0), label=m, linestyle="--" if m.startswith("SAC (no") else "-")
+            ax.fill_between(xs, ys.min(0), ys.max(0), alpha=0.15)
+        ax.set_title(f"{args.env}, Δ = {d}")
+        ax.set_xlabel("env steps")
+        ax.set_ylabel("return (3 eval episodes)")
+        ax.grid(alpha=0.3)
+    axes[0][0].legend(fontsize=7)
+    fig.tight_layout()
+    save_plot(fig, stem.with_suffix(".png"))
+    print("\n".join(lines))
+
+
+if __name__ == "__main__":
+    main()

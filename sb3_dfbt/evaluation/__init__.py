@@ -1,0 +1,87 @@
+"""Evaluation in the delayed env: deterministic returns on held-out seeds, normalised scores.
+
+R_norm = (R − R_random) / (R_sac − R_random), with R_sac the delay-free SAC reference (same
+budget, seeds and protocol) and R_random the return of uniform actions. References are
+stored as JSON with how and when they were measured.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import json
+import os
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+
+#: Evaluation seeds start here, so they never coincide with training seeds.
+EVAL_SEED_OFFSET = 10_000
+
+
+def evaluate_returns(
+    policy: Callable[[Any], np.ndarray] | Any,
+    env: gym.Env,
+    episodes: int = 10,
+    seed: int = EVAL_SEED_OFFSET,
+    deterministic: bool = True,
+) -> list[float]:
+    """Undiscounted returns of ``episodes`` episodes on seeds ``seed, seed + 1, ...``.
+
+    ``policy`` is an SB3 model (its ``predict`` is used, deterministic by default) or a
+    function ``obs -> action``.
+    """
+    act = policy if callable(policy) and not hasattr(policy, "predict") else (lambda o: policy.predict(o, deterministic=deterministic)[0])
+    returns = []
+    for ep in range(episodes):
+        obs, _ = env.reset(seed=seed + ep)
+        env.action_space.seed(seed + ep)
+        total, done = 0.0, False
+        while not done:
+            obs, reward, terminated, truncated, _ = env.step(act(obs))
+            total += float(reward)
+            done = terminated or truncated
+        returns.append(total)
+    return returns
+
+
+def random_returns(env_id: str, episodes: int = 10, seed: int = EVAL_SEED_OFFSET) -> list[float]:
+    """Returns of uniform-random actions (delays do not change them: actions ignore observations)."""
+    env = gym.make(env_id)
+    return evaluate_returns(lambda _obs: env.action_space.sample(), env, episodes, seed)
+
+
+def normalized_return(value: float, random: float, sac: float) -> float:
+    """(R − R_random) / (R_sac − R_random)."""
+    if sac == random:
+        raise ValueError("the SAC and random references are equal: the normalised return is undefined")
+    return (value - random) / (sac - random)
+
+
+def save_references(path: str | os.PathLike, env_id: str, random: list[float], sac: list[float], how: dict[str, Any]) -> None:
+    """Add (or replace) one env's references in a JSON file, atomically."""
+    path = Path(path)
+    data = json.loads(path.read_text()) if path.is_file() else {}
+    data[env_id] = {
+        "random_return": float(np.mean(random)),
+        "sac_return": float(np.mean(sac)),
+        "random_returns": [float(r) for r in random],
+        "sac_returns": [float(r) for r in sac],
+        "measured": {**how, "date": dt.datetime.now(dt.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")},
+    }
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(json.dumps(data, indent=2) + "\n")
+    os.replace(tmp, path)
+
+
+def load_references(path: str | os.PathLike, env_id: str) -> dict[str, Any]:
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"no reference file at {path}; run benchmarks/delayed_control.py to measure R_sac and R_random")
+    data = json.loads(path.read_text())
+    if env_id not in data:
+        raise KeyError(f"{path} has no references for {env_id} (it has {sorted(data)})")
+    return data[env_id]

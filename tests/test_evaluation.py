@@ -1,0 +1,56 @@
+"""Evaluation: held-out seeds, normalised returns, stored references, the evaluate command."""
+
+from __future__ import annotations
+
+import json
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+from sb3_dfbt import DelayedObservation
+from sb3_dfbt.cli import main
+from sb3_dfbt.evaluation import evaluate_returns, load_references, normalized_return, random_returns, save_references
+
+
+def test_normalized_return():
+    assert normalized_return(-500.0, -1200.0, -200.0) == pytest.approx(0.7)
+    assert normalized_return(-1200.0, -1200.0, -200.0) == 0.0
+    with pytest.raises(ValueError, match="undefined"):
+        normalized_return(1.0, 2.0, 2.0)
+
+
+def test_returns_are_reproducible_and_seeded_apart_from_training():
+    env = DelayedObservation(gym.make("Pendulum-v1"), 4)
+    policy = lambda obs: np.clip(-obs["observation"][2:3], -2, 2).astype(np.float32)  # noqa: E731
+    first = evaluate_returns(policy, env, episodes=2)
+    assert first == evaluate_returns(policy, env, episodes=2)
+    assert first != evaluate_returns(policy, env, episodes=2, seed=0)
+    assert len(random_returns("Pendulum-v1", 2)) == 2
+
+
+def test_references_round_trip(tmp_path):
+    path = tmp_path / "refs.json"
+    save_references(path, "Pendulum-v1", [-1200.0, -1100.0], [-150.0, -170.0], {"steps": 10})
+    save_references(path, "Hopper-v5", [10.0], [1000.0], {"steps": 10})
+    ref = load_references(path, "Pendulum-v1")
+    assert ref["random_return"] == -1150.0 and ref["sac_return"] == -160.0 and ref["measured"]["steps"] == 10
+    assert set(json.loads(path.read_text())) == {"Pendulum-v1", "Hopper-v5"}
+    with pytest.raises(KeyError, match="no references for Walker2d"):
+        load_references(path, "Walker2d-v5")
+    with pytest.raises(FileNotFoundError, match="delayed_control"):
+        load_references(tmp_path / "none.json", "Pendulum-v1")
+
+
+def test_evaluate_command(tmp_path, capsys):
+    from sb3_dfbt import BPQL
+
+    model = BPQL("MlpPolicy", DelayedObservation(gym.make("Pendulum-v1"), 4), learning_starts=20, seed=0).learn(40)
+    model.save(tmp_path / "bpql.zip")
+    save_references(tmp_path / "refs.json", "Pendulum-v1", [-1200.0], [-150.0], {})
+    args = ["evaluate", str(tmp_path / "bpql.zip"), "--algo", "bpql", "--env", "Pendulum-v1", "--delay", "4", "--episodes", "1"]
+    assert main(args + ["--references", str(tmp_path / "refs.json")]) == 0
+    out = capsys.readouterr().out
+    assert "over 1 episodes (seeds 10000+)" in out and "normalised" in out
+    with pytest.raises(SystemExit, match="--belief"):
+        main(["evaluate", str(tmp_path / "bpql.zip"), "--algo", "dfbt_sac", "--env", "Pendulum-v1", "--delay", "4"])
