@@ -137,3 +137,24 @@ def test_bpql_rows_pair_observed_states_with_the_agents_next_input():
     # x_{k+1}: its observed state is s_{k+1-d_{k+1}} and its delay d_{k+1} = min(k+1, Δ) (last entry).
     np.testing.assert_array_equal(buf.next_actor_inputs[:size, 0], np.maximum(0, k + 1 - delay))
     np.testing.assert_array_equal(buf.next_actor_inputs[:size, -1], np.minimum(k + 1, delay))
+
+
+def test_online_belief_finetuning_trains_the_envs_belief(tmp_path):
+    from stable_baselines3.common.vec_env import DummyVecEnv
+
+    from sb3_dfbt.belief import load_belief
+
+    th.manual_seed(0)
+    shared = DFBT(3, 1, 8, **BELIEF)
+    initial = {k: v.clone() for k, v in shared.state_dict().items()}
+    venv = DummyVecEnv([lambda: BeliefObservation(DelayedObservation(gym.make("Pendulum-v1", max_episode_steps=50), 4), shared)])
+    model = DFBTSAC("MlpPolicy", venv, learning_starts=20, batch_size=16, belief_finetune=True, finetune_every=50, finetune_updates=5, seed=0)
+    model.learn(200)
+    assert model._finetuner.updates > 0 and len(model._finetuner.episodes) == 4
+    ep = model._finetuner.episodes[0]
+    assert ep.observations.shape == (51, 3) and ep.actions.shape == (50, 1)
+    assert np.all(np.abs(ep.actions) <= 2.0)  # env actions, not SAC's [-1, 1] buffer actions
+    assert any(not th.equal(v, initial[k]) for k, v in shared.state_dict().items())
+    model.save_belief(tmp_path / "finetuned.pt")
+    assert load_belief(tmp_path / "finetuned.pt").checkpoint_metadata["finetuned_updates"] == model._finetuner.updates
+    assert not DFBTSAC("MlpPolicy", belief_env(), learning_starts=10).belief_finetune  # off by default

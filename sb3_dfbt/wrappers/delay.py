@@ -7,7 +7,7 @@ the agent observes ``s_{t-d_t}`` together with the ``d_t`` actions and rewards t
 from __future__ import annotations
 
 import numbers
-from typing import Any, Literal, SupportsFloat
+from typing import Any, Literal
 
 import gymnasium as gym
 import numpy as np

@@ -1,0 +1,71 @@
+"""Online fine-tuning of the belief on delivered trajectories (the paper's offline + fine-tune).
+
+Every state of an episode is known once the episode has ended (delivered, or pending at the
+end), so finished episodes are complete trajectories the belief can train on, with its own
+objective and its pretraining statistics.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import torch
+
+from sb3_dfbt.data.episodes import Episode
+from sb3_dfbt.data.windows import WindowDataset
+
+
+class EpisodeAssembler:
+    """Collects one env's delivered states, actions and rewards into finished episodes."""
+
+    def __init__(self, first_state: np.ndarray):
+        self.states = {0: np.array(first_state)}
+        self.actions: list[np.ndarray] = []
+        self.rewards: list[float] = []
+
+    def step(self, env_action: np.ndarray, reward: float, info: dict[str, Any], end: bool, terminated: bool) -> Episode | None:
+        self.actions.append(np.array(env_action, dtype=np.float32))
+        self.rewards.append(float(reward))
+        for k, s in zip(info["arrived_indices"], info["arrived_observations"]):
+            self.states[int(k)] = np.array(s)
+        if not end:
+            return None
+        for k, s in zip(info.get("pending_indices", ()), info.get("pending_observations", ())):
+            self.states[int(k)] = np.array(s)
+        T = len(self.actions)
+        obs = np.stack([self.states[k] for k in range(T + 1)])
+        return Episode(obs, np.stack(self.actions), np.array(self.rewards), terminated=terminated, truncated=not terminated)
+
+
+class BeliefFinetuner:
+    """Keeps the last ``max_episodes`` episodes and trains the belief on windows of them."""
+
+    def __init__(self, belief, lr: float, batch_size: int, max_episodes: int, seed: int | None):
+        self.belief, self.batch_size, self.max_episodes = belief, batch_size, max_episodes
+        self.episodes: list[Episode] = []
+        self.optimizer = torch.optim.AdamW(belief.parameters(), lr=lr, weight_decay=1e-4)
+        self.rng = np.random.default_rng(seed)
+        self.updates = 0
+
+    def add(self, episode: Episode) -> None:
+        self.episodes = (self.episodes + [episode])[-self.max_episodes :]
+
+    def train(self, updates: int) -> float | None:
+        if not self.episodes:
+            return None
+        data = WindowDataset(self.episodes, self.belief.horizon)
+        L = min(self.belief.train_length or self.belief.horizon, self.belief.horizon)
+        self.belief.train()
+        losses = []
+        for _ in range(updates):
+            batch = {k: torch.as_tensor(v) for k, v in data.sample(self.batch_size, self.rng, L).items()}
+            loss = self.belief.loss(batch)
+            self.optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(self.belief.parameters(), 1.0)
+            self.optimizer.step()
+            losses.append(loss.item())
+        self.belief.eval()
+        self.updates += updates
+        return float(np.mean(losses))
