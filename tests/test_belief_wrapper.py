@@ -83,3 +83,34 @@ def test_loads_a_checkpoint_and_trains_sb3(tmp_path):
     model = SAC("MlpPolicy", env, learning_starts=50, seed=0).learn(120)
     action, _ = model.predict(env.reset(seed=3)[0], deterministic=True)
     assert env.action_space.contains(action)
+
+
+def test_vec_belief_matches_the_single_env_wrapper():
+    from stable_baselines3.common.vec_env import DummyVecEnv
+
+    from sb3_dfbt import DFBTSAC, VecBeliefObservation
+
+    torch.manual_seed(0)
+    belief = DFBT(3, 1, horizon=8, d_model=16, n_layers=1, n_heads=2)
+    with torch.no_grad():
+        belief.head.weight.normal_()
+    make = lambda: DelayedObservation(gym.make("Pendulum-v1", max_episode_steps=20), (1, 8))  # noqa: E731
+    singles = [BeliefObservation(make(), belief) for _ in range(3)]
+    venv = VecBeliefObservation(DummyVecEnv([make for _ in range(3)]), belief)
+    assert venv.observation_space == singles[0].observation_space
+    venv.seed(4)
+    states = venv.reset()
+    expected = [env.reset(seed=4 + i)[0] for i, env in enumerate(singles)]
+    np.testing.assert_allclose(states, np.stack(expected), rtol=1e-5)
+    rng = np.random.default_rng(0)
+    for _ in range(25):  # crosses an episode end at step 20
+        actions = rng.uniform(-2, 2, size=(3, 1)).astype(np.float32)
+        states, _, dones, infos = venv.step(actions)
+        for i, env in enumerate(singles):
+            s, _, term, trunc, info = env.step(actions[i])
+            if term or trunc:
+                np.testing.assert_allclose(infos[i]["terminal_observation"], s, rtol=1e-4, atol=1e-5)
+                np.testing.assert_allclose(infos[i]["forecast"], info["forecast"], rtol=1e-4, atol=1e-5)
+                s, _ = env.reset()
+            np.testing.assert_allclose(states[i], s, rtol=1e-4, atol=1e-5)
+    DFBTSAC("MlpPolicy", venv, learning_starts=20, batch_size=8, seed=0).learn(60)

@@ -70,6 +70,8 @@ class DFBTSAC(DelayFreeCriticSAC):
     def _env_beliefs(self) -> list:
         from stable_baselines3.common.vec_env import DummyVecEnv
 
+        if self._vec_belief() is not None:
+            return [self._vec_belief().belief]
         inner = self.env
         while hasattr(inner, "venv"):
             inner = inner.venv
@@ -123,10 +125,21 @@ class DFBTSAC(DelayFreeCriticSAC):
     def _excluded_save_params(self) -> list[str]:
         return super()._excluded_save_params() + ["_finetuner", "_assemblers"]
 
+    def _vec_belief(self):
+        """The VecBeliefObservation wrapper around the envs, if that is how beliefs are run."""
+        from sb3_dfbt.wrappers.vec_belief import VecBeliefObservation
+
+        inner = self.env
+        while inner is not None and hasattr(inner, "venv"):
+            if isinstance(inner, VecBeliefObservation):
+                return inner
+            inner = inner.venv
+        return None
+
     def _setup_model(self) -> None:
         if self.env is not None:
             check_delayed_env(self.env, type(self).__name__, need_forecast=True)
-            if not self.env.has_attr("belief"):
+            if not self.env.has_attr("belief") and self._vec_belief() is None:
                 raise TypeError("DFBTSAC acts on forecasts: wrap the env as BeliefObservation(DelayedObservation(env, delay), belief)")
         super()._setup_model()
 

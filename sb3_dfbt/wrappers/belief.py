@@ -113,3 +113,4 @@ class BeliefObservation(gym.Wrapper, gym.utils.RecordConstructorArgs):
     def step(self, action):
         x, reward, terminated, truncated, info = self.env.step(action)
         return self._belief_state(x, info), reward, terminated, truncated, info
+
