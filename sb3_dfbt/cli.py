@@ -151,7 +151,10 @@ def _evaluate(args: argparse.Namespace) -> int:
     from sb3_dfbt.evaluation import evaluate_returns, load_references, normalized_return
 
     algo_cls = {"dfbt_sac": DFBTSAC, "bpql": BPQL, "sac": SAC}[args.algo]
-    env = build_eval_env(args.env, args.algo, parse_delay_arg(args.delay), args.arrival, args.belief, args.flatten)
+    belief = args.belief
+    if belief is None and args.algo == "dfbt_sac":
+        belief = DFBTSAC.load(args.model).belief_checkpoint  # the checkpoint it was trained with
+    env = build_eval_env(args.env, args.algo, parse_delay_arg(args.delay), args.arrival, belief, args.flatten)
     model = algo_cls.load(args.model, env=env if args.algo != "sac" else None)
     returns = evaluate_returns(model, env, args.episodes, args.seed)
     line = f"{args.model}: return {np.mean(returns):.1f} ± {np.std(returns):.1f} over {args.episodes} episodes (seeds {args.seed}+)"

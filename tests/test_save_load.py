@@ -36,6 +36,22 @@ def test_save_load_round_trip(tmp_path, n_steps):
     np.testing.assert_allclose(without_env.predict(obs, deterministic=True)[0], before)
 
 
+def test_dfbt_sac_remembers_its_belief_checkpoint(tmp_path, capsys):
+    import gymnasium as gym
+
+    from sb3_dfbt import BeliefObservation, DelayedObservation
+    from sb3_dfbt.belief import DFBT
+    from sb3_dfbt.cli import main
+
+    DFBT(3, 1, 8, d_model=16, n_layers=1, n_heads=2).save(tmp_path / "belief.pt")
+    env = BeliefObservation(DelayedObservation(gym.make("Pendulum-v1"), 4), str(tmp_path / "belief.pt"))
+    DFBTSAC("MlpPolicy", env, learning_starts=10, seed=0).learn(20).save(tmp_path / "agent.zip")
+    assert DFBTSAC.load(tmp_path / "agent.zip").belief_checkpoint == str(tmp_path / "belief.pt")
+    # `evaluate` rebuilds the env with that belief when --belief is not given.
+    assert main(["evaluate", str(tmp_path / "agent.zip"), "--algo", "dfbt_sac", "--env", "Pendulum-v1", "--delay", "4", "--episodes", "1"]) == 0
+    assert "over 1 episodes" in capsys.readouterr().out
+
+
 def test_bpql_save_load_round_trip(tmp_path):
     import gymnasium as gym
 

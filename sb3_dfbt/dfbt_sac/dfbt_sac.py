@@ -64,6 +64,7 @@ class DFBTSAC(DelayFreeCriticSAC):
         self.finetune_every, self.finetune_updates = finetune_every, finetune_updates
         self.finetune_lr, self.finetune_batch_size, self.finetune_episodes = finetune_lr, finetune_batch_size, finetune_episodes
         self._finetuner = None
+        self.belief_checkpoint: str | None = None
         super().__init__(policy, env, n_steps=n_steps, **kwargs)
 
     # -- optional online fine-tuning of the belief ------------------------------------------------
@@ -141,6 +142,9 @@ class DFBTSAC(DelayFreeCriticSAC):
             check_delayed_env(self.env, type(self).__name__, need_forecast=True)
             if not self.env.has_attr("belief") and self._vec_belief() is None:
                 raise TypeError("DFBTSAC acts on forecasts: wrap the env as BeliefObservation(DelayedObservation(env, delay), belief)")
+            vec = self._vec_belief()
+            #: The belief checkpoint the agent was trained with (saved with the model; None if not from a file).
+            self.belief_checkpoint = vec.belief_path if vec is not None else self.env.get_attr("belief_path")[0]
         super()._setup_model()
 
     def _critic_state(self, obs, i: int) -> np.ndarray:

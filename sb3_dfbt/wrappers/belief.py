@@ -69,6 +69,8 @@ class BeliefObservation(gym.Wrapper, gym.utils.RecordConstructorArgs):
         if device == "auto":
             device = "cuda" if torch.cuda.is_available() else "cpu"
         self.device = torch.device(device)
+        #: The checkpoint the belief came from (None when a model object was given).
+        self.belief_path = str(belief) if isinstance(belief, (str, os.PathLike)) else None
         if isinstance(belief, (str, os.PathLike)):
             belief = load_belief(belief, obs_dim=obs_dim, act_dim=act_dim, min_horizon=delayed.horizon, device=self.device)
         elif not isinstance(belief, BeliefModel):

@@ -32,6 +32,7 @@ class VecBeliefObservation(VecEnvWrapper):
         base_space = dict_space["observation"]
         obs_dim, act_dim, horizon = base_space.shape[0], int(venv.get_attr("act_dim")[0]), int(max(venv.get_attr("horizon")))
         self.device = torch.device(("cuda" if torch.cuda.is_available() else "cpu") if device == "auto" else device)
+        self.belief_path = str(belief) if isinstance(belief, (str, os.PathLike)) else None
         if isinstance(belief, (str, os.PathLike)):
             belief = load_belief(belief, obs_dim=obs_dim, act_dim=act_dim, min_horizon=horizon, device=self.device)
         elif not isinstance(belief, BeliefModel):
