@@ -34,8 +34,10 @@ VARIANTS: list[tuple[str, str, dict, dict]] = [
     ("+ kernel 16", "dfbt", {**BASE, "action_kernel": 16}, {"lr": 1e-3, "random_lengths": False}),
     ("kernel 16 + MLP state encoder", "dfbt", {**BASE, "action_kernel": 16, "state_hidden": 256}, {"lr": 1e-3, "random_lengths": False}),
     ("kernel 16, lr 2e-3", "dfbt", {**BASE, "action_kernel": 16}, {"lr": 2e-3, "random_lengths": False}),
-    ("kernel 16, random lengths", "dfbt", {**BASE, "action_kernel": 16}, {"lr": 1e-3, "random_lengths": True}),
-    ("kernel 16, lr 2e-3, random lengths (default)", "dfbt", {**BASE, "action_kernel": 16}, {"lr": 2e-3, "random_lengths": True}),
+    ("kernel 16, random lengths", "dfbt", {**BASE, "action_kernel": 16}, {"lr": 1e-3, "random_lengths": "uniform"}),
+    ("kernel 16, lr 2e-3, random lengths", "dfbt", {**BASE, "action_kernel": 16}, {"lr": 2e-3, "random_lengths": "uniform"}),
+    ("kernel 16, lr 2e-3, random lengths ∝ L", "dfbt", {**BASE, "action_kernel": 16}, {"lr": 2e-3, "random_lengths": "proportional"}),
+    ("d_model 128, kernel 16, lr 2e-3, random lengths ∝ L", "dfbt", {"d_model": 128, "n_layers": 2, "action_kernel": 16}, {"lr": 2e-3, "random_lengths": "proportional"}),
 ]
 
 

@@ -91,7 +91,7 @@ def train_belief(
     warmup_updates: int = 200,
     grad_clip: float = 1.0,
     window_length: int | None = None,
-    random_lengths: bool | None = None,
+    random_lengths: bool | str | None = None,
     evaluations: int = 10,
     val_windows: int = 512,
     seed: int = 0,
@@ -118,7 +118,13 @@ def train_belief(
     length = min(window_length or model.train_length or model.horizon, model.horizon, train.horizon)
     # Random lengths: windows of L = 8, 16, ... up to ``length``, each batch holding the same
     # number of tokens, so short horizons see many more windows for the same compute.
+    # "uniform" draws each L equally often; "proportional" draws L with probability ∝ L, which
+    # keeps more of the budget on the long horizons.
+    if random_lengths not in (False, True, "uniform", "proportional"):
+        raise ValueError(f"random_lengths={random_lengths!r}: use False, True, 'uniform' or 'proportional'")
     lengths = sorted({min(length, 2**j) for j in range(3, max(3, length.bit_length()) + 1)}) if random_lengths else [length]
+    weights = np.array(lengths, float) if random_lengths == "proportional" else np.ones(len(lengths))
+    weights /= weights.sum()
     opt = torch.optim.AdamW(model.parameters(), lr=lr, weight_decay=weight_decay, betas=(0.9, 0.999))
     val_starts = val.fixed_starts(val_windows, seed) if val is not None and len(val) else None
     baseline = no_change_mse(model, val, val_starts) if val_starts is not None else None
@@ -156,7 +162,7 @@ def train_belief(
         scale = min(1.0, (updates + 1) / warmup_updates) * 0.5 * (1.0 + math.cos(math.pi * frac))
         for group in opt.param_groups:
             group["lr"] = lr * scale
-        L = lengths[rng.integers(len(lengths))] if len(lengths) > 1 else length
+        L = lengths[rng.choice(len(lengths), p=weights)] if len(lengths) > 1 else length
         loss = model.loss(to_tensors(train.sample(max(1, batch_size * length // L), rng, L)))
         opt.zero_grad(set_to_none=True)
         loss.backward()
