@@ -118,7 +118,10 @@ def main() -> None:
     parser.add_argument("--pretrain-minutes", type=float, default=1.5)
     parser.add_argument("--data-root", type=Path, default=HERE / "data" / "minari")
     parser.add_argument("--runs", type=Path, default=HERE / "runs" / "delayed_control")
+    parser.add_argument("--results", type=Path, default=RESULTS, help="where tables, plots and references go")
     args = parser.parse_args()
+    results_dir = args.results
+    results_dir.mkdir(parents=True, exist_ok=True)
     from tqdm.auto import tqdm
 
     from sb3_dfbt.evaluation import normalized_return, random_returns, save_references
@@ -144,7 +147,7 @@ def main() -> None:
     r_random = float(np.mean(rand))
     command = "python " + " ".join([os.path.relpath(__file__)] + sys.argv[1:])
     save_references(
-        RESULTS / "references.json",
+        results_dir / "references.json",
         args.env,
         rand,
         [float(np.mean(r["returns"])) for r in sac],
@@ -160,7 +163,7 @@ def main() -> None:
             rows.append(dict(delay=d, method=m, seeds=len(rs), return_mean=float(np.mean([np.mean(r["returns"]) for r in rs])),
                              norm_mean=float(np.mean(norm)), norm_std=float(np.std(norm)),
                              ms_per_step=1e3 * float(np.mean([r["seconds_per_step"] for r in rs]))))
-    stem = RESULTS / f"delayed_control_{slug(args.env)}"
+    stem = results_dir / f"delayed_control_{slug(args.env)}"
     buf = io.StringIO()
     writer = csv.DictWriter(buf, fieldnames=list(rows[0]))
     writer.writeheader()
@@ -183,6 +186,9 @@ def main() -> None:
         "|---|---|---|---:|---:|",
     ]
     lines += [f"| {r['delay']} | {r['method']} | {r['norm_mean']:.2f} ± {r['norm_std']:.2f} | {r['return_mean']:.1f} | {r['ms_per_step']:.1f} |" for r in rows]
+    ms = {(r["delay"], r["method"]): r["ms_per_step"] for r in rows}
+    lines += ["", "Wall time per env step of DFBT-SAC against plain SAC on the same delayed env (A-SAC), same run:", ""]
+    lines += [f"- Δ = {d}: {ms[(d, 'DFBT-SAC')] / ms[(d, 'A-SAC')]:.2f}× ({ms[(d, 'DFBT-SAC')]:.1f} vs {ms[(d, 'A-SAC')]:.1f} ms)" for d in args.delays]
     stem.with_suffix(".md.tmp").write_text("\n".join(lines) + "\n")
     os.replace(stem.with_suffix(".md.tmp"), stem.with_suffix(".md"))
 
