@@ -22,6 +22,9 @@ from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE))
+from _common import machine as _machine  # noqa: E402
+
 RESULTS = HERE / "results"
 HORIZON = 128
 BELIEFS: list[tuple[str, str, dict]] = [
@@ -83,17 +86,9 @@ def train_one(env_id: str, dataset_id: str, root: str, label: str, name: str, co
 
 
 def machine() -> str:
-    import platform
-
-    cpu = platform.machine()
-    try:
-        with open("/proc/cpuinfo") as f:
-            cpu = next(line.split(":", 1)[1].strip() for line in f if line.startswith("model name"))
-    except (OSError, StopIteration):
-        pass
     import torch
 
-    return f"{cpu}, {os.cpu_count()} cores, torch {torch.__version__}"
+    return _machine(f"torch {torch.__version__}")
 
 
 def main() -> None:

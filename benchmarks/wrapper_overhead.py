@@ -15,7 +15,6 @@ import argparse
 import csv
 import datetime as dt
 import os
-import platform
 import statistics
 import sys
 import time
@@ -26,6 +25,9 @@ import numpy as np
 from tqdm import tqdm
 
 from sb3_dfbt import DelayedObservation
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _common import machine  # noqa: E402
 
 RESULTS = Path(__file__).resolve().parent / "results"
 CONFIGS: list[tuple[str, dict | None]] = [
@@ -50,16 +52,6 @@ def steps_per_second(env: gym.Env, actions: np.ndarray, seed: int) -> float:
         if terminated or truncated:
             env.reset()
     return len(actions) / (time.perf_counter() - start)
-
-
-def machine() -> str:
-    cpu = platform.processor() or platform.machine()
-    try:
-        with open("/proc/cpuinfo") as f:
-            cpu = next(line.split(":", 1)[1].strip() for line in f if line.startswith("model name"))
-    except (OSError, StopIteration):
-        pass
-    return f"{cpu}, {os.cpu_count()} cores, Python {platform.python_version()}, gymnasium {gym.__version__}"
 
 
 def write_atomically(path: Path, text: str) -> None:
@@ -108,7 +100,7 @@ def main() -> None:
         f"# DelayedObservation overhead on {args.env}",
         "",
         f"- command: `{command}`",
-        f"- machine: {machine()}",
+        f"- machine: {machine(f'gymnasium {gym.__version__}')}",
         f"- date: {dt.datetime.now(dt.timezone.utc).strftime('%Y-%m-%d %H:%M UTC')}",
         f"- {args.rounds} interleaved rounds of {args.steps} steps with the same uniform-random actions; medians over rounds",
         "",

@@ -91,7 +91,8 @@ def test_critic_target_matches_a_hand_computation():
     fixed_actions, fixed_logp = th.tensor([[0.5], [-0.25], [0.0]]), th.tensor([-1.0, 0.5, 2.0])
     model.actor.action_log_prob = lambda inputs: (fixed_actions, fixed_logp)  # a', log π(a'|u) fixed by hand
     target = model.critic_target_values(data, alpha)
-    q1, q2 = model.critic_target(data.next_observations, fixed_actions)
+    with th.no_grad():
+        q1, q2 = model.critic_target(data.next_observations, fixed_actions)
     for i in range(3):
         soft_v = min(float(q1[i]), float(q2[i])) - 0.2 * float(fixed_logp[i])
         hand = float(data.rewards[i]) + (1 - float(data.dones[i])) * float(data.discounts[i]) * soft_v

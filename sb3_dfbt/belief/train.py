@@ -141,6 +141,8 @@ def train_belief(
         unit="upd" if time_budget_s is None else "s",
         desc=f"pretrain {type(model).__name__}",
         disable=not progress,
+        # seconds advance in fractions: show them rounded
+        bar_format=None if time_budget_s is None else "{l_bar}{bar}| {n:.0f}/{total:.0f} s [{elapsed}<{remaining}{postfix}]",
     )
 
     def fraction_done(updates: int, seconds: float) -> float:
