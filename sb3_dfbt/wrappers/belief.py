@@ -25,6 +25,58 @@ def _find_delay_wrapper(env: gym.Env) -> DelayedObservation:
     )
 
 
+def resolve_belief(belief: Any, obs_dim: int, act_dim: int, horizon: int, device: str = "auto"):
+    """The belief model for an env, from a model or a checkpoint path, checked to fit it.
+
+    Returns ``(model in eval mode on its device, device, checkpoint path or None)``.
+    """
+    import torch
+
+    from sb3_dfbt.belief import load_belief
+    from sb3_dfbt.belief.base import BeliefModel
+
+    device = torch.device(("cuda" if torch.cuda.is_available() else "cpu") if device == "auto" else device)
+    path = str(belief) if isinstance(belief, (str, os.PathLike)) else None
+    if path is not None:
+        belief = load_belief(path, obs_dim=obs_dim, act_dim=act_dim, min_horizon=horizon, device=device)
+    elif not isinstance(belief, BeliefModel):
+        raise TypeError(f"belief must be a sb3_dfbt belief model or a checkpoint path, got {type(belief).__name__}")
+    if (belief.obs_dim, belief.act_dim) != (obs_dim, act_dim):
+        raise ValueError(
+            f"the belief forecasts obs_dim={belief.obs_dim} from act_dim={belief.act_dim}, but the env has "
+            f"obs_dim={obs_dim}, act_dim={act_dim}: pretrain a belief on data from this env"
+        )
+    if belief.horizon < horizon:
+        raise ValueError(
+            f"the belief's horizon {belief.horizon} is shorter than the env's largest delay {horizon}: "
+            f"pretrain one with --horizon {horizon} or more"
+        )
+    return belief.to(device).eval(), device, path
+
+
+def forecast_batch(belief, x: dict[str, np.ndarray], device) -> tuple[np.ndarray, list[np.ndarray]]:
+    """Belief states and forecasts 1..d_i for a batch of delayed observations (leading dim B).
+
+    Forecast i of a causal belief does not depend on later rows, so the batch is forecast once
+    at its longest delay and row i keeps its first d_i rows. With d_i = 0 the state is s_t itself.
+    """
+    import torch
+
+    delays = np.rint(np.asarray(x["delay"])[:, 0]).astype(int)
+    states = np.asarray(x["observation"], dtype=np.float32).copy()
+    forecasts = [np.zeros((0, belief.obs_dim), np.float32) for _ in delays]
+    L = int(delays.max(initial=0))
+    if L > 0:
+        with torch.inference_mode():
+            t = {k: torch.as_tensor(np.asarray(x[k]), dtype=torch.float32, device=device) for k in ("observation", "actions", "rewards", "mask")}
+            out = belief.forecast(t["observation"], t["actions"][:, :L], t["rewards"][:, :L], t["mask"][:, :L]).cpu().numpy()
+        for i, d in enumerate(delays):
+            if d > 0:
+                forecasts[i] = out[i, :d]
+                states[i] = out[i, d - 1]
+    return states, forecasts
+
+
 class BeliefObservation(gym.Wrapper, gym.utils.RecordConstructorArgs):
     """Observe ŝ_t, the belief's forecast of the current state, instead of the delayed Dict x_t.
 
@@ -54,52 +106,20 @@ class BeliefObservation(gym.Wrapper, gym.utils.RecordConstructorArgs):
     def __init__(self, env: gym.Env, belief: Any, device: str = "auto") -> None:
         gym.utils.RecordConstructorArgs.__init__(self, belief=belief, device=device, _disable_deepcopy=True)
         gym.Wrapper.__init__(self, env)
-        import torch
-
-        from sb3_dfbt.belief import load_belief
-        from sb3_dfbt.belief.base import BeliefModel
-
         delayed = _find_delay_wrapper(env)
         if not isinstance(env.observation_space, gym.spaces.Dict) or delayed.flatten:
             raise TypeError("BeliefObservation needs the Dict observation: build DelayedObservation with flatten=False")
         base_space = delayed.dict_observation_space["observation"]
         if len(base_space.shape) != 1:
             raise TypeError(f"beliefs forecast flat state vectors; the observation space has shape {base_space.shape}")
-        obs_dim, act_dim = base_space.shape[0], delayed.act_dim
-        if device == "auto":
-            device = "cuda" if torch.cuda.is_available() else "cpu"
-        self.device = torch.device(device)
-        #: The checkpoint the belief came from (None when a model object was given).
-        self.belief_path = str(belief) if isinstance(belief, (str, os.PathLike)) else None
-        if isinstance(belief, (str, os.PathLike)):
-            belief = load_belief(belief, obs_dim=obs_dim, act_dim=act_dim, min_horizon=delayed.horizon, device=self.device)
-        elif not isinstance(belief, BeliefModel):
-            raise TypeError(f"belief must be a sb3_dfbt belief model or a checkpoint path, got {type(belief).__name__}")
-        if (belief.obs_dim, belief.act_dim) != (obs_dim, act_dim):
-            raise ValueError(
-                f"the belief forecasts obs_dim={belief.obs_dim} from act_dim={belief.act_dim}, but the env has "
-                f"obs_dim={obs_dim}, act_dim={act_dim}: pretrain a belief on data from this env"
-            )
-        if belief.horizon < delayed.horizon:
-            raise ValueError(
-                f"the belief's horizon {belief.horizon} is shorter than the env's largest delay {delayed.horizon}: "
-                f"pretrain one with --horizon {delayed.horizon} or more"
-            )
-        self.belief = belief.to(self.device).eval()
+        #: belief_path: the checkpoint the belief came from (None when a model object was given).
+        self.belief, self.device, self.belief_path = resolve_belief(belief, base_space.shape[0], delayed.act_dim, delayed.horizon, device)
         self.delayed_env = delayed
         self.observation_space = base_space
 
     def forecast(self, x: dict[str, np.ndarray]) -> np.ndarray:
         """Forecasts 1..d_t of one delayed observation, as an array (d_t, obs_dim)."""
-        import torch
-
-        d = int(round(float(x["delay"][0])))
-        if d == 0:
-            return np.zeros((0, self.belief.obs_dim), dtype=np.float32)
-        with torch.inference_mode():
-            t = {k: torch.as_tensor(np.asarray(x[k][None, ...]), dtype=torch.float32, device=self.device) for k in ("observation", "actions", "rewards", "mask")}
-            out = self.belief.forecast(t["observation"], t["actions"][:, :d], t["rewards"][:, :d], t["mask"][:, :d])
-        return out[0].cpu().numpy()
+        return forecast_batch(self.belief, {k: np.asarray(v)[None] for k, v in x.items()}, self.device)[1][0]
 
     def _belief_state(self, x: dict[str, np.ndarray], info: dict[str, Any]) -> np.ndarray:
         forecasts = self.forecast(x)
