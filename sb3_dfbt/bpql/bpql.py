@@ -20,7 +20,7 @@ from gymnasium import spaces
 
 from sb3_dfbt.bpql.policies import BPQLPolicy
 from sb3_dfbt.common.delay_free import DelayFreeCriticSAC, check_delayed_env
-from sb3_dfbt.wrappers.delay import DelayedObservation, flatten_delayed_observation
+from sb3_dfbt.wrappers.delay import DelayedObservation, flat_observation_space, flatten_delayed_observation
 
 
 class FlattenDelayedObservation(gym.ObservationWrapper):
@@ -31,10 +31,7 @@ class FlattenDelayedObservation(gym.ObservationWrapper):
         delayed = env if isinstance(env, DelayedObservation) else None
         if delayed is None or delayed.flatten:
             raise TypeError("FlattenDelayedObservation wraps a Dict DelayedObservation")
-        spaces_ = delayed.dict_observation_space
-        low = flatten_delayed_observation({k: s.low for k, s in spaces_.items()})
-        high = flatten_delayed_observation({k: s.high for k, s in spaces_.items()})
-        self.observation_space = spaces.Box(low, high, dtype=np.float32)
+        self.observation_space = flat_observation_space(delayed.dict_observation_space)
 
     def observation(self, observation):
         return flatten_delayed_observation(observation)

@@ -57,6 +57,13 @@ def flatten_delayed_observation(obs: dict[str, np.ndarray]) -> np.ndarray:
     return np.concatenate(parts, axis=-1)
 
 
+def flat_observation_space(dict_space: spaces.Dict) -> spaces.Box:
+    """The Box that :func:`flatten_delayed_observation` maps ``dict_space`` into (bounds flattened alike)."""
+    lows = flatten_delayed_observation({k: s.low for k, s in dict_space.items()})
+    highs = flatten_delayed_observation({k: s.high for k, s in dict_space.items()})
+    return spaces.Box(lows, highs, dtype=np.float32)
+
+
 class DelayedObservation(gym.Wrapper, gym.utils.RecordConstructorArgs):
     """Observe the state ``d_t`` steps late, with the actions and rewards taken since.
 
@@ -139,12 +146,7 @@ class DelayedObservation(gym.Wrapper, gym.utils.RecordConstructorArgs):
                 "delay": spaces.Box(0.0, float(H), (1,), np.float32),
             }
         )
-        if self.flatten:
-            lows = flatten_delayed_observation({k: s.low for k, s in self.dict_observation_space.items()})
-            highs = flatten_delayed_observation({k: s.high for k, s in self.dict_observation_space.items()})
-            self.observation_space = spaces.Box(lows, highs, dtype=np.float32)
-        else:
-            self.observation_space = self.dict_observation_space
+        self.observation_space = flat_observation_space(self.dict_observation_space) if self.flatten else self.dict_observation_space
 
         self._rng: np.random.Generator | None = None
         self._draws = np.empty(0, dtype=np.int64)
