@@ -25,6 +25,8 @@ HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
 from _common import machine as _machine  # noqa: E402
 
+from sb3_dfbt.io import write_text_atomic  # noqa: E402
+
 RESULTS = HERE / "results"
 HORIZON = 128
 BELIEFS: list[tuple[str, str, dict]] = [
@@ -155,9 +157,7 @@ def main() -> None:
         "",
     ]
     path = RESULTS / "belief_accuracy.md"
-    tmp = path.with_name(".belief_accuracy.md.tmp")
-    tmp.write_text("\n".join(header) + "\n".join(sections))
-    os.replace(tmp, path)
+    write_text_atomic(path, "\n".join(header) + "\n".join(sections))
     print(path.read_text())
 
 

@@ -30,6 +30,8 @@ HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
 from belief_accuracy import ensure_dataset, machine, slug  # noqa: E402
 
+from sb3_dfbt.io import write_text_atomic  # noqa: E402
+
 RESULTS = HERE / "results"
 METHODS = ["DFBT-SAC", "DFBT-SAC(1)", "A-SAC", "BPQL", "SAC on recursive belief"]
 
@@ -168,8 +170,7 @@ def main() -> None:
     writer = csv.DictWriter(buf, fieldnames=list(rows[0]))
     writer.writeheader()
     writer.writerows(rows)
-    stem.with_suffix(".csv.tmp").write_text(buf.getvalue())
-    os.replace(stem.with_suffix(".csv.tmp"), stem.with_suffix(".csv"))
+    write_text_atomic(stem.with_suffix(".csv"), buf.getvalue())
 
     lines = [
         f"# Delayed control on {args.env}",
@@ -189,15 +190,14 @@ def main() -> None:
     ms = {(r["delay"], r["method"]): r["ms_per_step"] for r in rows}
     lines += ["", "Wall time per env step of DFBT-SAC against plain SAC on the same delayed env (A-SAC), same run:", ""]
     lines += [f"- Δ = {d}: {ms[(d, 'DFBT-SAC')] / ms[(d, 'A-SAC')]:.2f}× ({ms[(d, 'DFBT-SAC')]:.1f} vs {ms[(d, 'A-SAC')]:.1f} ms)" for d in args.delays]
-    stem.with_suffix(".md.tmp").write_text("\n".join(lines) + "\n")
-    os.replace(stem.with_suffix(".md.tmp"), stem.with_suffix(".md"))
+    write_text_atomic(stem.with_suffix(".md"), "\n".join(lines) + "\n")
 
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from sb3_dfbt.belief.evaluate import save_plot
+    from sb3_dfbt.io import save_figure_atomic
 
     fig, axes = plt.subplots(1, len(args.delays), figsize=(5 * len(args.delays), 3.8), squeeze=False)
     for ax, d in zip(axes[0], args.delays):
@@ -213,7 +213,7 @@ def main() -> None:
         ax.grid(alpha=0.3)
     axes[0][0].legend(fontsize=7)
     fig.tight_layout()
-    save_plot(fig, stem.with_suffix(".png"))
+    save_figure_atomic(fig, stem.with_suffix(".png"))
     print("\n".join(lines))
 
 

@@ -24,6 +24,8 @@ HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
 from belief_accuracy import HORIZON, ensure_dataset, machine  # noqa: E402
 
+from sb3_dfbt.io import write_text_atomic  # noqa: E402
+
 HORIZONS = [1, 8, 32, 64, 128]
 BASE = dict(d_model=64, n_layers=2)
 # (label, model, config, training options): each row changes one thing from the row it builds on.
@@ -90,8 +92,7 @@ def main() -> None:
     writer = csv.DictWriter(buf, fieldnames=list(rows[0]))
     writer.writeheader()
     writer.writerows(rows)
-    (RESULTS / ".dfbt_calibration.csv.tmp").write_text(buf.getvalue())
-    os.replace(RESULTS / ".dfbt_calibration.csv.tmp", RESULTS / "dfbt_calibration.csv")
+    write_text_atomic(RESULTS / "dfbt_calibration.csv", buf.getvalue())
     command = "python " + " ".join([os.path.relpath(__file__)] + sys.argv[1:])
     cols = [f"L1@{h}" for h in HORIZONS] + [f"L1norm@{h}" for h in HORIZONS]
     lines = [
@@ -107,15 +108,14 @@ def main() -> None:
         "|---|---:|" + "---:|" * len(cols),
     ]
     lines += [f"| {r['variant']} | {r['updates']} | " + " | ".join(f"{r[c]:.3f}" for c in cols) + " |" for r in rows]
-    (RESULTS / ".dfbt_calibration.md.tmp").write_text("\n".join(lines) + "\n")
-    os.replace(RESULTS / ".dfbt_calibration.md.tmp", RESULTS / "dfbt_calibration.md")
+    write_text_atomic(RESULTS / "dfbt_calibration.md", "\n".join(lines) + "\n")
 
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from sb3_dfbt.belief.evaluate import save_plot
+    from sb3_dfbt.io import save_figure_atomic
 
     fig, ax = plt.subplots(figsize=(7.5, 4.2))
     for r in rows:
@@ -127,7 +127,7 @@ def main() -> None:
     ax.legend(fontsize=7)
     ax.grid(alpha=0.3)
     fig.tight_layout()
-    save_plot(fig, RESULTS / "dfbt_calibration.png")
+    save_figure_atomic(fig, RESULTS / "dfbt_calibration.png")
     print("\n".join(lines))
 
 

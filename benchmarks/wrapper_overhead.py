@@ -14,6 +14,7 @@ from __future__ import annotations
 import argparse
 import csv
 import datetime as dt
+import io
 import os
 import statistics
 import sys
@@ -25,6 +26,7 @@ import numpy as np
 from tqdm import tqdm
 
 from sb3_dfbt import DelayedObservation
+from sb3_dfbt.io import save_figure_atomic, write_text_atomic
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import machine  # noqa: E402
@@ -52,12 +54,6 @@ def steps_per_second(env: gym.Env, actions: np.ndarray, seed: int) -> float:
         if terminated or truncated:
             env.reset()
     return len(actions) / (time.perf_counter() - start)
-
-
-def write_atomically(path: Path, text: str) -> None:
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
 
 
 def main() -> None:
@@ -111,13 +107,12 @@ def main() -> None:
         f"| {r['config']} | {r['steps_per_s']:,.0f} | {r['ratio_to_bare']:.3f} | {r['overhead_us_per_step']:.1f} |"
         for r in rows
     ]
-    write_atomically(stem.with_suffix(".md"), "\n".join(lines) + "\n")
-    tmp = stem.with_suffix(".csv.tmp")
-    with open(tmp, "w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=list(rows[0]))
-        writer.writeheader()
-        writer.writerows(rows)
-    os.replace(tmp, stem.with_suffix(".csv"))
+    write_text_atomic(stem.with_suffix(".md"), "\n".join(lines) + "\n")
+    buf = io.StringIO()
+    writer = csv.DictWriter(buf, fieldnames=list(rows[0]))
+    writer.writeheader()
+    writer.writerows(rows)
+    write_text_atomic(stem.with_suffix(".csv"), buf.getvalue())
 
     import matplotlib
 
@@ -133,9 +128,7 @@ def main() -> None:
     ax.set_xlabel("env steps per second (median over rounds)")
     ax.set_title(f"DelayedObservation overhead, {args.env}")
     fig.tight_layout()
-    tmp_png = stem.with_name(stem.name + ".tmp.png")
-    fig.savefig(tmp_png, dpi=120)
-    os.replace(tmp_png, stem.with_suffix(".png"))
+    save_figure_atomic(fig, stem.with_suffix(".png"))
     print("\n".join(lines))
 
 

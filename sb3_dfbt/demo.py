@@ -15,9 +15,9 @@ from dataclasses import dataclass
 import gymnasium as gym
 import numpy as np
 
+from sb3_dfbt.evaluation import EVAL_SEED_OFFSET
 from sb3_dfbt.wrappers import DelayedObservation
 
-EVAL_SEED_OFFSET = 10_000  # evaluation seeds never overlap training seeds
 SETTINGS: list[tuple[str, int | tuple[int, int], str]] = [
     ("Δ=4", 4, "ordered"),
     ("Δ=8", 8, "ordered"),

@@ -11,6 +11,7 @@ import torch
 
 from sb3_dfbt.belief.base import BeliefModel
 from sb3_dfbt.data.windows import WindowDataset
+from sb3_dfbt.io import save_figure_atomic, write_text_atomic
 
 #: State-dimension groups for a per-group report (positions vs velocities in MuJoCo's layout).
 DIM_GROUPS: dict[str, dict[str, slice]] = {
@@ -104,27 +105,6 @@ def forecast_latency_ms(model: BeliefModel, delay: int, *, calls: int = 300, war
     return 1e3 * statistics.median(times)
 
 
-def _write_atomic(path, text: str) -> None:
-    import os
-    from pathlib import Path
-
-    path = Path(path)
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
-
-
-def save_plot(fig, path) -> None:
-    """Save a matplotlib figure atomically (PNG)."""
-    import os
-    from pathlib import Path
-
-    path = Path(path)
-    tmp = path.with_name(f".{path.stem}.tmp{path.suffix}")
-    fig.savefig(tmp, dpi=120)
-    os.replace(tmp, path)
-
-
 def evaluate_checkpoints(
     checkpoints,
     *,
@@ -191,7 +171,7 @@ def evaluate_checkpoints(
     writer = csv.DictWriter(buf, fieldnames=keys)
     writer.writeheader()
     writer.writerows(rows)
-    _write_atomic(out / "belief_errors.csv", buf.getvalue())
+    write_text_atomic(out / "belief_errors.csv", buf.getvalue())
 
     def fmt(v):
         return "–" if v is None else (f"{v:.3f}" if isinstance(v, float) else str(v))
@@ -209,7 +189,7 @@ def evaluate_checkpoints(
     md += ["", "Normalised L1 (each dim divided by the training data's std):", ""]
     md += ["| belief | " + " | ".join(norm_cols) + " |", "|---|" + "---|" * len(norm_cols)]
     md += ["| " + r["belief"] + " | " + " | ".join(fmt(r.get(k)) for k in norm_cols) + " |" for r in rows]
-    _write_atomic(out / "belief_errors.md", "\n".join(md) + "\n")
+    write_text_atomic(out / "belief_errors.md", "\n".join(md) + "\n")
 
     import matplotlib
 
@@ -227,7 +207,7 @@ def evaluate_checkpoints(
     ax.legend(fontsize=8)
     ax.grid(alpha=0.3)
     fig.tight_layout()
-    save_plot(fig, out / "belief_errors.png")
+    save_figure_atomic(fig, out / "belief_errors.png")
     plt.close(fig)
     if not quiet:
         print("\n".join(md))

@@ -17,6 +17,8 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
+from sb3_dfbt.io import write_text_atomic
+
 #: Evaluation seeds start here, so they never coincide with training seeds.
 EVAL_SEED_OFFSET = 10_000
 
@@ -72,9 +74,7 @@ def save_references(path: str | os.PathLike, env_id: str, random: list[float], s
         "measured": {**how, "date": dt.datetime.now(dt.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")},
     }
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(json.dumps(data, indent=2) + "\n")
-    os.replace(tmp, path)
+    write_text_atomic(path, json.dumps(data, indent=2) + "\n")
 
 
 def load_references(path: str | os.PathLike, env_id: str) -> dict[str, Any]:
