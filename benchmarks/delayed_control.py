@@ -2,6 +2,12 @@
 
     python benchmarks/delayed_control.py                          # Pendulum-v1, Δ = 8 and 16, 3 seeds
     python benchmarks/delayed_control.py --steps 2000 --seeds 0   # quick look
+    python benchmarks/delayed_control.py --env HalfCheetah-v5 --delays 32 1:32 --steps 20000 --jobs 1
+
+``--delays`` takes constant delays (``32``) and uniform ranges (``1:32`` is U(1,32), ordered
+arrival unless ``--arrival independent``). Every finished run is saved under ``--runs``
+(one JSON each, written atomically) and reused when the same command runs again, so a long
+comparison can be stopped and resumed; the tables are rebuilt from all saved runs.
 
 Methods (same SB3 SAC settings, budget and seeds): DFBT-SAC (N=8), DFBT-SAC(1), A-SAC (SAC
 on the flattened augmented state), BPQL, SAC on a recursive belief (RecursiveMLP), and
@@ -18,6 +24,7 @@ import argparse
 import csv
 import datetime as dt
 import io
+import json
 import os
 import sys
 import time
@@ -36,7 +43,23 @@ RESULTS = HERE / "results"
 METHODS = ["DFBT-SAC", "DFBT-SAC(1)", "A-SAC", "BPQL", "SAC on recursive belief"]
 
 
-def make_env(env_id: str, method: str, delay: int | None, beliefs: dict[str, str]):
+def parse_delay_arg(text: str) -> int | tuple[int, int]:
+    """``"32"`` is the constant delay 32, ``"1:32"`` the uniform range U(1, 32)."""
+    from sb3_dfbt.wrappers.delay import parse_delay
+
+    try:
+        value = tuple(int(v) for v in text.split(":")) if ":" in text else int(text)
+        parse_delay(value)
+    except (TypeError, ValueError) as err:
+        raise argparse.ArgumentTypeError(f"{text!r}: give a constant delay like 32 or a range like 1:32 ({err})") from None
+    return value
+
+
+def delay_label(delay: int | tuple[int, int] | None) -> str:
+    return "none" if delay is None else str(delay) if isinstance(delay, int) else f"U({delay[0]},{delay[1]})"
+
+
+def make_env(env_id: str, method: str, delay, beliefs: dict[str, str], arrival: str = "ordered"):
     import gymnasium as gym
 
     from sb3_dfbt import BeliefObservation, DelayedObservation
@@ -45,11 +68,11 @@ def make_env(env_id: str, method: str, delay: int | None, beliefs: dict[str, str
     if method == "SAC (no delay)":
         return base
     if method == "A-SAC":
-        return DelayedObservation(base, delay, flatten=True)
+        return DelayedObservation(base, delay, arrival=arrival, flatten=True)
     if method == "BPQL":
-        return DelayedObservation(base, delay)
+        return DelayedObservation(base, delay, arrival=arrival)
     belief = beliefs["recursive"] if method == "SAC on recursive belief" else beliefs["dfbt"]
-    return BeliefObservation(DelayedObservation(base, delay), belief, device="cpu")
+    return BeliefObservation(DelayedObservation(base, delay, arrival=arrival), belief, device="cpu")
 
 
 def make_model(method: str, env, seed: int):
@@ -64,16 +87,17 @@ def make_model(method: str, env, seed: int):
     return SAC("MlpPolicy", env, seed=seed)
 
 
-def run_one(env_id: str, method: str, delay: int | None, seed: int, steps: int, eval_every: int, episodes: int, beliefs: dict[str, str]):
-    """Train one agent with a learning curve; return its final evaluation (runs in a worker)."""
+def run_one(env_id: str, method: str, delay, seed: int, steps: int, eval_every: int, episodes: int, beliefs: dict[str, str],
+            arrival: str, cache: Path):
+    """Train one agent with a learning curve; save and return its final evaluation (runs in a worker)."""
     import torch
     from stable_baselines3.common.callbacks import BaseCallback
 
     from sb3_dfbt.evaluation import EVAL_SEED_OFFSET, evaluate_returns
 
     torch.set_num_threads(1)
-    model = make_model(method, make_env(env_id, method, delay, beliefs), seed)
-    eval_env = make_env(env_id, method, delay, beliefs)
+    model = make_model(method, make_env(env_id, method, delay, beliefs, arrival), seed)
+    eval_env = make_env(env_id, method, delay, beliefs, arrival)
     curve: list[tuple[int, float]] = []
     train_seconds = [0.0]
 
@@ -94,7 +118,10 @@ def run_one(env_id: str, method: str, delay: int | None, seed: int, steps: int, 
     model.learn(steps, callback=Curve())
     returns = evaluate_returns(model, eval_env, episodes, EVAL_SEED_OFFSET)
     curve.append((steps, float(np.mean(returns))))
-    return dict(env_id=env_id, method=method, delay=delay, seed=seed, returns=returns, curve=curve, seconds_per_step=train_seconds[0] / steps)
+    result = dict(env_id=env_id, method=method, delay=delay_label(delay), seed=seed, steps=steps, arrival=arrival, returns=returns,
+                  curve=curve, seconds_per_step=train_seconds[0] / steps, beliefs=beliefs)
+    write_text_atomic(cache, json.dumps(result, indent=1))
+    return result
 
 
 def pretrain(env_id: str, dataset_id: str, root: Path, model: str, horizon: int, minutes: float, out: Path, seed: int) -> str:
@@ -109,7 +136,8 @@ def pretrain(env_id: str, dataset_id: str, root: Path, model: str, horizon: int,
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--env", default="Pendulum-v1")
-    parser.add_argument("--delays", type=int, nargs="+", default=[8, 16])
+    parser.add_argument("--delays", type=parse_delay_arg, nargs="+", default=[8, 16], help="constant (32) or range (1:32)")
+    parser.add_argument("--arrival", choices=["ordered", "independent"], default="ordered", help="arrival mode for ranges")
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     parser.add_argument("--steps", type=int, default=12_000, help="env steps per run")
     parser.add_argument("--eval-every", type=int, default=2_000)
@@ -128,7 +156,7 @@ def main() -> None:
 
     from sb3_dfbt.evaluation import normalized_return, random_returns, save_references
 
-    horizon = max(args.delays)
+    horizon = max(d if isinstance(d, int) else d[1] for d in args.delays)
     dataset_id = ensure_dataset(args.env, args.data_root, 0)
     runs = args.runs / slug(args.env)
     beliefs = {
@@ -137,11 +165,21 @@ def main() -> None:
     }
     jobs = [(args.env, "SAC (no delay)", None, s) for s in args.seeds]
     jobs += [(args.env, m, d, s) for d in args.delays for m in METHODS for s in args.seeds]
-    results = []
+    results, todo = [], []
+    for job in jobs:
+        _, method, delay, seed = job
+        arrival = args.arrival if isinstance(delay, tuple) else "ordered"
+        cache = runs / "agents" / f"{slug(method)}_{slug(delay_label(delay))}_{arrival}_s{seed}_{args.steps}steps.json"
+        if cache.is_file():
+            results.append(json.loads(cache.read_text()))
+        else:
+            todo.append((*job, args.steps, args.eval_every, args.episodes, beliefs, arrival, cache))
+    print(f"{len(results)} runs reused from {runs / 'agents'}, {len(todo)} to train")
     with ProcessPoolExecutor(max_workers=args.jobs) as pool:
-        futures = [pool.submit(run_one, *job, args.steps, args.eval_every, args.episodes, beliefs) for job in jobs]
+        futures = [pool.submit(run_one, *job) for job in todo]
         for fut in tqdm(as_completed(futures), total=len(futures), desc="training agents"):
             results.append(fut.result())
+    labels = [delay_label(d) for d in args.delays]
 
     sac = [r for r in results if r["method"] == "SAC (no delay)"]
     r_sac = float(np.mean([np.mean(r["returns"]) for r in sac]))
@@ -158,7 +196,7 @@ def main() -> None:
     )
 
     rows = []
-    for d in args.delays:
+    for d in labels:
         for m in METHODS + ["SAC (no delay)"]:
             rs = [r for r in results if r["method"] == m and (r["delay"] == d or m == "SAC (no delay)")]
             norm = [normalized_return(float(np.mean(r["returns"])), r_random, r_sac) for r in rs]
@@ -178,7 +216,8 @@ def main() -> None:
         f"- command: `{command}`",
         f"- machine: {machine()}",
         f"- date: {dt.datetime.now(dt.timezone.utc).strftime('%Y-%m-%d %H:%M UTC')}",
-        f"- {args.steps} env steps per run, SB3 SAC defaults for every method, seeds {args.seeds}, {args.jobs} runs at once (one thread each)",
+        f"- {args.steps} env steps per run, SB3 SAC defaults for every method, seeds {args.seeds}, {args.jobs} runs at once (one thread each); "
+        f"delay ranges use {args.arrival} arrival",
         f"- final score: {args.episodes} deterministic episodes on seeds 10000+; R_random = {r_random:.1f} (uniform actions), R_sac = {r_sac:.1f} (delay-free SAC, same budget and seeds)",
         f"- beliefs: DFBT `{Path(beliefs['dfbt']).name}`, RecursiveMLP `{Path(beliefs['recursive']).name}` (horizon {horizon}, {args.pretrain_minutes:g} min of pretraining each on `{dataset_id}`)",
         "- ms/step: training wall time per env step (gradient step included), mean over seeds",
@@ -189,7 +228,7 @@ def main() -> None:
     lines += [f"| {r['delay']} | {r['method']} | {r['norm_mean']:.2f} ± {r['norm_std']:.2f} | {r['return_mean']:.1f} | {r['ms_per_step']:.1f} |" for r in rows]
     ms = {(r["delay"], r["method"]): r["ms_per_step"] for r in rows}
     lines += ["", "Wall time per env step of DFBT-SAC against plain SAC on the same delayed env (A-SAC), same run:", ""]
-    lines += [f"- Δ = {d}: {ms[(d, 'DFBT-SAC')] / ms[(d, 'A-SAC')]:.2f}× ({ms[(d, 'DFBT-SAC')]:.1f} vs {ms[(d, 'A-SAC')]:.1f} ms)" for d in args.delays]
+    lines += [f"- Δ = {d}: {ms[(d, 'DFBT-SAC')] / ms[(d, 'A-SAC')]:.2f}× ({ms[(d, 'DFBT-SAC')]:.1f} vs {ms[(d, 'A-SAC')]:.1f} ms)" for d in labels]
     write_text_atomic(stem.with_suffix(".md"), "\n".join(lines) + "\n")
 
     import matplotlib
@@ -199,8 +238,8 @@ def main() -> None:
 
     from sb3_dfbt.io import save_figure_atomic
 
-    fig, axes = plt.subplots(1, len(args.delays), figsize=(5 * len(args.delays), 3.8), squeeze=False)
-    for ax, d in zip(axes[0], args.delays):
+    fig, axes = plt.subplots(1, len(labels), figsize=(5 * len(labels), 3.8), squeeze=False)
+    for ax, d in zip(axes[0], labels):
         for m in METHODS + ["SAC (no delay)"]:
             rs = [r for r in results if r["method"] == m and (r["delay"] == d or m == "SAC (no delay)")]
             xs = [x for x, _ in rs[0]["curve"]]
