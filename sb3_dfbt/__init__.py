@@ -7,6 +7,9 @@ on first use.
 from importlib.metadata import PackageNotFoundError, version
 
 from sb3_dfbt.wrappers import BeliefObservation, DelayedObservation, flatten_delayed_observation
+from sb3_dfbt.zoo.envs import register_delayed_envs
+
+register_delayed_envs()  # Pendulum-Delay8-v1, HalfCheetah-DelayU1to32-v5, ... (see sb3_dfbt.zoo.envs)
 
 try:
     __version__ = version("sb3-dfbt")

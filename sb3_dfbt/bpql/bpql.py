@@ -59,6 +59,11 @@ class BPQL(DelayFreeCriticSAC):
         if kwargs.pop("n_steps", 1) != 1:
             raise ValueError("BPQL is a 1-step method; use DFBTSAC for n-step targets")
         env = self._flat(env)
+        if hasattr(env, "get_attr") and isinstance(env.observation_space, spaces.Dict):
+            raise ValueError(
+                "BPQL got a VecEnv of Dict DelayedObservation envs: build them with DelayedObservation(..., flatten=True) "
+                "(with rl-zoo3: `env_kwargs: {flatten: true}` in the config), or pass one Dict env, which BPQL flattens"
+            )
         if isinstance(env, gym.Env) or hasattr(env, "get_attr"):
             check_delayed_env(env if hasattr(env, "get_attr") else _AsVec(env), "BPQL", need_forecast=False)
             state_space = _state_space(env)

@@ -25,10 +25,21 @@ def _find_delay_wrapper(env: gym.Env) -> DelayedObservation:
     )
 
 
-def resolve_belief(belief: Any, obs_dim: int, act_dim: int, horizon: int, device: str = "auto"):
+def pretrain_commands(env_id: str, horizon: int, out: str | os.PathLike) -> str:
+    """The two shell commands that make a DFBT checkpoint for ``env_id`` (collect data, pretrain)."""
+    from sb3_dfbt.cli import dataset_name
+
+    return (
+        f"sb3-dfbt collect --env {env_id} --kind mixed\n"
+        f"sb3-dfbt pretrain --dataset {dataset_name(env_id, 'mixed')} --model dfbt --horizon {horizon} --out {out}"
+    )
+
+
+def resolve_belief(belief: Any, obs_dim: int, act_dim: int, horizon: int, device: str = "auto", env_id: str | None = None):
     """The belief model for an env, from a model or a checkpoint path, checked to fit it.
 
-    Returns ``(model in eval mode on its device, device, checkpoint path or None)``.
+    Returns ``(model in eval mode on its device, device, checkpoint path or None)``. A missing
+    checkpoint raises ``FileNotFoundError`` with the commands that make it (for ``env_id``).
     """
     import torch
 
@@ -38,6 +49,11 @@ def resolve_belief(belief: Any, obs_dim: int, act_dim: int, horizon: int, device
     device = torch.device(("cuda" if torch.cuda.is_available() else "cpu") if device == "auto" else device)
     path = str(belief) if isinstance(belief, (str, os.PathLike)) else None
     if path is not None:
+        if not os.path.isfile(path):
+            raise FileNotFoundError(
+                f"no belief checkpoint at {path}. Make it (a few minutes on a CPU) with:\n"
+                + pretrain_commands(env_id or "<base env id>", horizon, path)
+            )
         belief = load_belief(path, obs_dim=obs_dim, act_dim=act_dim, min_horizon=horizon, device=device)
     elif not isinstance(belief, BeliefModel):
         raise TypeError(f"belief must be a sb3_dfbt belief model or a checkpoint path, got {type(belief).__name__}")
@@ -113,7 +129,11 @@ class BeliefObservation(gym.Wrapper, gym.utils.RecordConstructorArgs):
         if len(base_space.shape) != 1:
             raise TypeError(f"beliefs forecast flat state vectors; the observation space has shape {base_space.shape}")
         #: belief_path: the checkpoint the belief came from (None when a model object was given).
-        self.belief, self.device, self.belief_path = resolve_belief(belief, base_space.shape[0], delayed.act_dim, delayed.horizon, device)
+        from sb3_dfbt.zoo.envs import base_env_id
+
+        self.belief, self.device, self.belief_path = resolve_belief(
+            belief, base_space.shape[0], delayed.act_dim, delayed.horizon, device, env_id=base_env_id(env)
+        )
         self.delayed_env = delayed
         self.observation_space = base_space
 

@@ -1,0 +1,74 @@
+"""rl-zoo3 integration: ``--algo dfbt_sac`` and ``--algo bpql``, delayed env ids, Optuna samplers.
+
+Nothing here runs unless rl-zoo3 is imported: the start-up hook ``_sb3_dfbt_zoo`` (installed
+as ``sb3_dfbt_zoo.pth``) calls these functions right after the rl-zoo3 module they extend
+has executed, so ``python -m rl_zoo3.train --algo dfbt_sac ...`` needs no extra flag:
+
+- ``rl_zoo3.utils``: :func:`register_algos` adds the algorithms to ``ALGOS`` (and registers
+  the delayed env ids of :mod:`sb3_dfbt.zoo.envs`);
+- ``rl_zoo3.hyperparams_opt``: :func:`register_samplers` adds the Optuna samplers;
+- ``rl_zoo3.exp_manager``: :func:`patch_experiment_manager` lets the ``dfbt_sac`` sampler
+  know the env's largest delay, the upper end of ``n_steps``.
+
+Where the hook is not installed (a source tree on ``PYTHONPATH``), call
+:func:`register` before rl-zoo3 parses its arguments.
+"""
+
+from __future__ import annotations
+
+import functools
+from types import ModuleType
+
+ALGO_NAMES = ("dfbt_sac", "bpql")
+
+
+def register_algos(utils: ModuleType) -> None:
+    from sb3_dfbt.bpql import BPQL
+    from sb3_dfbt.dfbt_sac import DFBTSAC
+    from sb3_dfbt.zoo.envs import register_delayed_envs
+
+    utils.ALGOS.setdefault("dfbt_sac", DFBTSAC)
+    utils.ALGOS.setdefault("bpql", BPQL)
+    register_delayed_envs()
+
+
+def register_samplers(hyperparams_opt: ModuleType) -> None:
+    from sb3_dfbt.zoo.samplers import convert_dfbt_sac_params, sample_dfbt_sac_params
+
+    hyperparams_opt.HYPERPARAMS_SAMPLER.setdefault("dfbt_sac", sample_dfbt_sac_params)
+    hyperparams_opt.HYPERPARAMS_CONVERTER.setdefault("dfbt_sac", convert_dfbt_sac_params)
+    # BPQL tunes what SAC tunes.
+    hyperparams_opt.HYPERPARAMS_SAMPLER.setdefault("bpql", hyperparams_opt.sample_sac_params)
+    hyperparams_opt.HYPERPARAMS_CONVERTER.setdefault("bpql", hyperparams_opt.convert_offpolicy_params)
+
+
+def patch_experiment_manager(exp_manager: ModuleType) -> None:
+    """Record min(Δ, 16) on each ``dfbt_sac`` trial before rl-zoo3 samples it (samplers see no env)."""
+    from sb3_dfbt.zoo.envs import max_delay
+    from sb3_dfbt.zoo.samplers import MAX_N_STEPS_ATTR, N_STEPS_CAP
+
+    manager = exp_manager.ExperimentManager
+    objective = manager.objective
+    if getattr(objective, "_sb3_dfbt", False):
+        return
+
+    @functools.wraps(objective)
+    def objective_with_delay(self, trial):
+        if self.algo == "dfbt_sac":
+            delay = max_delay(self.env_name.gym_id)
+            trial.set_user_attr(MAX_N_STEPS_ATTR, min(delay or N_STEPS_CAP, N_STEPS_CAP))
+        return objective(self, trial)
+
+    objective_with_delay._sb3_dfbt = True
+    manager.objective = objective_with_delay
+
+
+def register() -> None:
+    """Do what the start-up hook does, by hand (imports rl-zoo3)."""
+    import rl_zoo3.exp_manager
+    import rl_zoo3.hyperparams_opt
+    import rl_zoo3.utils
+
+    register_algos(rl_zoo3.utils)
+    register_samplers(rl_zoo3.hyperparams_opt)
+    patch_experiment_manager(rl_zoo3.exp_manager)

@@ -1,0 +1,85 @@
+"""Delayed versions of Gymnasium tasks under their own env ids, so each setting has its own key.
+
+``Pendulum-Delay8-v1`` is ``DelayedObservation(gym.make("Pendulum-v1"), 8)`` and
+``HalfCheetah-DelayU1to32-v5`` is ``DelayedObservation(gym.make("HalfCheetah-v5"), (1, 32))``
+(ordered arrival; pass ``arrival="independent"`` as an env kwarg for the paper's protocol).
+rl-zoo3 keys its hyperparameters, logs and saved models by env id, so these ids are what
+``hyperparams/*.yml`` use. They are registered when ``sb3_dfbt`` is imported.
+
+Example:
+    >>> import gymnasium as gym
+    >>> import sb3_dfbt
+    >>> env = gym.make("Pendulum-Delay8-v1")
+    >>> env.observation_space["actions"].shape
+    (8, 1)
+    >>> base_env_id(gym.make("Pendulum-DelayU1to8-v1", arrival="independent"))
+    'Pendulum-v1'
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import gymnasium as gym
+
+BASE_ENVS = ("Pendulum-v1", "HalfCheetah-v5", "Hopper-v5", "Walker2d-v5")
+CONSTANT_DELAYS = (4, 8, 16, 32, 64, 128)
+RANGE_HIGHS = (8, 32, 128)  # U(1, K), the paper's stochastic settings
+
+
+def delayed_env_id(base_id: str, delay: int | tuple[int, int]) -> str:
+    """``delayed_env_id("HalfCheetah-v5", 32) == "HalfCheetah-Delay32-v5"``; a range gives ``DelayU1to32``."""
+    name, sep, version = base_id.rpartition("-v")
+    if not sep or not version.isdigit():
+        raise ValueError(f"{base_id!r} has no '-v<N>' version suffix; delayed ids are built as <name>-Delay<Δ>-v<N>")
+    tag = f"Delay{delay}" if isinstance(delay, int) else f"DelayU{delay[0]}to{delay[1]}"
+    return f"{name}-{tag}-v{version}"
+
+
+def make_delayed_env(base_id: str, delay: int | tuple[int, int] | list[int], arrival: str = "ordered", flatten: bool = False,
+                     privileged_info: bool = False, **base_kwargs: Any) -> gym.Env:
+    """The env behind a delayed id: the base task (with its time limit) inside ``DelayedObservation``.
+
+    ``flatten=True`` gives the flat augmented state of A-SAC; other keyword arguments go to the base env.
+    """
+    from sb3_dfbt.wrappers import DelayedObservation
+
+    if isinstance(delay, list):
+        delay = tuple(delay)
+    return DelayedObservation(gym.make(base_id, **base_kwargs), delay, arrival=arrival, flatten=flatten,
+                              privileged_info=privileged_info)
+
+
+def register_delayed_envs() -> list[str]:
+    """Register every delayed id (idempotent); returns the ids."""
+    ids = []
+    for base_id in BASE_ENVS:
+        for delay in [*CONSTANT_DELAYS, *((1, k) for k in RANGE_HIGHS)]:
+            env_id = delayed_env_id(base_id, delay)
+            if env_id not in gym.registry:
+                gym.register(env_id, entry_point=make_delayed_env, kwargs={"base_id": base_id, "delay": delay})
+            ids.append(env_id)
+    return ids
+
+
+def max_delay(env_id: str) -> int | None:
+    """The largest delay H of a registered delayed id, or None for any other env."""
+    from sb3_dfbt.wrappers.delay import parse_delay
+
+    try:
+        delay = gym.spec(env_id).kwargs.get("delay")
+    except gym.error.Error:
+        return None
+    return None if delay is None else parse_delay(delay)[1]
+
+
+def base_env_id(env: gym.Env) -> str | None:
+    """The id of the task under the delay: ``Pendulum-v1`` for ``Pendulum-Delay8-v1`` or any env made from it.
+
+    ``gym.make`` stamps the outer (delayed) spec on the innermost env, so the base id is read
+    from the spec's arguments when it is one of ours.
+    """
+    spec = env.unwrapped.spec
+    if spec is None:
+        return None
+    return spec.kwargs.get("base_id", spec.id) if spec.entry_point in (make_delayed_env, f"{__name__}:make_delayed_env") else spec.id

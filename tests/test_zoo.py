@@ -1,0 +1,224 @@
+"""rl-zoo3 and Optuna: the start-up hook, delayed env ids, configs, samplers and the README's zoo commands."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import yaml
+
+from sb3_dfbt import DelayedObservation
+from sb3_dfbt.zoo.envs import BASE_ENVS, base_env_id, delayed_env_id, max_delay, register_delayed_envs
+
+ROOT = Path(__file__).resolve().parents[1]
+HYPERPARAMS = ROOT / "hyperparams"
+
+
+def python(code: str, env: dict | None = None, cwd: Path | None = None) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, cwd=cwd, timeout=120)
+
+
+def zoo(args: list[str], cwd: Path, check: bool = True) -> subprocess.CompletedProcess:
+    """``python -m rl_zoo3.<args>``, as a user types it, in ``cwd``."""
+    result = subprocess.run([sys.executable, "-m", *args], capture_output=True, text=True, cwd=cwd, timeout=300)
+    if check and result.returncode != 0:
+        raise AssertionError(f"{' '.join(args)} failed:\n{result.stdout[-3000:]}\n{result.stderr[-3000:]}")
+    return result
+
+
+# --- the start-up hook ------------------------------------------------------------------------
+
+
+def test_interpreter_start_and_import_do_not_load_torch():
+    out = python(
+        "import sys; assert any(type(f).__name__ == 'ZooFinder' for f in sys.meta_path), sys.meta_path; "
+        "assert 'sb3_dfbt' not in sys.modules; import sb3_dfbt; "
+        "assert 'torch' not in sys.modules and 'rl_zoo3' not in sys.modules; print('ok')"
+    )
+    assert out.returncode == 0 and out.stdout.strip() == "ok", out.stderr
+
+
+def test_importing_rl_zoo3_registers_algorithms_samplers_and_envs():
+    out = python(
+        "from rl_zoo3.utils import ALGOS; from rl_zoo3.hyperparams_opt import HYPERPARAMS_SAMPLER, HYPERPARAMS_CONVERTER; "
+        "import gymnasium as gym; from sb3_dfbt import DFBTSAC, BPQL; "
+        "assert ALGOS['dfbt_sac'] is DFBTSAC and ALGOS['bpql'] is BPQL; "
+        "assert {'dfbt_sac', 'bpql'} <= set(HYPERPARAMS_SAMPLER) and {'dfbt_sac', 'bpql'} <= set(HYPERPARAMS_CONVERTER); "
+        "assert 'HalfCheetah-Delay32-v5' in gym.registry; print('ok')"
+    )
+    assert out.returncode == 0 and out.stdout.strip() == "ok", out.stderr
+
+
+def test_hook_can_be_switched_off():
+    out = python("from rl_zoo3.utils import ALGOS; print('dfbt_sac' in ALGOS)", env={**os.environ, "SB3_DFBT_ZOO": "0"})
+    assert out.returncode == 0 and out.stdout.strip() == "False", out.stderr
+
+
+def test_hook_is_harmless_where_rl_zoo3_is_absent(tmp_path):
+    import _sb3_dfbt_zoo
+
+    finder = _sb3_dfbt_zoo.ZooFinder()
+    assert finder.find_spec("rl_zoo3.utils", [str(tmp_path)]) is None  # nothing there: the normal ImportError follows
+    assert finder.find_spec("json") is None  # other modules are never touched
+
+
+def test_a_failing_registration_warns_instead_of_breaking_rl_zoo3(tmp_path):
+    # A fake rl_zoo3.utils without ALGOS: registration fails, the import itself must still work.
+    pkg = tmp_path / "rl_zoo3"
+    pkg.mkdir()
+    (pkg / "__init__.py").write_text("")
+    (pkg / "utils.py").write_text("VALUE = 1\n")
+    out = python("import warnings; warnings.simplefilter('always'); import rl_zoo3.utils as u; print(u.VALUE)", cwd=tmp_path)
+    assert out.returncode == 0 and out.stdout.strip() == "1", out.stderr
+    assert "sb3-dfbt could not register" in out.stderr
+
+
+# --- delayed env ids --------------------------------------------------------------------------
+
+
+def test_delayed_env_ids_build_the_delay_wrapper():
+    ids = register_delayed_envs()
+    assert len(ids) == len(set(ids)) == len(BASE_ENVS) * 9
+    inner = gym.make("Pendulum-DelayU1to8-v1", arrival="independent")
+    while not isinstance(inner, DelayedObservation):
+        inner = inner.env
+    assert (inner.delay_low, inner.delay_high, inner.arrival) == (1, 8, "independent")
+    assert base_env_id(inner) == "Pendulum-v1" and base_env_id(gym.make("Hopper-v5")) == "Hopper-v5"
+    assert max_delay("Pendulum-DelayU1to8-v1") == 8 and max_delay("Hopper-Delay128-v5") == 128
+    assert max_delay("Pendulum-v1") is None and max_delay("NoSuchEnv-v0") is None
+    flat = gym.make("Pendulum-Delay8-v1", flatten=True)
+    assert flat.observation_space.shape == (3 + 8 * 1 + 8 + 8 + 1,)
+    obs, _ = flat.reset(seed=0)
+    assert flat.observation_space.contains(obs)
+
+
+def test_delayed_env_id_needs_a_version():
+    assert delayed_env_id("HalfCheetah-v5", (1, 32)) == "HalfCheetah-DelayU1to32-v5"
+    with pytest.raises(ValueError, match="version suffix"):
+        delayed_env_id("MyEnv", 8)
+
+
+# --- provided hyperparameters -----------------------------------------------------------------
+
+
+def load_config(algo: str) -> dict:
+    return {k: v for k, v in yaml.safe_load((HYPERPARAMS / f"{algo}.yml").read_text()).items() if k in gym.registry}
+
+
+@pytest.mark.parametrize("algo", ["dfbt_sac", "bpql", "sac"])
+def test_configs_cover_the_papers_settings(algo):
+    config = load_config(algo)
+    for base in BASE_ENVS:
+        for delay in (8, 32, 128, (1, 8), (1, 32), (1, 128)):
+            assert delayed_env_id(base, delay) in config, (algo, base, delay)
+    for env_id, params in config.items():
+        assert params["policy"] == "MlpPolicy"
+        if algo in ("sac", "bpql"):
+            assert params["env_kwargs"] == {"flatten": True}
+        if algo == "dfbt_sac":
+            assert params["n_steps"] == 8
+            (wrapper,) = params["env_wrapper"]
+            belief = wrapper["sb3_dfbt.BeliefObservation"]["belief"]
+            base = gym.spec(env_id).kwargs["base_id"]
+            assert belief == f"beliefs/{base}-dfbt-h{max_delay(env_id)}.pt"
+
+
+def test_missing_belief_checkpoint_prints_the_pretrain_commands(tmp_path):
+    result = zoo(["rl_zoo3.train", "--algo", "dfbt_sac", "--env", "Pendulum-Delay8-v1", "--conf-file", str(HYPERPARAMS / "dfbt_sac.yml"), "-n", "10"],
+                 tmp_path, check=False)
+    assert result.returncode != 0
+    assert "sb3-dfbt collect --env Pendulum-v1 --kind mixed" in result.stderr
+    assert "sb3-dfbt pretrain --dataset sb3-dfbt/pendulum-mixed-v0 --model dfbt --horizon 8 --out beliefs/Pendulum-v1-dfbt-h8.pt" in result.stderr
+
+
+# --- Optuna -----------------------------------------------------------------------------------
+
+
+def test_dfbt_sac_sampler_keeps_n_steps_within_the_delay():
+    import optuna
+
+    from sb3_dfbt.zoo.samplers import MAX_N_STEPS_ATTR, convert_dfbt_sac_params, sample_dfbt_sac_params
+
+    optuna.logging.set_verbosity(optuna.logging.WARNING)
+    study = optuna.create_study(sampler=optuna.samplers.RandomSampler(seed=0))
+    seen = set()
+    for _ in range(40):
+        trial = study.ask()
+        trial.set_user_attr(MAX_N_STEPS_ATTR, 4)
+        params = sample_dfbt_sac_params(trial, 1, 1, {"using_her_replay_buffer": False, "her_kwargs": {}})
+        seen.add(params["n_steps"])
+        assert {"gamma", "batch_size", "learning_rate", "tau", "policy_kwargs"} <= set(params)
+        study.tell(trial, 0.0)
+    assert seen == {1, 2, 3, 4}
+    converted = convert_dfbt_sac_params(study.trials[0].params)
+    assert converted["n_steps"] == study.trials[0].params["n_steps"] and "one_minus_gamma" not in converted
+
+
+# --- the README's zoo commands, on a tiny budget ----------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def zoo_dir(tmp_path_factory):
+    """A working folder with the belief checkpoint the Pendulum Δ8 config names."""
+    from sb3_dfbt.belief import DFBT
+    from sb3_dfbt.belief.checkpoint import save_belief
+
+    folder = tmp_path_factory.mktemp("zoo")
+    save_belief(DFBT(3, 1, horizon=8, d_model=16, n_layers=1, n_heads=2), folder / "beliefs" / "Pendulum-v1-dfbt-h8.pt")
+    return folder
+
+
+TINY = ["-n", "300", "--hyperparams", "learning_starts:100", "--eval-freq", "-1", "--seed", "0"]
+
+
+def test_zoo_train_and_enjoy_dfbt_sac(zoo_dir):
+    conf = str(HYPERPARAMS / "dfbt_sac.yml")
+    zoo(["rl_zoo3.train", "--algo", "dfbt_sac", "--env", "Pendulum-Delay8-v1", "--conf-file", conf, *TINY], zoo_dir)
+    run = zoo_dir / "logs" / "dfbt_sac" / "Pendulum-Delay8-v1_1"
+    assert (run / "Pendulum-Delay8-v1.zip").is_file()
+    assert "sb3_dfbt.BeliefObservation" in (run / "Pendulum-Delay8-v1" / "config.yml").read_text()  # what enjoy rebuilds
+
+    from sb3_dfbt import DFBTSAC
+
+    model = DFBTSAC.load(run / "Pendulum-Delay8-v1.zip")
+    assert model.n_steps == 8 and model.num_timesteps == 300
+    assert np.isfinite(model.replay_buffer.rewards[: model.replay_buffer.size()]).all()
+
+    result = zoo(["rl_zoo3.enjoy", "--algo", "dfbt_sac", "--env", "Pendulum-Delay8-v1", "-f", "logs/", "--no-render", "-n", "250"], zoo_dir)
+    assert "Episode Reward" in result.stdout
+
+
+@pytest.mark.parametrize("algo", ["bpql", "sac"])
+def test_zoo_train_baselines(zoo_dir, algo):
+    zoo(["rl_zoo3.train", "--algo", algo, "--env", "Pendulum-Delay8-v1", "--conf-file", str(HYPERPARAMS / f"{algo}.yml"), *TINY], zoo_dir)
+    assert (zoo_dir / "logs" / algo / "Pendulum-Delay8-v1_1" / "Pendulum-Delay8-v1.zip").is_file()
+
+
+def test_zoo_optimize_shares_a_study_through_a_storage_file(zoo_dir):
+    import optuna
+
+    storage = zoo_dir / "dfbt_sac_study.log"
+    args = ["rl_zoo3.train", "--algo", "dfbt_sac", "--env", "Pendulum-Delay8-v1", "--conf-file", str(HYPERPARAMS / "dfbt_sac.yml"),
+            "-n", "300", "--hyperparams", "learning_starts:100", "-optimize", "--n-trials", "1", "--n-jobs", "1", "--n-startup-trials", "1",
+            "--n-evaluations", "1", "--eval-episodes", "1", "--pruner", "none", "--storage", str(storage), "--study-name", "dfbt-pendulum", "--no-optim-plots"]
+    # Two processes, one trial each, one study: what several machines sharing the file do.
+    zoo(args, zoo_dir)
+    zoo(args, zoo_dir)
+    study = optuna.load_study(study_name="dfbt-pendulum", storage=optuna.storages.JournalStorage(optuna.storages.journal.JournalFileBackend(str(storage))))
+    done = [t for t in study.trials if t.state == optuna.trial.TrialState.COMPLETE]
+    assert len(done) == 2, [t.state for t in study.trials]
+    assert all(1 <= t.params["n_steps"] <= 8 and t.user_attrs["sb3_dfbt_max_n_steps"] == 8 for t in done)
+
+
+def test_bpql_explains_what_to_do_with_a_dict_vecenv():
+    from stable_baselines3.common.vec_env import DummyVecEnv
+
+    from sb3_dfbt import BPQL
+
+    with pytest.raises(ValueError, match="flatten: true"):
+        BPQL("MlpPolicy", DummyVecEnv([lambda: DelayedObservation(gym.make("Pendulum-v1"), 4)]))
