@@ -27,7 +27,6 @@ import io
 import json
 import os
 import sys
-import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 
@@ -37,10 +36,11 @@ HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
 from belief_accuracy import ensure_dataset, machine, slug  # noqa: E402
 
+from sb3_dfbt.evaluation.methods import METHODS as ALL_METHODS  # noqa: E402
 from sb3_dfbt.io import write_text_atomic  # noqa: E402
 
 RESULTS = HERE / "results"
-METHODS = ["DFBT-SAC", "DFBT-SAC(1)", "A-SAC", "BPQL", "SAC on recursive belief"]
+METHODS = [m for m in ALL_METHODS if m != "SAC (no delay)"]
 
 
 def parse_delay_arg(text: str) -> int | tuple[int, int]:
@@ -59,67 +59,16 @@ def delay_label(delay: int | tuple[int, int] | None) -> str:
     return "none" if delay is None else str(delay) if isinstance(delay, int) else f"U({delay[0]},{delay[1]})"
 
 
-def make_env(env_id: str, method: str, delay, beliefs: dict[str, str], arrival: str = "ordered"):
-    import gymnasium as gym
-
-    from sb3_dfbt import BeliefObservation, DelayedObservation
-
-    base = gym.make(env_id)
-    if method == "SAC (no delay)":
-        return base
-    if method == "A-SAC":
-        return DelayedObservation(base, delay, arrival=arrival, flatten=True)
-    if method == "BPQL":
-        return DelayedObservation(base, delay, arrival=arrival)
-    belief = beliefs["recursive"] if method == "SAC on recursive belief" else beliefs["dfbt"]
-    return BeliefObservation(DelayedObservation(base, delay, arrival=arrival), belief, device="cpu")
-
-
-def make_model(method: str, env, seed: int):
-    from stable_baselines3 import SAC
-
-    from sb3_dfbt import BPQL, DFBTSAC
-
-    if method.startswith("DFBT-SAC"):
-        return DFBTSAC("MlpPolicy", env, n_steps=1 if method.endswith("(1)") else 8, seed=seed)
-    if method == "BPQL":
-        return BPQL("MlpPolicy", env, seed=seed)
-    return SAC("MlpPolicy", env, seed=seed)
-
-
 def run_one(env_id: str, method: str, delay, seed: int, steps: int, eval_every: int, episodes: int, beliefs: dict[str, str],
             arrival: str, cache: Path):
     """Train one agent with a learning curve; save and return its final evaluation (runs in a worker)."""
     import torch
-    from stable_baselines3.common.callbacks import BaseCallback
 
-    from sb3_dfbt.evaluation import EVAL_SEED_OFFSET, evaluate_returns
+    from sb3_dfbt.evaluation.methods import train_and_evaluate
 
     torch.set_num_threads(1)
-    model = make_model(method, make_env(env_id, method, delay, beliefs, arrival), seed)
-    eval_env = make_env(env_id, method, delay, beliefs, arrival)
-    curve: list[tuple[int, float]] = []
-    train_seconds = [0.0]
-
-    class Curve(BaseCallback):
-        def _on_training_start(self) -> None:
-            self.start = time.perf_counter()
-
-        def _on_step(self) -> bool:
-            if self.num_timesteps % eval_every == 0 and self.num_timesteps < steps:
-                train_seconds[0] += time.perf_counter() - self.start
-                curve.append((self.num_timesteps, float(np.mean(evaluate_returns(model, eval_env, 3, EVAL_SEED_OFFSET + 500)))))
-                self.start = time.perf_counter()
-            return True
-
-        def _on_training_end(self) -> None:
-            train_seconds[0] += time.perf_counter() - self.start
-
-    model.learn(steps, callback=Curve())
-    returns = evaluate_returns(model, eval_env, episodes, EVAL_SEED_OFFSET)
-    curve.append((steps, float(np.mean(returns))))
-    result = dict(env_id=env_id, method=method, delay=delay_label(delay), seed=seed, steps=steps, arrival=arrival, returns=returns,
-                  curve=curve, seconds_per_step=train_seconds[0] / steps, beliefs=beliefs)
+    result = train_and_evaluate(env_id, method, delay, seed, steps, beliefs=beliefs, arrival=arrival, eval_every=eval_every, episodes=episodes)
+    result.update(delay=delay_label(delay), beliefs=beliefs)
     write_text_atomic(cache, json.dumps(result, indent=1))
     return result
 

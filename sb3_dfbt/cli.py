@@ -167,9 +167,13 @@ def _evaluate(args: argparse.Namespace) -> int:
 
 
 def _demo(args: argparse.Namespace) -> int:
-    from sb3_dfbt.demo import run_demo
+    from sb3_dfbt.demo import DemoBudget, run_demo
 
-    run_demo(env_id=args.env, episodes=args.episodes, train_steps=args.train_steps, seed=args.seed)
+    budget = DemoBudget(agent_steps=args.steps, pretrain_seconds=args.pretrain_seconds, episodes=args.episodes)
+    if args.quick:
+        budget = DemoBudget(random_steps=1_000, sac_data_steps=1_000, policy_steps=600, pretrain_seconds=5, agent_steps=600,
+                            eval_every=300, episodes=2, sac_kwargs=dict(learning_starts=200))
+    run_demo(env_id=args.env, delay=args.delay, out=args.out, seed=args.seed, jobs=args.jobs, budget=budget, progress=not args.no_progress)
     return 0
 
 
@@ -236,11 +240,19 @@ def build_parser() -> argparse.ArgumentParser:
     ev2.add_argument("--references", type=Path, help="references JSON (R_random, R_sac) for the normalised return")
     ev2.set_defaults(func=_evaluate)
 
-    demo = sub.add_parser("demo", help="delayed rollouts on Pendulum-v1 and a short A-SAC run, with a summary table")
+    demo = sub.add_parser(
+        "demo", help="the whole pipeline on delayed Pendulum-v1: collect, pretrain DFBT, train DFBT-SAC, BPQL, A-SAC and SAC, compare"
+    )
     demo.add_argument("--env", default="Pendulum-v1", help="Gymnasium env id (Box spaces)")
-    demo.add_argument("--episodes", type=int, default=5, help="evaluation episodes per setting")
-    demo.add_argument("--train-steps", type=int, default=10_000, help="A-SAC training steps (0 skips training)")
+    demo.add_argument("--delay", type=int, default=8, help="constant delay Δ")
+    demo.add_argument("--steps", type=int, default=10_000, help="env steps per agent")
+    demo.add_argument("--pretrain-seconds", type=float, default=60.0, help="DFBT pretraining budget")
+    demo.add_argument("--episodes", type=int, default=10, help="final evaluation episodes per agent")
+    demo.add_argument("--jobs", type=int, default=2, help="agents trained at once (one thread each)")
+    demo.add_argument("--out", type=Path, default=Path("demo_results"), help="folder for data, belief, agents, table and plots")
     demo.add_argument("--seed", type=int, default=0)
+    demo.add_argument("--quick", action="store_true", help="a 1-minute smoke run with tiny budgets (the numbers mean nothing)")
+    demo.add_argument("--no-progress", action="store_true")
     demo.set_defaults(func=_demo)
     return parser
 

@@ -1,121 +1,237 @@
-"""``sb3-dfbt demo``: delayed rollouts and a short A-SAC run, summarised in one table.
+"""``sb3-dfbt demo``: the whole pipeline on one small task, in minutes on a laptop CPU.
 
-This is the foundation's demo: it exercises :class:`DelayedObservation` end to end (constant
-and stochastic delays, both arrival modes, delivery bookkeeping) and trains plain SB3 SAC on
-the flattened augmented state (A-SAC). Later stages of the pipeline (belief pretraining,
-DFBT-SAC) extend it.
+1. collect an offline dataset of the task (random actions, a short SAC run's replay, that
+   policy's rollouts), written as a Minari dataset;
+2. pretrain DFBT on it for the delay's horizon and score its forecasts per horizon;
+3. train DFBT-SAC, BPQL and A-SAC in the delayed env, and delay-free SAC for the reference,
+   with the same SAC settings, budget and seed, several at once (one thread each);
+4. evaluate each on held-out seeds in the delayed env and print the normalised returns;
+   the table (``demo.md``, ``demo.csv``) and the plots (``demo.png``) go to ``--out``.
+
+The default, delayed Pendulum-v1 at Δ = 8 with 10k steps per agent, is where
+``benchmarks/delayed_control.py`` shows the gap a belief closes (A-SAC ≈ 0.25 of delay-free
+SAC, DFBT-SAC ≈ 0.9) at a budget that fits 10 minutes on 2 cores.
 """
 
 from __future__ import annotations
 
+import csv
+import datetime as dt
+import functools
+import io
+import multiprocessing as mp
+import os
 import time
-from collections.abc import Callable
-from dataclasses import dataclass
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
 
-import gymnasium as gym
 import numpy as np
 
-from sb3_dfbt.evaluation import EVAL_SEED_OFFSET
-from sb3_dfbt.wrappers import DelayedObservation
+from sb3_dfbt.io import save_figure_atomic, write_text_atomic
 
-SETTINGS: list[tuple[str, int | tuple[int, int], str]] = [
-    ("Δ=4", 4, "ordered"),
-    ("Δ=8", 8, "ordered"),
-    ("U(1,8) ordered", (1, 8), "ordered"),
-    ("U(1,8) independent", (1, 8), "independent"),
-]
+DEMO_METHODS = ("DFBT-SAC", "BPQL", "A-SAC", "SAC (no delay)")
 
 
 @dataclass
-class RolloutSummary:
-    setting: str
-    policy: str
-    episodes: int
-    mean_return: float
-    std_return: float
-    mean_delay: float
-    max_delay: int
-    regressions: int
-    pending_at_end: float
+class DemoBudget:
+    """Sizes of each stage; the defaults fit 10 minutes on 2 cores for Pendulum-v1."""
+
+    random_steps: int = 5_000
+    sac_data_steps: int = 5_000
+    policy_steps: int = 5_000
+    pretrain_seconds: float = 60.0
+    agent_steps: int = 10_000
+    eval_every: int = 2_000
+    episodes: int = 10
+    sac_kwargs: dict[str, Any] = field(default_factory=dict)
 
 
-def rollout(
-    env: DelayedObservation, policy: Callable[[object], np.ndarray], episodes: int, seed: int, setting: str, name: str
-) -> RolloutSummary:
-    """Run ``episodes`` episodes with ``policy(obs) -> action`` and summarise returns and delays.
+@dataclass
+class DemoRow:
+    method: str
+    returns: list[float]
+    normalized: float
+    seconds_per_step: float
+    curve: list[tuple[int, float]]
 
-    Also checks the delivery bookkeeping: every state of an episode arrives or is pending, once.
-    """
-    returns, delays, pending, regressions = [], [], [], 0
-    for ep in range(episodes):
-        obs, info = env.reset(seed=seed + ep)
-        env.action_space.seed(seed + ep)
-        delivered = list(info["arrived_indices"])
-        last_index, total, steps, done = info["observed_index"], 0.0, 0, False
-        while not done:
-            obs, reward, terminated, truncated, info = env.step(policy(obs))
-            total, steps, done = total + float(reward), steps + 1, terminated or truncated
-            delays.append(info["delay"])
-            regressions += int(info["observed_index"] < last_index)
-            last_index = info["observed_index"]
-            delivered.extend(info["arrived_indices"])
-        delivered.extend(info["pending_indices"])
-        if sorted(delivered) != list(range(steps + 1)):
-            raise AssertionError(f"{setting}: a state was lost or delivered twice in episode {ep}")
-        pending.append(len(info["pending_indices"]))
-        returns.append(total)
-    return RolloutSummary(
-        setting=setting,
-        policy=name,
-        episodes=episodes,
-        mean_return=float(np.mean(returns)),
-        std_return=float(np.std(returns)),
-        mean_delay=float(np.mean(delays)),
-        max_delay=int(np.max(delays)),
-        regressions=regressions,
-        pending_at_end=float(np.mean(pending)),
-    )
+    @property
+    def mean(self) -> float:
+        return float(np.mean(self.returns))
+
+
+def _report(queue, n: int) -> None:
+    queue.put(n)
+
+
+def _train_worker(job: dict[str, Any], queue) -> dict[str, Any]:
+    import torch
+
+    from sb3_dfbt.evaluation.methods import train_and_evaluate
+
+    torch.set_num_threads(1)
+    return train_and_evaluate(**job, on_steps=functools.partial(_report, queue))
 
 
 def run_demo(
-    env_id: str = "Pendulum-v1", episodes: int = 5, train_steps: int = 10_000, seed: int = 0
-) -> list[RolloutSummary]:
-    """Random rollouts under four delay settings, then A-SAC at Δ=4 for ``train_steps`` steps."""
+    env_id: str = "Pendulum-v1",
+    delay: int = 8,
+    out: str | os.PathLike = "demo_results",
+    seed: int = 0,
+    jobs: int = 2,
+    budget: DemoBudget | None = None,
+    progress: bool = True,
+) -> list[DemoRow]:
+    """Run the pipeline; return one row per method (``DEMO_METHODS``) and write table and plots to ``out``."""
+    import torch
     from rich.console import Console
     from rich.table import Table
 
+    from sb3_dfbt.belief import make_belief, train_belief
+    from sb3_dfbt.belief.evaluate import horizon_errors
+    from sb3_dfbt.cli import dataset_name
+    from sb3_dfbt.data import NormStats, WindowDataset, collect_mixed, split_episodes, write_minari_dataset
+    from sb3_dfbt.evaluation import normalized_return, random_returns
+
+    budget = budget or DemoBudget()
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
     console = Console(width=None if Console().is_terminal else 120)
-    rows: list[RolloutSummary] = []
-    for setting, delay, arrival in SETTINGS:
-        env = DelayedObservation(gym.make(env_id), delay, arrival=arrival)
-        rows.append(rollout(env, lambda _obs, e=env: e.action_space.sample(), episodes, seed + EVAL_SEED_OFFSET, setting, "uniform random"))
+    started = time.perf_counter()
+    stage_seconds: dict[str, float] = {}
 
-    if train_steps > 0:
-        from stable_baselines3 import SAC
+    console.rule(f"[1/4] offline data: {env_id}")
+    t0 = time.perf_counter()
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # SAC's small networks gain nothing from more, and lose much when a core is busy
+    mixed = collect_mixed(env_id, budget.random_steps, budget.sac_data_steps, budget.policy_steps, seed=seed, progress=progress)
+    torch.set_num_threads(threads)
+    dataset_id = dataset_name(env_id, "mixed")
+    write_minari_dataset(dataset_id, mixed.mixed, env_id, root=out / "datasets", algorithm_name="sb3-dfbt demo", overwrite=True)
+    episodes = mixed.mixed
+    stage_seconds["collect"] = time.perf_counter() - t0
+    console.print(f"{dataset_id}: {len(episodes)} episodes, {sum(len(e) for e in episodes)} steps -> {out / 'datasets'}")
 
-        train_env = DelayedObservation(gym.make(env_id), 4, flatten=True)
-        console.print(f"Training A-SAC (SAC on the flattened augmented state) on {env_id}, Δ=4, {train_steps} steps")
-        start = time.perf_counter()
-        model = SAC("MlpPolicy", train_env, seed=seed, learning_starts=min(1000, train_steps // 2), verbose=0)
-        model.learn(train_steps, progress_bar=True)
-        elapsed = time.perf_counter() - start
-        eval_env = DelayedObservation(gym.make(env_id), 4, flatten=True)
-        policy = lambda obs: model.predict(obs, deterministic=True)[0]  # noqa: E731
-        rows.append(rollout(eval_env, policy, episodes, seed + EVAL_SEED_OFFSET, "Δ=4", f"A-SAC {train_steps} steps"))
-        console.print(f"A-SAC trained in {elapsed:.0f} s ({train_steps / elapsed:.0f} steps/s)")
+    console.rule(f"[2/4] pretrain DFBT, horizon {delay}")
+    t0 = time.perf_counter()
+    torch.manual_seed(seed)
+    train_eps, val_eps = split_episodes(episodes, 0.1, seed)
+    belief = make_belief("dfbt", episodes[0].observations.shape[1], episodes[0].actions.shape[1], delay, NormStats.from_episodes(train_eps))
+    checkpoint = out / f"dfbt-h{delay}.pt"
+    val = WindowDataset(val_eps, delay)
+    train_belief(belief, WindowDataset(train_eps, delay), val, max_updates=None, time_budget_s=budget.pretrain_seconds, seed=seed,
+                 checkpoint_path=checkpoint, progress=progress, metadata=dict(dataset=dataset_id, env_id=env_id))
+    horizons = sorted({1, max(1, delay // 2), delay})
+    errors = horizon_errors(belief, val, horizons, n_windows=1024, seed=seed)
+    guess = horizon_errors(None, val, horizons, n_windows=1024, seed=seed)
+    stage_seconds["pretrain"] = time.perf_counter() - t0
+    console.print("forecast L1 by horizon (DFBT vs 'the state does not change'): "
+                  + ", ".join(f"h{h}: {errors[h]['l1']:.3f} vs {guess[h]['l1']:.3f}" for h in horizons))
 
-    table = Table(title=f"Delayed {env_id}: {episodes} evaluation episodes per row (seeds {seed + EVAL_SEED_OFFSET}+)")
-    for column in ("setting", "policy", "return", "mean d_t", "max d_t", "index regressions", "pending at end"):
-        table.add_column(column, justify="left" if column in ("setting", "policy") else "right")
+    console.rule(f"[3/4] train {', '.join(DEMO_METHODS)}: Δ = {delay}, {budget.agent_steps} steps each")
+    t0 = time.perf_counter()
+    (out / "agents").mkdir(exist_ok=True)
+    job_list = [
+        dict(env_id=env_id, method=m, delay=delay, seed=seed, steps=budget.agent_steps, beliefs={"dfbt": str(checkpoint)},
+             eval_every=budget.eval_every, episodes=budget.episodes, sac_kwargs=budget.sac_kwargs,
+             save_path=str(out / "agents" / m.replace(" ", "_").replace("(", "").replace(")", "")))
+        for m in DEMO_METHODS
+    ]
+    results = _train_all(job_list, jobs, progress)
+    stage_seconds["agents"] = time.perf_counter() - t0
+
+    console.rule("[4/4] evaluate")
+    r_random = float(np.mean(random_returns(env_id, budget.episodes)))
+    r_sac = float(np.mean(results["SAC (no delay)"]["returns"]))
+    rows = [DemoRow(m, results[m]["returns"], normalized_return(float(np.mean(results[m]["returns"])), r_random, r_sac),
+                    results[m]["seconds_per_step"], results[m]["curve"]) for m in DEMO_METHODS]
+    total = time.perf_counter() - started
+
+    table = Table(title=f"{env_id}, Δ = {delay}: {budget.agent_steps} steps per agent, {budget.episodes} evaluation episodes (seeds 10000+)")
+    for column in ("method", "return", "normalised", "ms / step"):
+        table.add_column(column, justify="left" if column == "method" else "right")
     for r in rows:
-        table.add_row(
-            r.setting,
-            r.policy,
-            f"{r.mean_return:.1f} ± {r.std_return:.1f}",
-            f"{r.mean_delay:.2f}",
-            str(r.max_delay),
-            str(r.regressions),
-            f"{r.pending_at_end:.1f}",
-        )
+        table.add_row(r.method, f"{r.mean:.1f} ± {np.std(r.returns):.1f}", f"{r.normalized:.2f}", f"{1e3 * r.seconds_per_step:.1f}")
     console.print(table)
+    console.print(f"normalised = (R − R_random) / (R_sac − R_random), R_random = {r_random:.1f} (uniform actions), "
+                  f"R_sac = {r_sac:.1f} (delay-free SAC, same budget and seed)")
+    timing = ", ".join(f"{k} {v:.0f} s" for k, v in stage_seconds.items())
+    console.print(f"wall time {total:.0f} s ({timing}); results in {out}/")
+
+    _write_results(out, env_id, delay, budget, rows, r_random, r_sac, horizons, errors, guess, total, stage_seconds)
     return rows
+
+
+def _train_all(job_list: list[dict[str, Any]], jobs: int, progress: bool) -> dict[str, dict[str, Any]]:
+    """Run the jobs in ``jobs`` fresh processes (spawned: torch threads do not survive a fork) with one progress bar."""
+    from tqdm.auto import tqdm
+
+    ctx = mp.get_context("spawn")
+    total = sum(j["steps"] for j in job_list)
+    with ctx.Manager() as manager, ProcessPoolExecutor(max_workers=jobs, mp_context=ctx) as pool:
+        queue = manager.Queue()
+        futures = {pool.submit(_train_worker, job, queue): job["method"] for job in job_list}
+        with tqdm(total=total, desc="agent env steps", unit="step", disable=not progress) as bar:
+            while not all(f.done() for f in futures):
+                try:
+                    bar.update(queue.get(timeout=0.5))
+                except Exception:  # queue.Empty: nothing reported in this half second
+                    pass
+            while not queue.empty():
+                bar.update(queue.get())
+        return {method: f.result() for f, method in futures.items()}
+
+
+def _write_results(out: Path, env_id: str, delay: int, budget: DemoBudget, rows: list[DemoRow], r_random: float, r_sac: float,
+                   horizons: list[int], errors: dict, guess: dict, total: float, stage_seconds: dict[str, float]) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from sb3_dfbt.evaluation import machine_description
+
+    buf = io.StringIO()
+    writer = csv.writer(buf)
+    writer.writerow(["method", "return_mean", "return_std", "normalized", "ms_per_step"])
+    for r in rows:
+        writer.writerow([r.method, f"{r.mean:.2f}", f"{np.std(r.returns):.2f}", f"{r.normalized:.4f}", f"{1e3 * r.seconds_per_step:.2f}"])
+    write_text_atomic(out / "demo.csv", buf.getvalue())
+    lines = [
+        f"# sb3-dfbt demo: {env_id}, Δ = {delay}",
+        "",
+        f"- date: {dt.datetime.now(dt.timezone.utc).strftime('%Y-%m-%d %H:%M UTC')}; machine: {machine_description()}",
+        f"- data: {budget.random_steps} random + {budget.sac_data_steps} SAC-replay + {budget.policy_steps} policy steps; "
+        f"DFBT pretrained {budget.pretrain_seconds:.0f} s",
+        f"- agents: {budget.agent_steps} env steps each, SB3 SAC defaults, {budget.episodes} deterministic evaluation episodes",
+        f"- R_random = {r_random:.1f}, R_sac = {r_sac:.1f}; wall time {total:.0f} s "
+        f"({', '.join(f'{k} {v:.0f} s' for k, v in stage_seconds.items())})",
+        "",
+        "| method | return | normalised | ms/step |",
+        "|---|---:|---:|---:|",
+        *[f"| {r.method} | {r.mean:.1f} ± {np.std(r.returns):.1f} | {r.normalized:.2f} | {1e3 * r.seconds_per_step:.1f} |" for r in rows],
+        "",
+        "DFBT forecast L1 by horizon: " + ", ".join(f"h{h} {errors[h]['l1']:.3f} (no-change guess {guess[h]['l1']:.3f})" for h in horizons),
+    ]
+    write_text_atomic(out / "demo.md", "\n".join(lines) + "\n")
+
+    fig, axes = plt.subplots(1, 3, figsize=(15, 3.8))
+    for r in rows:
+        xs, ys = zip(*r.curve)
+        axes[0].plot(xs, ys, label=r.method, linestyle="--" if r.method == "SAC (no delay)" else "-")
+    axes[0].set(title=f"learning curves, {env_id} Δ = {delay}", xlabel="env steps", ylabel="return")
+    axes[0].legend(fontsize=8)
+    axes[1].bar([r.method for r in rows], [r.normalized for r in rows], color=["C0", "C1", "C2", "C3"][: len(rows)])
+    axes[1].axhline(1.0, color="k", linewidth=0.8, linestyle=":")
+    axes[1].set(title="normalised return", ylabel="(R − R_random) / (R_sac − R_random)")
+    axes[1].tick_params(axis="x", labelrotation=20)
+    axes[2].plot(horizons, [errors[h]["l1"] for h in horizons], marker="o", label="DFBT")
+    axes[2].plot(horizons, [guess[h]["l1"] for h in horizons], marker="o", linestyle="--", label="state does not change")
+    axes[2].set(title="belief forecast error (held-out episodes)", xlabel="horizon", ylabel="L1")
+    axes[2].legend(fontsize=8)
+    for ax in axes:
+        ax.grid(alpha=0.3)
+    fig.tight_layout()
+    save_figure_atomic(fig, out / "demo.png")
+    plt.close(fig)

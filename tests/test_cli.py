@@ -6,7 +6,7 @@ import sys
 import pytest
 
 from sb3_dfbt.cli import main
-from sb3_dfbt.demo import run_demo
+from sb3_dfbt.demo import DEMO_METHODS, DemoBudget, run_demo
 
 
 def test_module_entry_point_prints_help():
@@ -21,13 +21,32 @@ def test_unknown_command_is_refused(capsys):
     assert "invalid choice" in capsys.readouterr().err
 
 
-def test_demo_runs_and_summarises(capsys):
-    rows = run_demo(episodes=1, train_steps=300, seed=1)
-    assert [r.setting for r in rows] == ["Δ=4", "Δ=8", "U(1,8) ordered", "U(1,8) independent", "Δ=4"]
-    assert rows[-1].policy == "A-SAC 300 steps"
-    assert rows[1].max_delay == 8 and rows[0].regressions == 0 and rows[3].regressions > 0
-    assert all(-2000 < r.mean_return < 0 for r in rows)  # Pendulum returns are negative, bounded by ~-16.3/step
-    assert "A-SAC 300 steps" in capsys.readouterr().out
+def test_demo_runs_the_whole_pipeline_and_writes_table_and_plots(tmp_path, capsys):
+    import numpy as np
+
+    from sb3_dfbt.belief import load_belief
+    from sb3_dfbt.data import load_episodes
+    from sb3_dfbt.evaluation import normalized_return, random_returns
+
+    budget = DemoBudget(random_steps=400, sac_data_steps=400, policy_steps=400, pretrain_seconds=2, agent_steps=300, eval_every=150,
+                        episodes=1, sac_kwargs=dict(learning_starts=100))
+    rows = run_demo(delay=4, out=tmp_path, seed=1, jobs=2, budget=budget, progress=False)
+    assert [r.method for r in rows] == list(DEMO_METHODS)
+    r_random = float(np.mean(random_returns("Pendulum-v1", 1)))
+    r_sac = rows[-1].mean
+    for r in rows:
+        assert r.normalized == pytest.approx(normalized_return(r.mean, r_random, r_sac))
+        assert [x for x, _ in r.curve] == [150, 300] and r.seconds_per_step > 0
+    assert rows[-1].normalized == pytest.approx(1.0)
+    printed = capsys.readouterr().out
+    assert "[4/4] evaluate" in printed and "DFBT-SAC" in printed and "normalised" in printed
+    assert {p.name for p in tmp_path.iterdir()} >= {"demo.md", "demo.csv", "demo.png", "dfbt-h4.pt", "datasets", "agents"}
+    assert load_belief(tmp_path / "dfbt-h4.pt").horizon == 4
+    episodes, meta = load_episodes("sb3-dfbt/pendulum-mixed-v0", root=tmp_path / "datasets")
+    assert sum(len(e) for e in episodes) == 1200 and meta["env_id"] == "Pendulum-v1"
+    table = (tmp_path / "demo.md").read_text()
+    assert all(f"| {m} |" in table for m in DEMO_METHODS)
+    assert sorted(p.name for p in (tmp_path / "agents").iterdir()) == ["A-SAC.zip", "BPQL.zip", "DFBT-SAC.zip", "SAC_no_delay.zip"]
 
 
 def test_collect_pretrain_eval_belief_from_the_command_line(tmp_path, capsys):

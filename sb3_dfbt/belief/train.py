@@ -174,7 +174,7 @@ def train_belief(
         updates += 1
         elapsed = time.perf_counter() - start
         train_seconds += elapsed
-        bar.update(1 if time_budget_s is None else elapsed)
+        bar.update(1 if time_budget_s is None else max(0.0, min(elapsed, bar.total - bar.n)))  # the last update overshoots
         if writer is not None and updates % 20 == 0:
             writer.add_scalar("train/loss", loss_value, updates)
             writer.add_scalar("train/lr", lr * scale, updates)

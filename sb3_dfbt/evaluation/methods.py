@@ -1,0 +1,117 @@
+"""The compared methods, built one way for the demo, the benchmarks and anyone's own study.
+
+================================  =======================================================
+method                            agent and the env it learns in
+================================  =======================================================
+``DFBT-SAC`` / ``DFBT-SAC(1)``    :class:`~sb3_dfbt.DFBTSAC` (N = 8 / 1) on ``BeliefObservation`` (DFBT)
+``A-SAC``                         SB3 SAC on ``DelayedObservation(flatten=True)``
+``BPQL``                          :class:`~sb3_dfbt.BPQL` on the Dict ``DelayedObservation``
+``SAC on recursive belief``       SB3 SAC on ``BeliefObservation`` with a recursive belief
+``SAC (no delay)``                SB3 SAC on the base env: the reference R_sac
+================================  =======================================================
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Mapping
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+
+METHODS = ("DFBT-SAC", "DFBT-SAC(1)", "A-SAC", "BPQL", "SAC on recursive belief", "SAC (no delay)")
+NEEDS_BELIEF = {"DFBT-SAC": "dfbt", "DFBT-SAC(1)": "dfbt", "SAC on recursive belief": "recursive"}
+
+
+def method_env(env_id: str, method: str, delay, beliefs: Mapping[str, str] | None = None, arrival: str = "ordered") -> gym.Env:
+    """The env ``method`` learns and is scored in; ``beliefs`` maps ``"dfbt"``/``"recursive"`` to checkpoints."""
+    from sb3_dfbt import BeliefObservation, DelayedObservation
+
+    if method not in METHODS:
+        raise ValueError(f"unknown method {method!r}; choose from {METHODS}")
+    base = gym.make(env_id)
+    if method == "SAC (no delay)":
+        return base
+    if method == "A-SAC":
+        return DelayedObservation(base, delay, arrival=arrival, flatten=True)
+    if method == "BPQL":
+        return DelayedObservation(base, delay, arrival=arrival)
+    kind = NEEDS_BELIEF[method]
+    if not beliefs or kind not in beliefs:
+        raise ValueError(f"{method} acts on a belief: pass beliefs={{{kind!r}: <checkpoint>}}")
+    return BeliefObservation(DelayedObservation(base, delay, arrival=arrival), beliefs[kind], device="cpu")
+
+
+def method_model(method: str, env: gym.Env, seed: int, **sac_kwargs: Any):
+    """A fresh agent for ``method``, with the same SAC settings for every method."""
+    from stable_baselines3 import SAC
+
+    from sb3_dfbt import BPQL, DFBTSAC
+
+    if method.startswith("DFBT-SAC"):
+        return DFBTSAC("MlpPolicy", env, n_steps=1 if method.endswith("(1)") else 8, seed=seed, **sac_kwargs)
+    if method == "BPQL":
+        return BPQL("MlpPolicy", env, seed=seed, **sac_kwargs)
+    return SAC("MlpPolicy", env, seed=seed, **sac_kwargs)
+
+
+def train_and_evaluate(
+    env_id: str,
+    method: str,
+    delay,
+    seed: int,
+    steps: int,
+    *,
+    beliefs: Mapping[str, str] | None = None,
+    arrival: str = "ordered",
+    eval_every: int = 2_000,
+    curve_episodes: int = 3,
+    episodes: int = 10,
+    on_steps: Callable[[int], None] | None = None,
+    sac_kwargs: Mapping[str, Any] | None = None,
+    save_path: str | None = None,
+) -> dict[str, Any]:
+    """Train one agent with a learning curve, then score it on the evaluation seeds.
+
+    Returns ``returns`` (final, deterministic, seeds ``EVAL_SEED_OFFSET``+), ``curve``
+    (``(step, mean return)`` every ``eval_every`` steps, on other evaluation seeds) and
+    ``seconds_per_step`` (training wall time per env step, evaluations excluded).
+    ``on_steps(n)`` is called as training advances by ``n`` steps (for a progress bar);
+    with ``save_path`` the trained agent is saved there (an SB3 ``.zip``).
+    """
+    from stable_baselines3.common.callbacks import BaseCallback
+
+    from sb3_dfbt.evaluation import EVAL_SEED_OFFSET, evaluate_returns
+
+    model = method_model(method, method_env(env_id, method, delay, beliefs, arrival), seed, **dict(sac_kwargs or {}))
+    eval_env = method_env(env_id, method, delay, beliefs, arrival)
+    curve: list[tuple[int, float]] = []
+    seconds = [0.0]
+    report_every = max(1, min(eval_every, 500))
+
+    class Curve(BaseCallback):
+        def _on_training_start(self) -> None:
+            self.start = time.perf_counter()
+
+        def _on_step(self) -> bool:
+            if on_steps is not None and self.num_timesteps % report_every == 0:
+                on_steps(report_every)
+            if self.num_timesteps % eval_every == 0 and self.num_timesteps < steps:
+                seconds[0] += time.perf_counter() - self.start
+                curve.append((self.num_timesteps, float(np.mean(evaluate_returns(model, eval_env, curve_episodes, EVAL_SEED_OFFSET + 500)))))
+                self.start = time.perf_counter()
+            return True
+
+        def _on_training_end(self) -> None:
+            seconds[0] += time.perf_counter() - self.start
+            if on_steps is not None and steps % report_every:
+                on_steps(steps % report_every)
+
+    model.learn(steps, callback=Curve())
+    if save_path is not None:
+        model.save(save_path)
+    returns = evaluate_returns(model, eval_env, episodes, EVAL_SEED_OFFSET)
+    curve.append((steps, float(np.mean(returns))))
+    return dict(env_id=env_id, method=method, seed=seed, steps=steps, arrival=arrival, returns=returns, curve=curve,
+                seconds_per_step=seconds[0] / steps)
