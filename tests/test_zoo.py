@@ -197,6 +197,8 @@ def test_zoo_train_and_enjoy_dfbt_sac(zoo_dir):
 def test_zoo_train_baselines(zoo_dir, algo):
     zoo(["rl_zoo3.train", "--algo", algo, "--env", "Pendulum-Delay8-v1", "--conf-file", str(HYPERPARAMS / f"{algo}.yml"), *TINY], zoo_dir)
     assert (zoo_dir / "logs" / algo / "Pendulum-Delay8-v1_1" / "Pendulum-Delay8-v1.zip").is_file()
+    result = zoo(["rl_zoo3.enjoy", "--algo", algo, "--env", "Pendulum-Delay8-v1", "-f", "logs/", "--no-render", "-n", "250"], zoo_dir)
+    assert "Episode Reward" in result.stdout
 
 
 def test_zoo_optimize_shares_a_study_through_a_storage_file(zoo_dir):
