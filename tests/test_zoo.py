@@ -129,9 +129,10 @@ def test_configs_cover_the_papers_settings(algo):
 
 
 def test_missing_belief_checkpoint_prints_the_pretrain_commands(tmp_path):
-    result = zoo(["rl_zoo3.train", "--algo", "dfbt_sac", "--env", "Pendulum-Delay8-v1", "--conf-file", str(HYPERPARAMS / "dfbt_sac.yml"), "-n", "10"],
-                 tmp_path, check=False)
+    # No --conf-file: sb3-dfbt's own dfbt_sac.yml is the default for its algorithms.
+    result = zoo(["rl_zoo3.train", "--algo", "dfbt_sac", "--env", "Pendulum-Delay8-v1", "-n", "10"], tmp_path, check=False)
     assert result.returncode != 0
+    assert f"Loading hyperparameters from: {HYPERPARAMS / 'dfbt_sac.yml'}" in result.stdout
     assert "sb3-dfbt collect --env Pendulum-v1 --kind mixed" in result.stderr
     assert "sb3-dfbt pretrain --dataset sb3-dfbt/pendulum-mixed-v0 --model dfbt --horizon 8 --out beliefs/Pendulum-v1-dfbt-h8.pt" in result.stderr
 

@@ -7,8 +7,9 @@ has executed, so ``python -m rl_zoo3.train --algo dfbt_sac ...`` needs no extra 
 - ``rl_zoo3.utils``: :func:`register_algos` adds the algorithms to ``ALGOS`` (and registers
   the delayed env ids of :mod:`sb3_dfbt.zoo.envs`);
 - ``rl_zoo3.hyperparams_opt``: :func:`register_samplers` adds the Optuna samplers;
-- ``rl_zoo3.exp_manager``: :func:`patch_experiment_manager` lets the ``dfbt_sac`` sampler
-  know the env's largest delay, the upper end of ``n_steps``.
+- ``rl_zoo3.exp_manager``: :func:`patch_experiment_manager` makes sb3-dfbt's own
+  ``hyperparams/<algo>.yml`` the default ``--conf-file`` of its algorithms, and lets the
+  ``dfbt_sac`` sampler know the env's largest delay, the upper end of ``n_steps``.
 
 Where the hook is not installed (a source tree on ``PYTHONPATH``), call
 :func:`register` before rl-zoo3 parses its arguments.
@@ -17,6 +18,8 @@ Where the hook is not installed (a source tree on ``PYTHONPATH``), call
 from __future__ import annotations
 
 import functools
+import inspect
+from pathlib import Path
 from types import ModuleType
 
 ALGO_NAMES = ("dfbt_sac", "bpql")
@@ -42,8 +45,17 @@ def register_samplers(hyperparams_opt: ModuleType) -> None:
     hyperparams_opt.HYPERPARAMS_CONVERTER.setdefault("bpql", hyperparams_opt.convert_offpolicy_params)
 
 
+def default_config(algo: str) -> Path | None:
+    """sb3-dfbt's ``<algo>.yml``: packaged in a wheel, or the checkout's ``hyperparams/`` in an editable install."""
+    for folder in (Path(__file__).parent / "hyperparams", Path(__file__).resolve().parents[2] / "hyperparams"):
+        if (folder / f"{algo}.yml").is_file():
+            return folder / f"{algo}.yml"
+    return None
+
+
 def patch_experiment_manager(exp_manager: ModuleType) -> None:
-    """Record min(Δ, 16) on each ``dfbt_sac`` trial before rl-zoo3 samples it (samplers see no env)."""
+    """Default ``--conf-file`` for our algorithms, and min(Δ, 16) recorded on each ``dfbt_sac`` trial
+    before rl-zoo3 samples it (samplers see no env)."""
     from sb3_dfbt.zoo.envs import max_delay
     from sb3_dfbt.zoo.samplers import MAX_N_STEPS_ATTR, N_STEPS_CAP
 
@@ -51,6 +63,15 @@ def patch_experiment_manager(exp_manager: ModuleType) -> None:
     objective = manager.objective
     if getattr(objective, "_sb3_dfbt", False):
         return
+    init = manager.__init__
+    signature = inspect.signature(init)
+
+    @functools.wraps(init)
+    def init_with_our_config(*args, **kwargs):
+        bound = signature.bind(*args, **kwargs)
+        if bound.arguments.get("algo") in ALGO_NAMES and not bound.arguments.get("config"):
+            bound.arguments["config"] = None if default_config(bound.arguments["algo"]) is None else str(default_config(bound.arguments["algo"]))
+        init(*bound.args, **bound.kwargs)
 
     @functools.wraps(objective)
     def objective_with_delay(self, trial):
@@ -61,6 +82,7 @@ def patch_experiment_manager(exp_manager: ModuleType) -> None:
 
     objective_with_delay._sb3_dfbt = True
     manager.objective = objective_with_delay
+    manager.__init__ = init_with_our_config
 
 
 def register() -> None:
