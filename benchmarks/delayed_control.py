@@ -36,23 +36,12 @@ HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
 from belief_accuracy import ensure_dataset, machine, slug  # noqa: E402
 
+from sb3_dfbt.cli import parse_delay_arg  # noqa: E402
 from sb3_dfbt.evaluation.methods import METHODS as ALL_METHODS  # noqa: E402
 from sb3_dfbt.io import write_text_atomic  # noqa: E402
 
 RESULTS = HERE / "results"
 METHODS = [m for m in ALL_METHODS if m != "SAC (no delay)"]
-
-
-def parse_delay_arg(text: str) -> int | tuple[int, int]:
-    """``"32"`` is the constant delay 32, ``"1:32"`` the uniform range U(1, 32)."""
-    from sb3_dfbt.wrappers.delay import parse_delay
-
-    try:
-        value = tuple(int(v) for v in text.split(":")) if ":" in text else int(text)
-        parse_delay(value)
-    except (TypeError, ValueError) as err:
-        raise argparse.ArgumentTypeError(f"{text!r}: give a constant delay like 32 or a range like 1:32 ({err})") from None
-    return value
 
 
 def delay_label(delay: int | tuple[int, int] | None) -> str:

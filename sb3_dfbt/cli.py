@@ -118,9 +118,17 @@ def _eval_belief(args: argparse.Namespace) -> int:
 
 
 def parse_delay_arg(text: str):
-    """``8`` -> 8, ``1,8`` -> (1, 8), ``0`` -> no delay."""
-    parts = [int(p) for p in text.split(",")]
-    return parts[0] if len(parts) == 1 else tuple(parts)
+    """``8`` -> 8, ``1,8`` or ``1:8`` -> (1, 8), ``0`` -> 0 (no delay); anything else is an ``argparse`` error."""
+    from sb3_dfbt.wrappers.delay import parse_delay
+
+    try:
+        parts = [int(p) for p in text.replace(":", ",").split(",")]
+        value = parts[0] if len(parts) == 1 else tuple(parts)
+        if value != 0:
+            parse_delay(value)
+    except (TypeError, ValueError) as err:
+        raise argparse.ArgumentTypeError(f"{text!r}: give a delay like 8, a range like 1,8 (or 1:8), or 0 for none ({err})") from None
+    return value
 
 
 def build_eval_env(env_id: str, algo: str, delay, arrival: str = "ordered", belief: str | None = None, flatten: bool = False):
@@ -154,7 +162,7 @@ def _evaluate(args: argparse.Namespace) -> int:
     belief = args.belief
     if belief is None and args.algo == "dfbt_sac":
         belief = DFBTSAC.load(args.model).belief_checkpoint  # the checkpoint it was trained with
-    env = build_eval_env(args.env, args.algo, parse_delay_arg(args.delay), args.arrival, belief, args.flatten)
+    env = build_eval_env(args.env, args.algo, args.delay, args.arrival, belief, args.flatten)
     model = algo_cls.load(args.model, env=env if args.algo != "sac" else None)
     returns = evaluate_returns(model, env, args.episodes, args.seed)
     line = f"{args.model}: return {np.mean(returns):.1f} ± {np.std(returns):.1f} over {args.episodes} episodes (seeds {args.seed}+)"
@@ -231,7 +239,7 @@ def build_parser() -> argparse.ArgumentParser:
     ev2.add_argument("model", type=Path, help="saved SB3 model (.zip)")
     ev2.add_argument("--algo", choices=["dfbt_sac", "bpql", "sac"], required=True)
     ev2.add_argument("--env", required=True)
-    ev2.add_argument("--delay", default="0", help="Δ, or low,high for U(low, high); 0 = no delay")
+    ev2.add_argument("--delay", type=parse_delay_arg, default=0, help="Δ, or low,high for U(low, high); 0 = no delay")
     ev2.add_argument("--arrival", choices=["ordered", "independent"], default="ordered")
     ev2.add_argument("--belief", help="belief checkpoint (DFBT-SAC, or SAC on a belief)")
     ev2.add_argument("--flatten", action="store_true", help="the flattened augmented state (A-SAC)")

@@ -70,3 +70,14 @@ def test_collect_pretrain_eval_belief_from_the_command_line(tmp_path, capsys):
     # A horizon beyond a checkpoint's own is reported as missing, not silently clipped.
     assert main(["eval-belief", checkpoints[0], "--horizons", "1", "32", "--windows", "32", "--latency", "--out", str(out)]) == 0
     assert "–" in capsys.readouterr().out
+
+
+def test_delay_arguments_parse_or_say_what_to_give():
+    import argparse
+
+    from sb3_dfbt.cli import parse_delay_arg
+
+    assert parse_delay_arg("8") == 8 and parse_delay_arg("1,8") == (1, 8) and parse_delay_arg("1:32") == (1, 32) and parse_delay_arg("0") == 0
+    for bad in ("8,1", "-3", "a", "1,2,3"):
+        with pytest.raises(argparse.ArgumentTypeError, match="give a delay like 8"):
+            parse_delay_arg(bad)
