@@ -59,6 +59,13 @@ def test_hook_can_be_switched_off():
     assert out.returncode == 0 and out.stdout.strip() == "False", out.stderr
 
 
+def test_register_by_hand_where_the_hook_is_off():
+    code = ("import sb3_dfbt.zoo; sb3_dfbt.zoo.register(); sb3_dfbt.zoo.register(); from rl_zoo3.utils import ALGOS; "
+            "from rl_zoo3.exp_manager import ExperimentManager as M; print('dfbt_sac' in ALGOS, M.objective._sb3_dfbt, hasattr(M.__init__.__wrapped__, '__wrapped__'))")
+    out = python(code, env={**os.environ, "SB3_DFBT_ZOO": "0"})
+    assert out.returncode == 0 and out.stdout.split() == ["True", "True", "False"], out.stderr
+
+
 def test_hook_is_harmless_where_rl_zoo3_is_absent(tmp_path):
     import _sb3_dfbt_zoo
 

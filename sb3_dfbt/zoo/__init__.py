@@ -69,8 +69,9 @@ def patch_experiment_manager(exp_manager: ModuleType) -> None:
     @functools.wraps(init)
     def init_with_our_config(*args, **kwargs):
         bound = signature.bind(*args, **kwargs)
-        if bound.arguments.get("algo") in ALGO_NAMES and not bound.arguments.get("config"):
-            bound.arguments["config"] = None if default_config(bound.arguments["algo"]) is None else str(default_config(bound.arguments["algo"]))
+        algo = bound.arguments.get("algo")
+        if algo in ALGO_NAMES and not bound.arguments.get("config") and default_config(algo) is not None:
+            bound.arguments["config"] = str(default_config(algo))
         init(*bound.args, **bound.kwargs)
 
     @functools.wraps(objective)
