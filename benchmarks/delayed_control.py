@@ -77,6 +77,7 @@ def main() -> None:
     parser.add_argument("--delays", type=parse_delay_arg, nargs="+", default=[8, 16], help="constant (32) or range (1:32)")
     parser.add_argument("--arrival", choices=["ordered", "independent"], default="ordered", help="arrival mode for ranges")
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    parser.add_argument("--methods", nargs="+", choices=METHODS, default=METHODS, help="train only these (tables need all of them)")
     parser.add_argument("--steps", type=int, default=12_000, help="env steps per run")
     parser.add_argument("--eval-every", type=int, default=2_000)
     parser.add_argument("--episodes", type=int, default=10, help="final evaluation episodes")
@@ -102,7 +103,7 @@ def main() -> None:
         "recursive": str(args.recursive) if args.recursive else pretrain(args.env, dataset_id, args.data_root, "mlp", horizon, args.pretrain_minutes, runs / f"mlp-h{horizon}.pt", 0),
     }
     jobs = [(args.env, "SAC (no delay)", None, s) for s in args.seeds]
-    jobs += [(args.env, m, d, s) for d in args.delays for m in METHODS for s in args.seeds]
+    jobs += [(args.env, m, d, s) for d in args.delays for m in args.methods for s in args.seeds]
     results, todo = [], []
     for job in jobs:
         _, method, delay, seed = job
@@ -117,6 +118,9 @@ def main() -> None:
         futures = [pool.submit(run_one, *job) for job in todo]
         for fut in tqdm(as_completed(futures), total=len(futures), desc="training agents"):
             results.append(fut.result())
+    if set(args.methods) != set(METHODS):
+        print(f"runs saved in {runs / 'agents'}; run again without --methods to build the tables")
+        return
     labels = [delay_label(d) for d in args.delays]
 
     sac = [r for r in results if r["method"] == "SAC (no delay)"]
