@@ -161,7 +161,9 @@ def main() -> None:
         f"- {args.steps} env steps per run, SB3 SAC defaults for every method, seeds {args.seeds}, {args.jobs} runs at once (one thread each); "
         f"delay ranges use {args.arrival} arrival",
         f"- final score: {args.episodes} deterministic episodes on seeds 10000+; R_random = {r_random:.1f} (uniform actions), R_sac = {r_sac:.1f} (delay-free SAC, same budget and seeds)",
-        f"- beliefs: DFBT `{Path(beliefs['dfbt']).name}`, RecursiveMLP `{Path(beliefs['recursive']).name}` (horizon {horizon}, {args.pretrain_minutes:g} min of pretraining each on `{dataset_id}`)",
+        f"- beliefs: DFBT `{beliefs['dfbt']}`, RecursiveMLP `{beliefs['recursive']}` "
+        + ("(given with --dfbt / --recursive)" if args.dfbt or args.recursive
+           else f"(horizon {horizon}, {args.pretrain_minutes:g} min of pretraining each on `{dataset_id}`)"),
         "- ms/step: training wall time per env step (gradient step included), mean over seeds",
         "",
         "| Δ | method | normalised return (mean ± std over seeds) | return | ms/step |",
