@@ -105,6 +105,16 @@ def test_random_collection_keeps_episode_ends():
     np.testing.assert_array_equal(episodes[1].actions, again[1].actions)
 
 
+def test_minari_write_and_read_with_a_relative_root(tmp_path, monkeypatch):
+    # Minari joins a relative root onto itself when it sizes the files: the root is made absolute.
+    monkeypatch.chdir(tmp_path)
+    episodes = collect_random("Pendulum-v1", 400, seed=2, progress=False)
+    path = write_minari_dataset("test/relative-v0", episodes, "Pendulum-v1", root="out/datasets")
+    assert path.is_absolute() and path.is_relative_to(tmp_path)
+    loaded, _ = load_episodes("test/relative-v0", root="out/datasets")
+    assert sum(len(e) for e in loaded) == 400
+
+
 def test_minari_round_trip(tmp_path):
     episodes = collect_random("Pendulum-v1", 450, seed=1, progress=False)
     path = write_minari_dataset("test/pendulum-random-v0", episodes, "Pendulum-v1", root=tmp_path)

@@ -14,10 +14,13 @@ from sb3_dfbt.data.episodes import Episode
 
 
 def datasets_root(root: str | os.PathLike | None = None) -> Path:
-    """Where Minari keeps datasets: ``root``, else ``$MINARI_DATASETS_PATH``, else ``~/.minari/datasets``."""
+    """Where Minari keeps datasets: ``root``, else ``$MINARI_DATASETS_PATH``, else ``~/.minari/datasets``.
+
+    Always absolute: Minari joins a relative root onto itself when it sizes the files.
+    """
     if root is not None:
-        return Path(root)
-    return Path(os.environ.get("MINARI_DATASETS_PATH", Path.home() / ".minari" / "datasets"))
+        return Path(root).resolve()
+    return Path(os.environ.get("MINARI_DATASETS_PATH", Path.home() / ".minari" / "datasets")).resolve()
 
 
 def write_minari_dataset(
