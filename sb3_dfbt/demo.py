@@ -21,6 +21,7 @@ import functools
 import io
 import multiprocessing as mp
 import os
+import sys
 import time
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
@@ -201,6 +202,7 @@ def _write_results(out: Path, env_id: str, delay: int, budget: DemoBudget, rows:
     lines = [
         f"# sb3-dfbt demo: {env_id}, Δ = {delay}",
         "",
+        f"- command: `{' '.join([Path(sys.argv[0]).name, *sys.argv[1:]])}`",
         f"- date: {dt.datetime.now(dt.timezone.utc).strftime('%Y-%m-%d %H:%M UTC')}; machine: {machine_description()}",
         f"- data: {budget.random_steps} random + {budget.sac_data_steps} SAC-replay + {budget.policy_steps} policy steps; "
         f"DFBT pretrained {budget.pretrain_seconds:.0f} s",
