@@ -133,22 +133,21 @@ def parse_delay_arg(text: str):
 
 def build_eval_env(env_id: str, algo: str, delay, arrival: str = "ordered", belief: str | None = None, flatten: bool = False):
     """The env each kind of agent acts in: Dict for BPQL, belief states for DFBT-SAC, flat for A-SAC."""
-    import gymnasium as gym
+    from sb3_dfbt.evaluation.methods import method_env
 
-    from sb3_dfbt import BeliefObservation, DelayedObservation
-
-    base = gym.make(env_id)
     if delay == 0:
-        return base
-    if algo == "dfbt_sac" or (algo == "sac" and belief):
+        method = "SAC (no delay)"
+    elif algo == "dfbt_sac" or (algo == "sac" and belief):
         if not belief:
             raise SystemExit("--belief CHECKPOINT is needed: DFBT-SAC acts on a belief's forecasts")
-        return BeliefObservation(DelayedObservation(base, delay, arrival=arrival), belief)
-    if algo == "bpql":
-        return DelayedObservation(base, delay, arrival=arrival)
-    if not flatten:
+        method = "DFBT-SAC" if algo == "dfbt_sac" else "SAC on recursive belief"  # either takes any belief checkpoint
+    elif algo == "bpql":
+        method = "BPQL"
+    elif not flatten:
         raise SystemExit("plain SAC in a delayed env needs --flatten (A-SAC) or --belief (SAC on a belief)")
-    return DelayedObservation(base, delay, arrival=arrival, flatten=True)
+    else:
+        method = "A-SAC"
+    return method_env(env_id, method, delay, {"dfbt": belief, "recursive": belief}, arrival, device="auto")
 
 
 def _evaluate(args: argparse.Namespace) -> int:

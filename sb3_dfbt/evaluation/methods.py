@@ -24,8 +24,10 @@ METHODS = ("DFBT-SAC", "DFBT-SAC(1)", "A-SAC", "BPQL", "SAC on recursive belief"
 NEEDS_BELIEF = {"DFBT-SAC": "dfbt", "DFBT-SAC(1)": "dfbt", "SAC on recursive belief": "recursive"}
 
 
-def method_env(env_id: str, method: str, delay, beliefs: Mapping[str, str] | None = None, arrival: str = "ordered") -> gym.Env:
-    """The env ``method`` learns and is scored in; ``beliefs`` maps ``"dfbt"``/``"recursive"`` to checkpoints."""
+def method_env(env_id: str, method: str, delay, beliefs: Mapping[str, str] | None = None, arrival: str = "ordered",
+               device: str = "cpu") -> gym.Env:
+    """The env ``method`` learns and is scored in; ``beliefs`` maps ``"dfbt"``/``"recursive"`` to checkpoints
+    (run on ``device``)."""
     from sb3_dfbt import BeliefObservation, DelayedObservation
 
     if method not in METHODS:
@@ -40,7 +42,7 @@ def method_env(env_id: str, method: str, delay, beliefs: Mapping[str, str] | Non
     kind = NEEDS_BELIEF[method]
     if not beliefs or kind not in beliefs:
         raise ValueError(f"{method} acts on a belief: pass beliefs={{{kind!r}: <checkpoint>}}")
-    return BeliefObservation(DelayedObservation(base, delay, arrival=arrival), beliefs[kind], device="cpu")
+    return BeliefObservation(DelayedObservation(base, delay, arrival=arrival), beliefs[kind], device=device)
 
 
 def method_model(method: str, env: gym.Env, seed: int, **sac_kwargs: Any):
