@@ -26,6 +26,7 @@ import time
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
+from queue import Empty
 from typing import Any
 
 import numpy as np
@@ -177,7 +178,7 @@ def _train_all(job_list: list[dict[str, Any]], jobs: int, progress: bool) -> dic
             while not all(f.done() for f in futures):
                 try:
                     bar.update(queue.get(timeout=0.5))
-                except Exception:  # queue.Empty: nothing reported in this half second
+                except Empty:  # nothing reported in this half second
                     pass
             while not queue.empty():
                 bar.update(queue.get())
