@@ -70,8 +70,9 @@ def patch_experiment_manager(exp_manager: ModuleType) -> None:
     def init_with_our_config(*args, **kwargs):
         bound = signature.bind(*args, **kwargs)
         algo = bound.arguments.get("algo")
-        if algo in ALGO_NAMES and not bound.arguments.get("config") and default_config(algo) is not None:
-            bound.arguments["config"] = str(default_config(algo))
+        ours = default_config(algo) if algo in ALGO_NAMES and not bound.arguments.get("config") else None
+        if ours is not None:
+            bound.arguments["config"] = str(ours)
         init(*bound.args, **bound.kwargs)
 
     @functools.wraps(objective)
