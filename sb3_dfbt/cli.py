@@ -62,12 +62,12 @@ def _pretrain(args: argparse.Namespace) -> int:
     import torch
 
     from sb3_dfbt.belief import PAPER_CONFIG, make_belief, train_belief
-    from sb3_dfbt.data import NormStats, WindowDataset, load_episodes, split_episodes
+    from sb3_dfbt.data import NormStats, WindowDataset, load_episodes, split_train_val_test
 
     if args.threads:
         torch.set_num_threads(args.threads)
     episodes, meta = load_episodes(args.dataset, root=args.root)
-    train_eps, val_eps = split_episodes(episodes, args.val_fraction, args.seed)
+    train_eps, val_eps, _test_eps = split_train_val_test(episodes, args.val_fraction, args.test_fraction, args.seed)
     config = parse_config(args.config)
     if args.paper_size:
         config = {**PAPER_CONFIG, **config}
@@ -90,6 +90,7 @@ def _pretrain(args: argparse.Namespace) -> int:
             dataset_root=None if args.root is None else str(args.root),
             env_id=meta["env_id"],
             val_fraction=args.val_fraction,
+            test_fraction=args.test_fraction,
             split_seed=args.seed,
         ),
     )
@@ -131,7 +132,7 @@ def parse_delay_arg(text: str):
     return value
 
 
-def build_eval_env(env_id: str, algo: str, delay, arrival: str = "ordered", belief: str | None = None, flatten: bool = False):
+def build_eval_env(env_id: str, algo: str, delay, arrival: str = "ordered", belief=None, flatten: bool = False):
     """The env each kind of agent acts in: Dict for BPQL, belief states for DFBT-SAC, flat for A-SAC."""
     from sb3_dfbt.evaluation.methods import method_env
 
@@ -160,9 +161,13 @@ def _evaluate(args: argparse.Namespace) -> int:
     algo_cls = {"dfbt_sac": DFBTSAC, "bpql": BPQL, "sac": SAC}[args.algo]
     belief = args.belief
     if belief is None and args.algo == "dfbt_sac":
-        belief = DFBTSAC.load(args.model).belief_checkpoint  # the checkpoint it was trained with
+        # The belief saved with the agent (fine-tuned weights included), else the checkpoint it was trained with.
+        agent = DFBTSAC.load(args.model)
+        belief = agent.belief if agent.belief is not None else agent.belief_checkpoint
     env = build_eval_env(args.env, args.algo, args.delay, args.arrival, belief, args.flatten)
-    model = algo_cls.load(args.model, env=env if args.algo != "sac" else None)
+    # An explicit --belief is what the user asked for: loading with the env would put the agent's own belief into it.
+    with_env = args.algo == "bpql" or (args.algo == "dfbt_sac" and args.belief is None)
+    model = algo_cls.load(args.model, env=env if with_env else None)
     returns = evaluate_returns(model, env, args.episodes, args.seed)
     line = f"{args.model}: return {np.mean(returns):.1f} ± {np.std(returns):.1f} over {args.episodes} episodes (seeds {args.seed}+)"
     if args.references:
@@ -216,7 +221,11 @@ def build_parser() -> argparse.ArgumentParser:
     pre.add_argument("--minutes", type=float, help="wall-clock training budget")
     pre.add_argument("--batch-size", type=int, default=64)
     pre.add_argument("--lr", type=float, help="peak learning rate (default: the model's own, 2e-3 for transformers, 1e-3 else)")
-    pre.add_argument("--val-fraction", type=float, default=0.1, help="share of episodes held out")
+    pre.add_argument("--val-fraction", type=float, default=0.1, help="share of episodes held out for checkpoint selection")
+    pre.add_argument(
+        "--test-fraction", type=float, default=0.0,
+        help="share of episodes held out before training and selection (eval-belief then scores on them)",
+    )
     pre.add_argument("--seed", type=int, default=0)
     pre.add_argument("--config", nargs="*", default=[], metavar="KEY=VALUE", help="model config, e.g. d_model=64 use_rewards=false")
     pre.add_argument("--paper-size", action="store_true", help="DFBT at the paper's size (256 wide, 10 layers, dropout 0.1)")

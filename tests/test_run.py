@@ -8,6 +8,7 @@ import pytest
 import torch as th
 from counter_env import CounterEnv, reward_for
 from stable_baselines3.common.env_util import make_vec_env
+from stable_baselines3.common.logger import configure
 from test_belief_wrapper import CountingBelief
 
 from sb3_dfbt import DFBTSAC, BeliefObservation, DelayedObservation
@@ -50,29 +51,108 @@ def test_sac_n_step_buffer_is_never_built():
     assert model.n_steps == 8
 
 
-def _counter_env(delay, arrival="ordered"):
-    env = DelayedObservation(CounterEnv(length=60), delay, arrival=arrival)
+def _counter_env(delay, arrival="ordered", length=60):
+    env = DelayedObservation(CounterEnv(length=length), delay, arrival=arrival)
     return BeliefObservation(env, CountingBelief(1, 2, horizon=env.horizon))
 
 
-@pytest.mark.parametrize("delay, arrival", [(6, "ordered"), ((1, 6), "ordered"), ((0, 6), "independent")])
-def test_buffer_rows_match_the_multi_step_equation(delay, arrival):
-    """On the counter env s_k = k, so each row says which states it used."""
-    gamma, N = 0.9, 4
-    model = DFBTSAC("MlpPolicy", _counter_env(delay, arrival), n_steps=N, gamma=gamma, learning_starts=10_000, seed=0)
-    model.learn(total_timesteps=180)  # three 60-step episodes, no gradient step
-    buf = model.replay_buffer
+def _check_rows(buf, gamma, N, length, H):
+    """On the counter env s_k = k, so each row says which states it used; return the start indices."""
     size = buf.size()
     k = buf.observations[:size, 0].astype(int)
     n = (buf.next_observations[:size, 0] - buf.observations[:size, 0]).astype(int)
-    assert np.all((n >= 1) & (n <= N))
+    assert np.all((n >= 1) & (n <= min(N, H)))
     np.testing.assert_allclose(buf.discounts[:size, 0], gamma**n, rtol=1e-6)
     expected = [sum(gamma**i * reward_for(kk + i) for i in range(nn)) for kk, nn in zip(k, n)]
     np.testing.assert_allclose(buf.rewards[:size, 0], expected, rtol=1e-5)
-    np.testing.assert_array_equal(buf.next_actor_inputs[:size, 0], k + n)  # forecast n of an exact belief
-    np.testing.assert_array_equal(buf.dones[:size, 0] == 1, k + n == 60)  # termination only at the end
-    if delay == 6:  # constant delay: every index exactly once per episode, 3 episodes
-        assert size == 180 and sorted(k) == sorted(list(range(60)) * 3)
+    np.testing.assert_array_equal(buf.next_actor_inputs[:size, 0], k + n)  # forecast n of an exact belief / ŝ_{k+n}
+    np.testing.assert_array_equal(buf.dones[:size, 0] == 1, k + n == length)  # termination only at the end
+    return k
+
+
+@pytest.mark.parametrize("actor_input", ["forecast", "acted"])
+@pytest.mark.parametrize("delay, arrival", [(6, "ordered"), ((1, 8), "ordered"), ((1, 8), "independent"), ((1, 32), "ordered")])
+def test_buffer_rows_match_the_multi_step_equation(delay, arrival, actor_input):
+    """Every index of every episode gives exactly one row, with the right s_j, rewards, γ^n, s_{j+n} and u_{j+n}."""
+    gamma, N = 0.9, 8
+    env = _counter_env(delay, arrival)
+    model = DFBTSAC("MlpPolicy", env, n_steps=N, actor_input=actor_input, gamma=gamma, learning_starts=10_000, seed=0)
+    model.learn(total_timesteps=180)  # three 60-step episodes, no gradient step
+    k = _check_rows(model.replay_buffer, gamma, N, 60, env.delayed_env.horizon)
+    assert sorted(k) == sorted(list(range(60)) * 3)
+    assert model.n_transitions == 180 == model.num_timesteps  # one transition per env step
+
+
+@pytest.mark.parametrize("actor_input", ["forecast", "acted"])
+def test_buffer_rows_through_an_auto_resetting_vec_env_with_two_envs(actor_input):
+    gamma, N = 0.9, 8
+    venv = make_vec_env(lambda: _counter_env((1, 8), "independent", length=45), n_envs=2, seed=0)
+    model = DFBTSAC("MlpPolicy", venv, n_steps=N, actor_input=actor_input, gamma=gamma, learning_starts=10_000, seed=0)
+    model.learn(total_timesteps=180)  # 90 steps per env: two 45-step episodes each
+    k = _check_rows(model.replay_buffer, gamma, N, 45, 8)
+    assert sorted(k) == sorted(list(range(45)) * 4)
+
+
+def test_bpql_gives_one_row_per_index_under_stochastic_delays():
+    from sb3_dfbt import BPQL
+
+    model = BPQL("MlpPolicy", DelayedObservation(CounterEnv(length=50), (1, 16)), gamma=0.9, learning_starts=10_000, seed=0)
+    model.learn(150)
+    buf = model.replay_buffer
+    k = buf.observations[: buf.size(), 0].astype(int)
+    assert sorted(k) == sorted(list(range(50)) * 3)
+    np.testing.assert_array_equal(buf.next_observations[: buf.size(), 0], k + 1)
+
+
+def _filled_model(dones: float, **kwargs):
+    model = DFBTSAC("MlpPolicy", belief_env(), learning_starts=0, batch_size=8, seed=0, **kwargs)
+    buf = model.replay_buffer
+    rng = np.random.default_rng(0)
+    for name in ("observations", "next_observations", "next_actor_inputs"):
+        getattr(buf, name)[:16] = rng.normal(size=(16, 3))
+    buf.actions[:16] = rng.uniform(-1, 1, size=(16, 1))
+    buf.rewards[:16], buf.discounts[:16], buf.dones[:16] = 1.0, 0.9, dones
+    buf.pos = 16
+    model.set_logger(configure(format_strings=[]))
+    return model
+
+
+def _params(module):
+    return [p.detach().clone() for p in module.parameters()]
+
+
+def _changed(before, module):
+    return any(not th.equal(a, b) for a, b in zip(before, module.parameters()))
+
+
+def test_terminal_states_never_train_the_actor_or_the_entropy_coefficient():
+    model = _filled_model(dones=1.0)
+    actor, critic, log_alpha = _params(model.actor), _params(model.critic), model.log_ent_coef.detach().clone()
+    model.train(gradient_steps=3, batch_size=8)
+    assert _changed(critic, model.critic), "the critic learns termination"
+    assert not _changed(actor, model.actor), "a terminal state is never an actor input"
+    assert th.equal(model.log_ent_coef.detach(), log_alpha)
+    alive = _filled_model(dones=0.0)
+    actor = _params(alive.actor)
+    alive.train(gradient_steps=1, batch_size=8)
+    assert _changed(actor, alive.actor)
+
+
+def test_paper_optimiser_options():
+    model = _filled_model(dones=0.0, learning_rate=1e-3, actor_learning_rate=3e-4, policy_delay=2)
+    assert model.actor.optimizer.param_groups[0]["lr"] == pytest.approx(3e-4)
+    assert model.critic.optimizer.param_groups[0]["lr"] == pytest.approx(1e-3)
+    assert model.ent_coef_optimizer.param_groups[0]["lr"] == pytest.approx(1e-3)
+    actor = _params(model.actor)
+    model.train(gradient_steps=1, batch_size=8)  # critic update 1 of 2: no actor update yet
+    assert not _changed(actor, model.actor)
+    model.train(gradient_steps=1, batch_size=8)
+    assert _changed(actor, model.actor)
+    assert model.actor.optimizer.param_groups[0]["lr"] == pytest.approx(3e-4)  # kept by the schedule in train()
+    with pytest.raises(ValueError, match="policy_delay"):
+        DFBTSAC("MlpPolicy", belief_env(), policy_delay=0)
+    with pytest.raises(ValueError, match="actor_input"):
+        DFBTSAC("MlpPolicy", belief_env(), actor_input="agent")
 
 
 def test_critic_target_matches_a_hand_computation():

@@ -66,3 +66,47 @@ def test_bpql_save_load_round_trip(tmp_path):
     np.testing.assert_allclose(loaded.predict(obs, deterministic=True)[0], before)
     assert loaded.critic.q_networks[0][0].in_features == 4
     loaded.learn(30, reset_num_timesteps=False)
+
+
+def test_a_finetuned_belief_travels_with_the_agent(tmp_path):
+    """Saved with the agent: loading (with or without an env) and `evaluate` act with the tuned weights."""
+    import gymnasium as gym
+    from stable_baselines3.common.vec_env import DummyVecEnv
+
+    from sb3_dfbt import BeliefObservation, DelayedObservation
+    from sb3_dfbt.belief import DFBT
+    from sb3_dfbt.cli import main
+
+    th.manual_seed(0)
+    DFBT(3, 1, 8, d_model=16, n_layers=1, n_heads=2).save(tmp_path / "pretrained.pt")
+    make = lambda: BeliefObservation(  # noqa: E731
+        DelayedObservation(gym.make("Pendulum-v1", max_episode_steps=50), (1, 8)), str(tmp_path / "pretrained.pt")
+    )
+    venv = DummyVecEnv([make])
+    model = DFBTSAC("MlpPolicy", venv, learning_starts=20, batch_size=16, belief_finetune=True, finetune_every=50,
+                    finetune_updates=5, seed=0)
+    model.learn(150)
+    tuned = {k: v.clone() for k, v in venv.get_attr("belief")[0].state_dict().items()}
+    pretrained = make().belief.state_dict()
+    assert any(not th.equal(v, pretrained[k]) for k, v in tuned.items()), "fine-tuning changed the belief"
+    model.save(tmp_path / "agent.zip")
+
+    def same_as_tuned(belief):
+        return all(th.equal(v.cpu(), tuned[k]) for k, v in belief.state_dict().items())
+
+    fresh = make()  # acts with the pretrained checkpoint until the agent is loaded into it
+    loaded = DFBTSAC.load(tmp_path / "agent.zip", env=fresh)
+    assert same_as_tuned(fresh.belief) and loaded.belief is fresh.belief
+    fresh.reset(seed=3)
+    info = fresh.step(fresh.action_space.sample())[-1]
+    x = {k: v[None] for k, v in info["delayed_observation"].items()}
+    with th.no_grad():
+        t = {k: th.as_tensor(v) for k, v in x.items()}
+        ours = fresh.belief.forecast(t["observation"], t["actions"], t["rewards"], t["mask"])
+        expected = DFBTSAC.load(tmp_path / "agent.zip").belief.forecast(t["observation"], t["actions"], t["rewards"], t["mask"])
+    th.testing.assert_close(ours, expected)  # the loaded agent's forecasts are the tuned belief's
+    assert same_as_tuned(DFBTSAC.load(tmp_path / "agent.zip").belief)  # no env: rebuilt from the file
+
+    # `evaluate` without --belief acts with the agent's own (tuned) belief.
+    assert main(["evaluate", str(tmp_path / "agent.zip"), "--algo", "dfbt_sac", "--env", "Pendulum-v1", "--delay", "1,8",
+                 "--episodes", "1"]) == 0

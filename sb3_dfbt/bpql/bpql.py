@@ -53,7 +53,7 @@ class BPQL(DelayFreeCriticSAC):
     """
 
     policy_aliases: ClassVar[dict] = {"MlpPolicy": BPQLPolicy}
-    actor_input = "agent"
+    actor_input = "acted"
 
     def __init__(self, policy, env, **kwargs: Any):
         if kwargs.pop("n_steps", 1) != 1:

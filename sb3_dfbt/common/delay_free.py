@@ -1,16 +1,21 @@
 """The delay-free critic shared by DFBT-SAC and BPQL.
 
-Both learn Q on *observed* states, which are delay-free once delivered, and train the actor
-on what the agent acts on: DFBT-SAC's forecasts, or BPQL's augmented state. For a stored
-transition (s_k, a_k, R, γ^n, done, s_{k+n}, u_{k+n}):
+Both learn Q on *delivered* states, which are delay-free once they arrive, and train the
+actor on what the agent acts on: DFBT-SAC's forecasts, or BPQL's augmented state. Every
+delivered state gives one transition (:mod:`sb3_dfbt.common.transitions`). For a stored
+transition (s_j, a_j, R, γ^n, done, s_{j+n}, u_{j+n}):
 
-    target = R + (1 - done) γ^n [min_j Q̄_j(s_{k+n}, a') − α log π(a'|u_{k+n})],   a' ~ π(·|u_{k+n})
-    critic: minimise ½ Σ_j (Q_j(s_k, a_k) − target)²
-    actor:  minimise α log π(a|u_{k+n}) − min_j Q_j(s_{k+n}, a),                   a ~ π(·|u_{k+n})
+    target = R + (1 - done) γ^n [min_i Q̄_i(s_{j+n}, a') − α log π(a'|u_{j+n})],   a' ~ π(·|u_{j+n})
+    critic: minimise ½ Σ_i (Q_i(s_j, a_j) − target)²
+    actor:  minimise E[(1 − done) (α log π(a|u_{j+n}) − min_i Q_i(s_{j+n}, a))],    a ~ π(·|u_{j+n})
+    α:      minimise E[(1 − done) (−log α (log π(a|u_{j+n}) + target entropy))]
 
-The only difference from SB3's SAC is which tensor feeds which network, so the algorithms
-subclass :class:`~stable_baselines3.SAC` and replace its buffer, its transition storage and
-its ``train``.
+A terminal state is never an actor input, so the actor and α losses are masked by (1 − done).
+The paper's optimiser is available as options: ``actor_learning_rate`` (the critic and α use
+``learning_rate``) and ``policy_delay`` (actor and α update every ``policy_delay`` critic
+updates, as in TD3). The only difference from SB3's SAC is which tensor feeds which network,
+so the algorithms subclass :class:`~stable_baselines3.SAC` and replace its buffer, its
+transition storage and its ``train``.
 """
 
 from __future__ import annotations
@@ -23,10 +28,11 @@ import torch.nn.functional as F
 from gymnasium import spaces
 from stable_baselines3 import SAC
 from stable_baselines3.common.buffers import BaseBuffer, ReplayBuffer
-from stable_baselines3.common.utils import polyak_update
+from stable_baselines3.common.type_aliases import Schedule
+from stable_baselines3.common.utils import FloatSchedule, polyak_update, update_learning_rate
 from stable_baselines3.common.vec_env import VecEnv, VecNormalize
 
-from sb3_dfbt.common.transitions import DelayedTransitionBuilder, Transition
+from sb3_dfbt.common.transitions import ActorInput, DelayedTransitionBuilder, ForecastRequest, Transition
 
 
 class DelayFreeSamples(NamedTuple):
@@ -108,20 +114,42 @@ class DelayFreeReplayBuffer(ReplayBuffer):
 class DelayFreeCriticSAC(SAC):
     """SAC whose critic learns on delivered states and whose actor learns on the agent's inputs.
 
-    Subclasses set ``actor_input`` (``"forecast"`` or ``"agent"``) and implement
-    :meth:`_critic_state` / :meth:`_actor_input` for one env's observation.
+    Subclasses set ``actor_input`` (``"forecast"`` or ``"acted"``, see
+    :mod:`sb3_dfbt.common.transitions`) and implement :meth:`_critic_state` /
+    :meth:`_actor_input` for one env's observation; ``"forecast"`` also needs
+    :meth:`_forecast_windows`.
+
+    :param n_steps: N of the multi-step target (not SB3's n-step buffer, which is never built).
+    :param actor_learning_rate: the actor's learning rate (float or schedule); ``None`` uses
+        ``learning_rate``, which the critic and the entropy coefficient always use.
+    :param policy_delay: update the actor and the entropy coefficient every ``policy_delay``
+        critic updates (1 = SB3's SAC).
     """
 
-    actor_input: Literal["forecast", "agent"] = "forecast"
+    actor_input: ActorInput = "forecast"
 
-    def __init__(self, policy, env, n_steps: int = 8, **kwargs: Any):
+    def __init__(
+        self,
+        policy,
+        env,
+        n_steps: int = 8,
+        actor_learning_rate: float | Schedule | None = None,
+        policy_delay: int = 1,
+        **kwargs: Any,
+    ):
         if kwargs.pop("replay_buffer_class", None) not in (None, DelayFreeReplayBuffer):
             raise ValueError(f"{type(self).__name__} builds its own DelayFreeReplayBuffer; do not pass replay_buffer_class")
         if int(n_steps) < 1:
             raise ValueError(f"n_steps={n_steps} must be >= 1")
+        if not isinstance(policy_delay, int) or isinstance(policy_delay, bool) or policy_delay < 1:
+            raise ValueError(f"policy_delay={policy_delay!r} must be an int >= 1 (1 updates the actor with every critic update)")
         init_setup = kwargs.pop("_init_setup_model", True)
         super().__init__(policy, env, replay_buffer_class=DelayFreeReplayBuffer, _init_setup_model=False, **kwargs)
         self.n_steps = int(n_steps)
+        self.actor_learning_rate = actor_learning_rate
+        self.policy_delay = policy_delay
+        #: Transitions stored since the model was made (per env step: ``n_transitions / num_timesteps``).
+        self.n_transitions = 0
         self._builders: list[DelayedTransitionBuilder] | None = None
         if init_setup:
             self._setup_model()
@@ -148,6 +176,9 @@ class DelayFreeCriticSAC(SAC):
             super()._setup_model()
         finally:
             self.n_steps = n_steps
+        lr = self.learning_rate if self.actor_learning_rate is None else self.actor_learning_rate
+        self.actor_lr_schedule = FloatSchedule(lr)
+        update_learning_rate(self.actor.optimizer, self.actor_lr_schedule(1))
 
     def _setup_learn(self, total_timesteps, callback=None, reset_num_timesteps=True, tb_log_name="run", progress_bar=False):
         reset = reset_num_timesteps or self._last_obs is None
@@ -169,6 +200,10 @@ class DelayFreeCriticSAC(SAC):
     def _actor_input(self, obs, i: int) -> np.ndarray:
         raise NotImplementedError
 
+    def _forecast_windows(self, requests: list[ForecastRequest]) -> list[np.ndarray]:
+        """Forecast n of each request's window (one batched belief call); needed by ``actor_input="forecast"``."""
+        raise NotImplementedError
+
     @staticmethod
     def _row(obs, i: int):
         return {k: v[i] for k, v in obs.items()} if isinstance(obs, dict) else obs[i]
@@ -176,22 +211,37 @@ class DelayFreeCriticSAC(SAC):
     # -- storing causal transitions -----------------------------------------------------------
     def _store_transition(self, replay_buffer, buffer_action, new_obs, reward, dones, infos) -> None:
         assert self._builders is not None
+        env_actions = self.policy.unscale_action(buffer_action) if self.actor_input == "forecast" else buffer_action
+        requests: list[list[ForecastRequest]] = []
         for i, info in enumerate(infos):
             final = bool(dones[i])
             # At an episode's end the VecEnv has already reset: the last observation is in the info.
             last = info["terminal_observation"] if final else self._row(new_obs, i)
             batch = {k: v[None] for k, v in last.items()} if isinstance(last, dict) else np.asarray(last)[None]
             truncated = bool(info.get("TimeLimit.truncated", False))
-            for tr in self._builders[i].step(buffer_action[i], float(reward[i]), info, self._actor_input(batch, 0), final and not truncated, final and truncated):
+            requests.append(
+                self._builders[i].record(
+                    buffer_action[i], float(reward[i]), info, self._actor_input(batch, 0),
+                    terminated=final and not truncated, truncated=final and truncated, env_action=env_actions[i],
+                )
+            )
+        # One belief call for every state delivered beside a fresher one, over all envs.
+        flat = [r for rs in requests for r in rs]
+        forecasts = self._forecast_windows(flat) if flat else []
+        offset = 0
+        for i, rs in enumerate(requests):
+            for tr in self._builders[i].complete(forecasts[offset : offset + len(rs)]):
                 replay_buffer.add_transition(tr)
-            if final:
+                self.n_transitions += 1
+            offset += len(rs)
+            if dones[i]:
                 self._builders[i].start(self._critic_state(new_obs, i), self._actor_input(new_obs, i))
         self._last_obs = new_obs
 
     # -- the update (SB3's SAC.train with the tensors of the module docstring) ----------------------
     @th.no_grad()
     def critic_target_values(self, data: DelayFreeSamples, ent_coef: th.Tensor) -> th.Tensor:
-        """R + (1 − done) γ^n [min_j Q̄_j(s_{k+n}, a') − α log π(a'|u_{k+n})],  a' ~ π(·|u_{k+n})."""
+        """R + (1 − done) γ^n [min_i Q̄_i(s_{j+n}, a') − α log π(a'|u_{j+n})],  a' ~ π(·|u_{j+n})."""
         next_actions, next_log_prob = self.actor.action_log_prob(data.next_actor_inputs)
         next_q = th.cat(self.critic_target(data.next_observations, next_actions), dim=1)
         next_q = th.min(next_q, dim=1, keepdim=True)[0] - ent_coef * next_log_prob.reshape(-1, 1)
@@ -201,36 +251,45 @@ class DelayFreeCriticSAC(SAC):
         if self.replay_buffer.size() == 0:
             return  # nothing delivered yet: early steps of a long delay
         self.policy.set_training_mode(True)
-        optimizers = [self.actor.optimizer, self.critic.optimizer]
+        optimizers = [self.critic.optimizer]
         if self.ent_coef_optimizer is not None:
             optimizers += [self.ent_coef_optimizer]
         self._update_learning_rate(optimizers)
+        actor_lr = self.actor_lr_schedule(self._current_progress_remaining)
+        update_learning_rate(self.actor.optimizer, actor_lr)
+        self.logger.record("train/actor_learning_rate", actor_lr)
 
         ent_coef_losses, ent_coefs, actor_losses, critic_losses = [], [], [], []
         for gradient_step in range(gradient_steps):
             data: DelayFreeSamples = self.replay_buffer.sample(batch_size)
             if self.use_sde:
                 self.actor.reset_noise()
+            update_actor = (self._n_updates + gradient_step + 1) % self.policy_delay == 0
+            # (1 − done): a terminal s_{j+n} is never an actor input.
+            alive = 1.0 - data.dones
+            n_alive = alive.sum().clamp(min=1.0)
 
-            # a ~ π(·|u_{k+n}): the actor acts on what the agent sees (forecast / augmented state)
-            actions_pi, log_prob = self.actor.action_log_prob(data.next_actor_inputs)
-            log_prob = log_prob.reshape(-1, 1)
-
-            ent_coef_loss = None
             if self.ent_coef_optimizer is not None and self.log_ent_coef is not None:
                 ent_coef = th.exp(self.log_ent_coef.detach())
-                ent_coef_loss = -(self.log_ent_coef * (log_prob + self.target_entropy).detach()).mean()
-                ent_coef_losses.append(ent_coef_loss.item())
-                self.ent_coef_optimizer.zero_grad()
-                ent_coef_loss.backward()
-                self.ent_coef_optimizer.step()
             else:
                 ent_coef = self.ent_coef_tensor
             ent_coefs.append(ent_coef.item())
 
+            if update_actor:
+                # a ~ π(·|u_{j+n}): the actor acts on what the agent sees (forecast / augmented state)
+                actions_pi, log_prob = self.actor.action_log_prob(data.next_actor_inputs)
+                log_prob = log_prob.reshape(-1, 1)
+                if self.ent_coef_optimizer is not None and self.log_ent_coef is not None:
+                    # α: −log α (log π(a|u_{j+n}) + target entropy), masked by (1 − done)
+                    ent_coef_loss = -(alive * self.log_ent_coef * (log_prob + self.target_entropy).detach()).sum() / n_alive
+                    ent_coef_losses.append(ent_coef_loss.item())
+                    self.ent_coef_optimizer.zero_grad()
+                    ent_coef_loss.backward()
+                    self.ent_coef_optimizer.step()
+
             target_q = self.critic_target_values(data, ent_coef)
 
-            # critic on the observed state s_k and the action actually taken, a_k
+            # critic on the delivered state s_j and the action actually taken, a_j
             current_q = self.critic(data.observations, data.actions)
             critic_loss = 0.5 * sum(F.mse_loss(q, target_q) for q in current_q)
             critic_losses.append(critic_loss.item())
@@ -238,13 +297,14 @@ class DelayFreeCriticSAC(SAC):
             critic_loss.backward()
             self.critic.optimizer.step()
 
-            # actor: α log π(a|u_{k+n}) − min_j Q_j(s_{k+n}, a)
-            q_pi = th.cat(self.critic(data.next_observations, actions_pi), dim=1)
-            actor_loss = (ent_coef * log_prob - th.min(q_pi, dim=1, keepdim=True)[0]).mean()
-            actor_losses.append(actor_loss.item())
-            self.actor.optimizer.zero_grad()
-            actor_loss.backward()
-            self.actor.optimizer.step()
+            if update_actor:
+                # actor: (1 − done) (α log π(a|u_{j+n}) − min_i Q_i(s_{j+n}, a))
+                q_pi = th.cat(self.critic(data.next_observations, actions_pi), dim=1)
+                actor_loss = (alive * (ent_coef * log_prob - th.min(q_pi, dim=1, keepdim=True)[0])).sum() / n_alive
+                actor_losses.append(actor_loss.item())
+                self.actor.optimizer.zero_grad()
+                actor_loss.backward()
+                self.actor.optimizer.step()
 
             if gradient_step % self.target_update_interval == 0:
                 polyak_update(self.critic.parameters(), self.critic_target.parameters(), self.tau)
@@ -253,14 +313,15 @@ class DelayFreeCriticSAC(SAC):
         self._n_updates += gradient_steps
         self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
         self.logger.record("train/ent_coef", np.mean(ent_coefs))
-        self.logger.record("train/actor_loss", np.mean(actor_losses))
+        if actor_losses:
+            self.logger.record("train/actor_loss", np.mean(actor_losses))
         self.logger.record("train/critic_loss", np.mean(critic_losses))
         self.logger.record("train/buffer_size", self.replay_buffer.size())
         if ent_coef_losses:
             self.logger.record("train/ent_coef_loss", np.mean(ent_coef_losses))
 
     def _excluded_save_params(self) -> list[str]:
-        return super()._excluded_save_params() + ["_builders"]
+        return super()._excluded_save_params() + ["_builders", "actor_lr_schedule"]
 
 
 def check_delayed_env(env: VecEnv, algo: str, need_forecast: bool) -> None:

@@ -1,74 +1,235 @@
 """Causal multi-step transitions from a stream of delayed observations (one env).
 
-The critic of DFBT-SAC and BPQL learns on *observed* states, so its transitions can only be
-built from what the delay wrapper has delivered. This builder follows one env step by step.
-When index k is observed for the first time, at time t = k + d_t, it registers the transition
-of s_k with n = min(N, d_t) steps. It emits the transition once s_{k+n} has been delivered:
+The critic of DFBT-SAC and BPQL learns on *delivered* states, so its transitions can only be
+built from what the delay wrapper has delivered. **Every delivered index j gives exactly one
+transition**: the freshest state of its step, a state that arrived together with (or after) a
+fresher one, and, at the episode's end, each state still pending. For s_j delivered at t_j
+(latency t_j − j):
 
-    (s_k, a_k, Σ_{i<n} γ^i r_{k+i}, γ^n, done, s_{k+n}, u_{k+n})
+    n = min(N, t_j − j)          (n = 1 when the latency is 0, as for s_0 at reset)
+    (s_j, a_j, Σ_{i<n} γ^i r_{j+i}, γ^n, done, s_{j+n}, u_{j+n})
 
-Here u_{k+n} is what the actor is trained on for the state s_{k+n}. With
-``actor_input="forecast"`` (DFBT-SAC) it is forecast n from x_t. With ``"agent"`` (BPQL) it
-is the input the agent itself had at time k+n (its augmented state). At an episode's end,
-the pending states complete the open transitions, and the indices after the last observed
-one get transitions that reach the end, with forecasts from the last window. Nothing here
-reads simulator ground truth.
+The transition is emitted once s_{j+n} has been delivered too. ``done`` is True only when the
+episode terminated at j + n (truncation is not termination). u_{j+n} is what the actor
+learns on for the state s_{j+n}:
+
+- ``actor_input="forecast"``: forecast n from s_j's own window (s_j and a_j..a_{j+n-1},
+  r_j..r_{j+n-1}, all known at t_j). For the freshest state this is forecast n of x_t, which
+  the env already computed (``info["forecast"]``); for the others the builder asks for a
+  belief call (:class:`ForecastRequest`) that the algorithm batches over every state and env
+  of the step.
+- ``actor_input="acted"``: the input the agent acted on at time j + n.
+
+At the end, pending states are delivered at T: their latency is at least T − j, so n =
+min(N, T − j), and never more than the horizon H (only pending states of independent arrival
+can be older than H; the cap keeps their forecast inside the belief's window). Over an
+episode of T steps the indices 0..T−1 give exactly T transitions. Nothing here reads
+simulator ground truth.
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any, Literal
 
 import numpy as np
 
+from sb3_dfbt.wrappers.belief import forecast_batch
+
+ActorInput = Literal["forecast", "acted"]
+ACTOR_INPUTS: tuple[str, ...] = ("forecast", "acted")
+
 
 @dataclass
 class Transition:
-    index: int  # k
+    index: int  # j
     n: int
-    observation: np.ndarray  # s_k
-    action: np.ndarray  # a_k (as the algorithm stores it)
-    reward: float  # Σ_{i<n} γ^i r_{k+i}
+    observation: np.ndarray  # s_j
+    action: np.ndarray  # a_j (as the algorithm stores it)
+    reward: float  # Σ_{i<n} γ^i r_{j+i}
     discount: float  # γ^n
-    done: bool  # the episode terminated at k + n
-    next_observation: np.ndarray  # s_{k+n}
-    next_actor_input: np.ndarray  # u_{k+n}
+    done: bool  # the episode terminated at j + n
+    next_observation: np.ndarray  # s_{j+n}
+    next_actor_input: np.ndarray  # u_{j+n}
+
+
+@dataclass
+class ForecastRequest:
+    """The window of one delivered state whose forecast n is not in the env's info."""
+
+    index: int  # j
+    n: int
+    observation: np.ndarray  # s_j
+    actions: np.ndarray  # (n, act_dim): env actions a_j .. a_{j+n-1}
+    rewards: np.ndarray  # (n,): r_j .. r_{j+n-1}
+
+
+@dataclass(eq=False)
+class _Open:
+    index: int
+    n: int
+    u: np.ndarray | None = None  # u_{j+n}, once known
+
+
+Forecaster = Callable[[Sequence[ForecastRequest]], Sequence[np.ndarray]]
 
 
 class DelayedTransitionBuilder:
-    """Turns one env's delayed observations into causal n-step transitions (see module doc)."""
+    """Turns one env's delayed observations into causal n-step transitions (see module doc).
 
-    def __init__(self, n_steps: int, gamma: float, horizon: int, actor_input: Literal["forecast", "agent"] = "forecast"):
+    Per env step, :meth:`record` takes what happened and returns the forecasts it still needs;
+    :meth:`complete` takes those forecasts (in order) and returns the finished transitions.
+    :meth:`step` does both for one env with a ``forecaster`` callable.
+
+    Example (constant delay 2 on a counter whose state is its step index):
+        >>> b = DelayedTransitionBuilder(n_steps=8, gamma=0.5, horizon=2, actor_input="acted")
+        >>> b.start(np.array([0.0]), np.array([0.0]))
+        >>> info = {"arrived_indices": [], "arrived_observations": [], "observed_index": 0, "delay": 1}
+        >>> b.step(np.array([0.1]), 1.0, info, np.array([1.0]), False, False)  # s_1 not delivered yet
+        []
+        >>> info = {"arrived_indices": [1], "arrived_observations": [np.array([1.0])], "observed_index": 1, "delay": 1}
+        >>> [(tr.index, tr.n, tr.reward) for tr in b.step(np.array([0.2]), 2.0, info, np.array([2.0]), False, False)]
+        [(0, 1, 1.0)]
+    """
+
+    def __init__(self, n_steps: int, gamma: float, horizon: int, actor_input: ActorInput = "forecast"):
         if n_steps < 1:
             raise ValueError(f"n_steps={n_steps} must be >= 1")
-        if actor_input not in ("forecast", "agent"):
-            raise ValueError(f"actor_input={actor_input!r}: use 'forecast' or 'agent'")
+        if actor_input not in ACTOR_INPUTS:
+            raise ValueError(f"actor_input={actor_input!r}: use one of {ACTOR_INPUTS}")
         self.n_steps, self.gamma, self.horizon, self.actor_input = n_steps, gamma, horizon, actor_input
         self.t = -1
+        self._requests: list[_Open] = []
 
     def start(self, first_state: np.ndarray, first_input: np.ndarray) -> None:
         """A new episode: s_0 is known at reset (d_0 = 0), ``first_input`` is the actor's input then."""
         self.t = 0
-        self.states: dict[int, np.ndarray] = {0: np.array(first_state)}
-        self.actions: dict[int, np.ndarray] = {}
+        self.states: dict[int, np.ndarray] = {}
+        self.actions: dict[int, np.ndarray] = {}  # as stored for the critic
+        self.env_actions: dict[int, np.ndarray] = {}  # as the env (and the belief) saw them
         self.rewards: dict[int, float] = {}
         self.inputs: dict[int, np.ndarray] = {0: np.array(first_input)}
-        self.open: list[tuple[int, int, np.ndarray | None]] = []  # (k, n, u_{k+n} or None: look it up later)
-        self.observed: set[int] = set()
-        self._register(0, 0, None)
+        self.open: list[_Open] = []
+        self._requests = []
+        self._delivered: set[int] = set()  # delivered indices from _oldest_undelivered on
+        self._oldest_undelivered = 0
+        self._n_delivered = 0
+        self._end = self._terminated = False
+        self._deliver(0, first_state)
 
-    def _register(self, k: int, d: int, forecasts: np.ndarray | None) -> None:
-        if k in self.observed:
-            return  # each observed index gives at most one transition
-        self.observed.add(k)
-        if d == 0 or self.actor_input == "agent":
-            # No forecast of a later state exists in x_t: use what the agent will have at k + n.
-            n = 1 if d == 0 else min(self.n_steps, d)
-            self.open.append((k, n, None))
+    # -- recording ------------------------------------------------------------------------------
+    def _deliver(self, k: int, state: np.ndarray) -> None:
+        if k in self._delivered or k < self._oldest_undelivered:
+            raise RuntimeError(f"state {k} was delivered twice: the delay wrapper's bookkeeping is broken")
+        self._delivered.add(k)
+        self._n_delivered += 1
+        self.states[k] = np.array(state)
+        if k == self.t and self._end:
+            return  # s_T: the last next-state, no action follows it
+        latency = self.t - k
+        n = 1 if latency == 0 else min(self.n_steps, latency, self.horizon)
+        self.open.append(_Open(k, n))
+
+    def record(
+        self,
+        action: np.ndarray,
+        reward: float,
+        info: dict[str, Any],
+        actor_input: np.ndarray,
+        terminated: bool,
+        truncated: bool,
+        env_action: np.ndarray | None = None,
+    ) -> list[ForecastRequest]:
+        """Record a_t, r_t and what was delivered at t+1; return the forecasts still needed.
+
+        ``info`` is the step's info from the delay wrapper (with ``"forecast"`` from
+        :class:`~sb3_dfbt.BeliefObservation` when available); ``actor_input`` is the actor's
+        input at the new time step; ``env_action`` is the action as the env got it (the
+        belief's units; defaults to ``action``).
+        """
+        if self.t < 0:
+            raise RuntimeError("call start() with the episode's first state before step()")
+        if self._requests:
+            raise RuntimeError("call complete() with the requested forecasts before the next record()")
+        t = self.t
+        self.actions[t] = np.array(action)
+        self.env_actions[t] = np.array(action if env_action is None else env_action, dtype=np.float32).reshape(-1)
+        self.rewards[t] = float(reward)
+        self.t = t = t + 1
+        self.inputs[t] = np.array(actor_input)
+        self._end, self._terminated = bool(terminated or truncated), bool(terminated)
+        arrived = list(zip(info["arrived_indices"], info["arrived_observations"]))
+        if self._end:  # the pending states are delivered at the end and give their own transitions
+            arrived += list(zip(info.get("pending_indices", ()), info.get("pending_observations", ())))
+        for k, s in arrived:
+            self._deliver(int(k), s)
+        if self._end and self._n_delivered != t + 1:
+            missing = sorted(set(range(self._oldest_undelivered, t + 1)) - self._delivered)[:5]
+            raise RuntimeError(f"episode ended at T={t} but states {missing}... were never delivered: pass the end step's info")
+        if self.actor_input != "forecast":
+            return []
+
+        # Forecast n from s_j's window, once a_{j+n-1} is known. The freshest state's window is x_t's.
+        observed, forecasts = int(info["observed_index"]), info.get("forecast")
+        for o in self.open:
+            if o.u is not None or o.index + o.n > t:
+                continue
+            if o.index == observed and forecasts is not None and len(forecasts) >= o.n:
+                o.u = np.array(forecasts[o.n - 1])
+            else:
+                self._requests.append(o)
+        return [
+            ForecastRequest(
+                o.index,
+                o.n,
+                self.states[o.index],
+                np.stack([self.env_actions[o.index + i] for i in range(o.n)]),
+                np.array([self.rewards[o.index + i] for i in range(o.n)], dtype=np.float32),
+            )
+            for o in self._requests
+        ]
+
+    def complete(self, forecasts: Sequence[np.ndarray] = ()) -> list[Transition]:
+        """Take forecast n of each request of the last :meth:`record` (in order); return the finished transitions."""
+        if len(forecasts) != len(self._requests):
+            raise ValueError(f"expected {len(self._requests)} forecasts for the requested windows, got {len(forecasts)}")
+        for o, u in zip(self._requests, forecasts):
+            o.u = np.array(u)
+        self._requests = []
+        t, done_now, still_open = self.t, [], []
+        for o in self.open:
+            k, n = o.index, o.n
+            u = self.inputs.get(k + n) if self.actor_input == "acted" else o.u
+            if k + n > t or k + n not in self.states or u is None:
+                still_open.append(o)
+                continue
+            done_now.append(self._emit(k, n, u, done=self._terminated and k + n == t))
+        self.open = still_open
+        if self._end:
+            if self.open:  # cannot happen: every state is delivered and every window known at the end
+                raise RuntimeError(f"transitions {[o.index for o in self.open]} left open at the episode's end")
+            self.t = -1
         else:
-            n = min(self.n_steps, d)
-            self.open.append((k, n, np.array(forecasts[n - 1])))
+            self._prune()
+        return done_now
+
+    def step(
+        self,
+        action: np.ndarray,
+        reward: float,
+        info: dict[str, Any],
+        actor_input: np.ndarray,
+        terminated: bool,
+        truncated: bool,
+        env_action: np.ndarray | None = None,
+        forecaster: Forecaster | None = None,
+    ) -> list[Transition]:
+        """:meth:`record` then :meth:`complete` for one env; ``forecaster`` answers the requests."""
+        requests = self.record(action, reward, info, actor_input, terminated, truncated, env_action)
+        if requests and forecaster is None:
+            raise ValueError("actor_input='forecast' needs a forecaster for states delivered beside a fresher one")
+        return self.complete(forecaster(requests) if requests else ())
 
     def _emit(self, k: int, n: int, u: np.ndarray, done: bool) -> Transition:
         rewards = np.array([self.rewards[k + i] for i in range(n)])
@@ -81,70 +242,35 @@ class DelayedTransitionBuilder:
             discount=float(self.gamma**n),
             done=done,
             next_observation=self.states[k + n],
-            next_actor_input=u,
+            next_actor_input=np.asarray(u),
         )
-
-    def step(
-        self, action: np.ndarray, reward: float, info: dict[str, Any], actor_input: np.ndarray, terminated: bool, truncated: bool
-    ) -> list[Transition]:
-        """Record a_t, r_t and what arrived at t+1; return the transitions completed now.
-
-        ``info`` is the step's info from the delay wrapper (with ``"forecast"`` from
-        :class:`~sb3_dfbt.BeliefObservation` in forecast mode); ``actor_input`` is the actor's
-        input at the new time step.
-        """
-        if self.t < 0:
-            raise RuntimeError("call start() with the episode's first state before step()")
-        self.actions[self.t] = np.array(action)
-        self.rewards[self.t] = float(reward)
-        self.t += 1
-        t = self.t
-        self.inputs[t] = np.array(actor_input)
-        for k, s in zip(info["arrived_indices"], info["arrived_observations"]):
-            self.states[int(k)] = np.array(s)
-        k_obs, d = int(info["observed_index"]), int(info["delay"])
-        forecasts = info.get("forecast") if self.actor_input == "forecast" else None
-        if forecasts is None and self.actor_input == "forecast" and d > 0:
-            raise KeyError("the info has no 'forecast': DFBT-style transitions need a BeliefObservation env")
-        self._register(k_obs, d, forecasts)
-
-        end = terminated or truncated
-        if end:
-            for k, s in zip(info.get("pending_indices", ()), info.get("pending_observations", ())):
-                self.states[int(k)] = np.array(s)
-            # The indices after the last observed one, never observed: transitions that reach the end.
-            for j in range(k_obs + 1, t):
-                if j in self.observed:  # independent delays: j was observed before the index went back
-                    continue
-                n = min(self.n_steps, t - j)
-                u = None if self.actor_input == "agent" else np.array(forecasts[j + n - k_obs - 1])
-                self.open.append((j, n, u))
-                self.observed.add(j)
-
-        done_now, still_open = [], []
-        for k, n, u in self.open:
-            if k + n > t:  # the d_t = 0 case: its next state is still in the future
-                still_open.append((k, n, u))
-                continue
-            if k + n not in self.states or (u is None and k + n not in self.inputs):
-                still_open.append((k, n, u))
-                continue
-            u = self.inputs[k + n] if u is None else u
-            done_now.append(self._emit(k, n, u, done=bool(terminated and k + n == t)))
-        self.open = [] if end else still_open
-        if end:
-            self.t = -1
-        else:
-            self._prune()
-        return done_now
 
     def _prune(self) -> None:
         """Forget what no open or future transition can need (keeps long episodes bounded).
 
-        Future observed indices are >= t - H (the delay never exceeds the horizon H).
+        A future transition starts at an undelivered index, an open one at its own index; both
+        need only entries from there on.
         """
-        keep = min([k for k, _, _ in self.open] + [self.t - self.horizon - 1])
-        for store in (self.states, self.actions, self.rewards, self.inputs):
+        while self._oldest_undelivered in self._delivered:
+            self._delivered.discard(self._oldest_undelivered)
+            self._oldest_undelivered += 1
+        keep = min([o.index for o in self.open] + [self._oldest_undelivered])
+        for store in (self.states, self.actions, self.env_actions, self.rewards, self.inputs):
             for key in [key for key in store if key < keep]:
                 del store[key]
-        self.observed = {k for k in self.observed if k >= keep}
+
+
+def forecast_requests(belief, requests: Sequence[ForecastRequest], device: Any = "cpu") -> list[np.ndarray]:
+    """Forecast n of every request's window with ``belief``, in one batched call."""
+    B, L = len(requests), max(r.n for r in requests)
+    x = {
+        "observation": np.stack([r.observation for r in requests]).astype(np.float32),
+        "actions": np.zeros((B, L, belief.act_dim), np.float32),
+        "rewards": np.zeros((B, L), np.float32),
+        "mask": np.zeros((B, L), np.float32),
+        "delay": np.array([[r.n] for r in requests], np.float32),
+    }
+    for b, r in enumerate(requests):
+        x["actions"][b, : r.n], x["rewards"][b, : r.n], x["mask"][b, : r.n] = r.actions, r.rewards, 1.0
+    states, _ = forecast_batch(belief, x, device)  # row b: forecast delay_b = n_b
+    return list(states)

@@ -1,22 +1,34 @@
-"""DFBT-SAC: SAC with a critic on observed states and an N-step target bootstrapped on DFBT forecasts.
+"""DFBT-SAC: SAC with a critic on delivered states and an N-step target bootstrapped on DFBT forecasts.
 
-For the observed state s_k (k = t − d_t) and n = min(N, d_t), with ŝ_{k+n} = forecast n from x_t:
+Every delivered state s_j (delivered at t_j, so its latency is t_j − j) gives one transition,
+with n = min(N, t_j − j) (see :mod:`sb3_dfbt.common.transitions`):
 
-    Q(s_k, a_k) ← Σ_{i<n} γ^i r_{k+i} + γ^n (1 − done) [min Q̄(s_{k+n}, a') − α log π(a'|ŝ_{k+n})],  a' ~ π(·|ŝ_{k+n})
-    actor: minimise α log π(a|ŝ_{k+n}) − min Q(s_{k+n}, a),  a ~ π(·|ŝ_{k+n})
+    Q(s_j, a_j) ← Σ_{i<n} γ^i r_{j+i} + γ^n (1 − done) [min Q̄(s_{j+n}, a') − α log π(a'|u_{j+n})],  a' ~ π(·|u_{j+n})
+    actor: minimise (1 − done) (α log π(a|u_{j+n}) − min Q(s_{j+n}, a)),  a ~ π(·|u_{j+n})
 
-The env is a :class:`~sb3_dfbt.BeliefObservation`: the policy acts on ŝ_t, the belief's
-forecast of the present. Transitions are stored only once s_{k+n} has been delivered, so
-training never touches simulator ground truth.
+u_{j+n} is ``actor_input="forecast"`` (the paper: ŝ_{j+n}, forecast n from s_j's own window,
+one batched belief call per step for the states delivered beside a fresher one) or
+``"acted"`` (ŝ_{j+n} from x_{j+n}, the input the agent acted on at time j+n). The env is a
+:class:`~sb3_dfbt.BeliefObservation`: the policy acts on ŝ_t, the belief's forecast of the
+present. Transitions are stored only once s_{j+n} has been delivered, so training never
+touches simulator ground truth.
 """
 
 from __future__ import annotations
 
+import json
 from typing import Any
 
 import numpy as np
+import torch
+from stable_baselines3.common.vec_env import DummyVecEnv
 
+from sb3_dfbt.belief.base import BeliefModel
+from sb3_dfbt.belief.checkpoint import belief_classes
 from sb3_dfbt.common.delay_free import DelayFreeCriticSAC, check_delayed_env
+from sb3_dfbt.common.transitions import ACTOR_INPUTS, ActorInput, ForecastRequest, forecast_requests
+from sb3_dfbt.dfbt_sac.finetune import BeliefFinetuner, EpisodeAssembler
+from sb3_dfbt.wrappers.vec_belief import VecBeliefObservation
 
 
 class DFBTSAC(DelayFreeCriticSAC):
@@ -26,6 +38,11 @@ class DFBTSAC(DelayFreeCriticSAC):
     :param env: ``BeliefObservation(DelayedObservation(env, delay), belief)`` (or a VecEnv of them).
     :param n_steps: N, the bootstrapping steps; ``n_steps=1`` is DFBT-SAC(1). This is not SAC's
         ``n_steps`` (SB3's NStepReplayBuffer is never built: the delay-aware buffer does the sums).
+    :param actor_input: what the actor learns on for s_{j+n}: ``"forecast"`` (forecast n from
+        s_j's window, the paper) or ``"acted"`` (the belief state the agent acted on at j+n).
+    :param actor_learning_rate: the actor's learning rate (``None``: ``learning_rate``, which the
+        critic and the entropy coefficient use; the paper: 3e-4 actor, 1e-3 critic).
+    :param policy_delay: actor and entropy updates every ``policy_delay`` critic updates (paper: 2).
     :param belief_finetune: fine-tune the belief online on finished episodes (off by default;
         the env must be a single-process VecEnv so the belief can be trained in place).
     :param finetune_every: env steps between fine-tuning rounds.
@@ -35,23 +52,26 @@ class DFBTSAC(DelayFreeCriticSAC):
     :param finetune_episodes: how many recent episodes fine-tuning draws windows from.
     :param kwargs: everything else goes to :class:`~stable_baselines3.SAC`.
 
+    The env's belief is saved with the agent (fine-tuned weights included). ``DFBTSAC.load``
+    and ``set_env`` put those weights into the env's belief, so a loaded agent acts with the
+    belief it was trained with; without an env, ``model.belief`` is rebuilt from the file.
+
     Example:
         >>> import gymnasium as gym
         >>> from sb3_dfbt import BeliefObservation, DelayedObservation, DFBTSAC
         >>> from sb3_dfbt.belief import DFBT
         >>> env = BeliefObservation(DelayedObservation(gym.make("Pendulum-v1"), 4), DFBT(3, 1, horizon=4))
-        >>> model = DFBTSAC("MlpPolicy", env, n_steps=8, learning_starts=50).learn(100)
-        >>> model.n_steps
-        8
+        >>> model = DFBTSAC("MlpPolicy", env, n_steps=8, learning_starts=150).learn(200)  # one 200-step episode
+        >>> model.n_steps, model.n_transitions  # one transition per delivered state
+        (8, 200)
     """
-
-    actor_input = "forecast"
 
     def __init__(
         self,
         policy,
         env,
         n_steps: int = 8,
+        actor_input: ActorInput = "forecast",
         belief_finetune: bool = False,
         finetune_every: int = 1_000,
         finetune_updates: int = 50,
@@ -60,32 +80,118 @@ class DFBTSAC(DelayFreeCriticSAC):
         finetune_episodes: int = 100,
         **kwargs: Any,
     ):
+        if actor_input not in ACTOR_INPUTS:
+            raise ValueError(f"actor_input={actor_input!r}: use 'forecast' (the paper) or 'acted' (what the agent acted on)")
+        self.actor_input = actor_input
         self.belief_finetune = belief_finetune
         self.finetune_every, self.finetune_updates = finetune_every, finetune_updates
         self.finetune_lr, self.finetune_batch_size, self.finetune_episodes = finetune_lr, finetune_batch_size, finetune_episodes
-        self._finetuner = None
+        self._finetuner: BeliefFinetuner | None = None
         self.belief_checkpoint: str | None = None
+        #: The belief's class and shape (plain data, saved with the agent) so it can be rebuilt on load.
+        self.belief_spec: dict[str, Any] | None = None
+        self.belief: BeliefModel | None = None
         super().__init__(policy, env, n_steps=n_steps, **kwargs)
 
-    # -- optional online fine-tuning of the belief ------------------------------------------------
-    def _env_beliefs(self) -> list:
-        from stable_baselines3.common.vec_env import DummyVecEnv
-
-        if self._vec_belief() is not None:
-            return [self._vec_belief().belief]
+    # -- the env's belief ------------------------------------------------------------------------
+    def _vec_belief(self) -> VecBeliefObservation | None:
+        """The VecBeliefObservation wrapper around the envs, if that is how beliefs are run."""
         inner = self.env
-        while hasattr(inner, "venv"):
+        while inner is not None and hasattr(inner, "venv"):
+            if isinstance(inner, VecBeliefObservation):
+                return inner
             inner = inner.venv
-        if not isinstance(inner, DummyVecEnv):
-            raise ValueError("belief_finetune=True trains the env's belief in place: use a DummyVecEnv (not SubprocVecEnv)")
-        return inner.get_attr("belief")
+        return None
 
+    def _env_beliefs(self) -> list[BeliefModel]:
+        vec = self._vec_belief()
+        return [vec.belief] if vec is not None else self.env.get_attr("belief")
+
+    def _env_device(self) -> torch.device:
+        vec = self._vec_belief()
+        return vec.device if vec is not None else self.env.get_attr("device")[0]
+
+    def _in_process_beliefs(self) -> list[BeliefModel]:
+        """The beliefs the envs act with, as objects of this process (fine-tuning trains them in place)."""
+        if not self._beliefs_in_process():
+            raise ValueError("belief_finetune=True trains the env's belief in place: use a DummyVecEnv (not SubprocVecEnv)")
+        return self._env_beliefs()
+
+    def _adopt_env_belief(self) -> None:
+        """Take the env's belief as the agent's; an agent that already has weights puts them into the env."""
+        env_belief = self._env_beliefs()[0]
+        spec = _belief_spec(env_belief)
+        if self.belief_spec is not None and spec is not None and spec != self.belief_spec:
+            raise ValueError(
+                f"this agent was trained with the belief {self.belief_spec}, but the env's belief is {spec}: "
+                "build the env with the agent's belief (`BeliefObservation(..., model.belief)`) or the checkpoint it came from"
+            )
+        own = self.belief
+        if own is not None and own is not env_belief:
+            self._push_belief_weights(own)
+            if not self._beliefs_in_process():
+                env_belief = own  # the envs' copies now hold own's weights
+        self.belief, self.belief_spec = env_belief, spec if self.belief_spec is None else self.belief_spec
+
+    def _beliefs_in_process(self) -> bool:
+        return self._vec_belief() is not None or isinstance(_innermost(self.env), DummyVecEnv)
+
+    def _push_belief_weights(self, source: BeliefModel) -> None:
+        """Put ``source``'s weights into every env's belief (in place here, by ``env_method`` in subprocesses)."""
+        if self._beliefs_in_process():
+            for belief in self._env_beliefs():
+                if belief is not source:
+                    belief.load_state_dict(source.state_dict())
+        else:
+            self.env.env_method("set_belief_weights", {k: v.cpu() for k, v in source.state_dict().items()})
+
+    def _setup_model(self) -> None:
+        if self.env is not None:
+            check_delayed_env(self.env, type(self).__name__, need_forecast=True)
+            if not self.env.has_attr("belief") and self._vec_belief() is None:
+                raise TypeError("DFBTSAC acts on forecasts: wrap the env as BeliefObservation(DelayedObservation(env, delay), belief)")
+            vec = self._vec_belief()
+            #: The belief checkpoint the agent was trained with (saved with the model; None if not from a file).
+            if self.belief_checkpoint is None:
+                self.belief_checkpoint = vec.belief_path if vec is not None else self.env.get_attr("belief_path")[0]
+            self._adopt_env_belief()
+        elif self.belief is None and self.belief_spec is not None:  # loading without an env
+            self.belief = _build_belief(self.belief_spec)
+        super()._setup_model()
+
+    def set_parameters(self, load_path_or_dict, exact_match: bool = True, device="auto") -> None:
+        super().set_parameters(load_path_or_dict, exact_match, device)
+        if self.env is not None and self.belief is not None:
+            self._push_belief_weights(self.belief)  # the other envs' beliefs, and copies in subprocesses
+
+    def set_env(self, env, force_reset: bool = True) -> None:
+        super().set_env(env, force_reset)
+        self._adopt_env_belief()
+
+    def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
+        state_dicts, variables = super()._get_torch_save_params()
+        return (state_dicts + ["belief"] if self.belief_spec is not None else state_dicts), variables
+
+    def save_belief(self, path) -> None:
+        """Write the env's (possibly fine-tuned) belief as a checkpoint."""
+        belief = self._env_beliefs()[0] if self.env is not None else self.belief
+        belief.save(path, {"finetuned_updates": getattr(self._finetuner, "updates", 0)})
+
+    def _excluded_save_params(self) -> list[str]:
+        return super()._excluded_save_params() + ["belief", "_finetuner", "_assemblers", "_forecast_source"]
+
+    # -- forecasts for the states delivered beside a fresher one -------------------------------------
+    def _forecast_windows(self, requests: list[ForecastRequest]) -> list[np.ndarray]:
+        """Forecast n from each delivered state's own window: one batched call, the env's belief and device."""
+        belief, device = self._forecast_source
+        return forecast_requests(belief, requests, device)
+
+    # -- optional online fine-tuning of the belief ------------------------------------------------
     def _setup_learn(self, *args, **kwargs):
         result = super()._setup_learn(*args, **kwargs)
+        self._forecast_source = (self._env_beliefs()[0], self._env_device())
         if self.belief_finetune:
-            from sb3_dfbt.dfbt_sac.finetune import BeliefFinetuner, EpisodeAssembler
-
-            beliefs = self._env_beliefs()
+            beliefs = self._in_process_beliefs()
             if self._finetuner is None or self._finetuner.belief is not beliefs[0]:
                 self._finetuner = BeliefFinetuner(beliefs[0], self.finetune_lr, self.finetune_batch_size, self.finetune_episodes, self.seed)
                 self._last_finetune = self.num_timesteps
@@ -94,8 +200,6 @@ class DFBTSAC(DelayFreeCriticSAC):
 
     def _store_transition(self, replay_buffer, buffer_action, new_obs, reward, dones, infos) -> None:
         if self.belief_finetune:
-            from sb3_dfbt.dfbt_sac.finetune import EpisodeAssembler
-
             env_actions = self.policy.unscale_action(buffer_action)
             for i, info in enumerate(infos):
                 final = bool(dones[i])
@@ -112,43 +216,37 @@ class DFBTSAC(DelayFreeCriticSAC):
             self._last_finetune = self.num_timesteps
             loss = self._finetuner.train(self.finetune_updates)
             if loss is not None:
-                beliefs = self._env_beliefs()
+                beliefs = self._in_process_beliefs()
                 for other in beliefs[1:]:
                     if other is not beliefs[0]:
                         other.load_state_dict(beliefs[0].state_dict())
                 self.logger.record("belief/finetune_loss", loss)
                 self.logger.record("belief/finetune_updates", self._finetuner.updates)
 
-    def save_belief(self, path) -> None:
-        """Write the env's (possibly fine-tuned) belief as a checkpoint."""
-        self._env_beliefs()[0].save(path, {"finetuned_updates": getattr(self._finetuner, "updates", 0)})
-
-    def _excluded_save_params(self) -> list[str]:
-        return super()._excluded_save_params() + ["_finetuner", "_assemblers"]
-
-    def _vec_belief(self):
-        """The VecBeliefObservation wrapper around the envs, if that is how beliefs are run."""
-        from sb3_dfbt.wrappers.vec_belief import VecBeliefObservation
-
-        inner = self.env
-        while inner is not None and hasattr(inner, "venv"):
-            if isinstance(inner, VecBeliefObservation):
-                return inner
-            inner = inner.venv
-        return None
-
-    def _setup_model(self) -> None:
-        if self.env is not None:
-            check_delayed_env(self.env, type(self).__name__, need_forecast=True)
-            if not self.env.has_attr("belief") and self._vec_belief() is None:
-                raise TypeError("DFBTSAC acts on forecasts: wrap the env as BeliefObservation(DelayedObservation(env, delay), belief)")
-            vec = self._vec_belief()
-            #: The belief checkpoint the agent was trained with (saved with the model; None if not from a file).
-            self.belief_checkpoint = vec.belief_path if vec is not None else self.env.get_attr("belief_path")[0]
-        super()._setup_model()
-
     def _critic_state(self, obs, i: int) -> np.ndarray:
         return np.asarray(obs[i])  # at reset (d_0 = 0) the belief state is s_0 itself
 
     def _actor_input(self, obs, i: int) -> np.ndarray:
         return np.asarray(obs[i])
+
+
+def _innermost(env):
+    while hasattr(env, "venv"):
+        env = env.venv
+    return env
+
+
+def _belief_spec(belief: BeliefModel) -> dict[str, Any] | None:
+    """Plain data that rebuilds ``belief``'s architecture; None for a class sb3-dfbt does not know."""
+    name = type(belief).__name__
+    if belief_classes().get(name) is not type(belief):
+        return None
+    spec = {"model": name, "obs_dim": belief.obs_dim, "act_dim": belief.act_dim, "horizon": belief.horizon, "config": dict(belief.config)}
+    return json.loads(json.dumps(spec))  # as it comes back from the saved agent
+
+
+def _build_belief(spec: dict[str, Any]) -> BeliefModel:
+    cls = belief_classes().get(spec["model"])
+    if cls is None:
+        raise ValueError(f"the agent's belief is a {spec['model']!r}, which this sb3-dfbt does not know ({sorted(belief_classes())})")
+    return cls(spec["obs_dim"], spec["act_dim"], spec["horizon"], **spec["config"]).eval()

@@ -137,6 +137,10 @@ class BeliefObservation(gym.Wrapper, gym.utils.RecordConstructorArgs):
         self.delayed_env = delayed
         self.observation_space = base_space
 
+    def set_belief_weights(self, state_dict: dict[str, Any]) -> None:
+        """Load weights into the belief (how an agent's saved belief reaches envs in other processes)."""
+        self.belief.load_state_dict(state_dict)
+
     def forecast(self, x: dict[str, np.ndarray]) -> np.ndarray:
         """Forecasts 1..d_t of one delayed observation, as an array (d_t, obs_dim)."""
         return forecast_batch(self.belief, {k: np.asarray(v)[None] for k, v in x.items()}, self.device)[1][0]
