@@ -5,7 +5,8 @@
 #   sb3-dfbt pretrain --dataset sb3-dfbt/halfcheetah-mixed-v0 --model dfbt --horizon 32 --out beliefs/HalfCheetah-v5-dfbt-h32.pt
 # A missing checkpoint stops training with the exact commands for that setting.
 # MuJoCo settings are the paper's (Wu et al., ICML 2025): 1M steps, batch 256, tau 5e-3, gamma 0.99,
-# [256, 256], 5000 random steps first, N = 8; SB3 SAC has one learning rate (3e-4 for actor and critic).
+# [256, 256], 5000 random steps first, N = 8, critic and entropy learning rate 1e-3, actor 3e-4
+# (actor_learning_rate), the actor updated every 2 critic updates (policy_delay).
 
 pendulum: &pendulum
   n_timesteps: !!float 2e4
@@ -15,7 +16,9 @@ pendulum: &pendulum
 mujoco: &mujoco
   n_timesteps: !!float 1e6
   policy: MlpPolicy
-  learning_rate: !!float 3e-4
+  learning_rate: !!float 1e-3
+  actor_learning_rate: !!float 3e-4
+  policy_delay: 2
   buffer_size: 1000000
   batch_size: 256
   tau: 0.005

@@ -1,4 +1,5 @@
-"""Optuna samplers for rl-zoo3's ``-optimize``: SAC's own search space plus DFBT-SAC's ``n_steps``."""
+"""Optuna samplers for rl-zoo3's ``-optimize``: SAC's own search space plus DFBT-SAC's ``n_steps``
+and the paper's optimiser options (the actor's learning rate relative to the critic's, ``policy_delay``)."""
 
 from __future__ import annotations
 
@@ -9,7 +10,8 @@ MAX_N_STEPS_ATTR = "sb3_dfbt_max_n_steps"
 
 
 def sample_dfbt_sac_params(trial, n_actions: int, n_envs: int, additional_args: dict) -> dict[str, Any]:
-    """rl-zoo3's SAC sampler (gamma, batch size, lr, train_freq, tau, net_arch) and N in 1..min(Δ, 16).
+    """rl-zoo3's SAC sampler (gamma, batch size, lr, train_freq, tau, net_arch), N in 1..min(Δ, 16),
+    the actor's learning rate as a fraction of the critic's (the paper: 0.3) and ``policy_delay`` in 1..3.
 
     n = min(N, d_t) per transition, so N above the env's largest delay Δ changes nothing: the
     range stops at Δ, which the experiment manager records on the trial before sampling.
@@ -19,11 +21,18 @@ def sample_dfbt_sac_params(trial, n_actions: int, n_envs: int, additional_args: 
     params = sample_sac_params(trial, n_actions, n_envs, additional_args)
     high = int(trial.user_attrs.get(MAX_N_STEPS_ATTR, N_STEPS_CAP))
     params["n_steps"] = trial.suggest_int("n_steps", 1, high)
+    params["actor_learning_rate"] = params["learning_rate"] * trial.suggest_float("actor_lr_ratio", 0.1, 1.0, log=True)
+    params["policy_delay"] = trial.suggest_int("policy_delay", 1, 3)
     return params
 
 
 def convert_dfbt_sac_params(sampled: dict[str, Any]) -> dict[str, Any]:
-    """A stored trial's raw parameters back to DFBTSAC arguments (``n_steps`` passes through)."""
+    """A trial's raw parameters as DFBTSAC arguments (``n_steps`` and ``policy_delay`` pass through)."""
     from rl_zoo3.hyperparams_opt import convert_offpolicy_params
 
-    return convert_offpolicy_params(sampled)
+    sampled = dict(sampled)
+    ratio = sampled.pop("actor_lr_ratio", None)
+    params = convert_offpolicy_params(sampled)
+    if ratio is not None:
+        params["actor_learning_rate"] = params["learning_rate"] * ratio
+    return params
