@@ -1,21 +1,40 @@
 """Delayed control: DFBT-SAC against the baselines, normalised by delay-free SAC.
 
-    python benchmarks/delayed_control.py                          # Pendulum-v1, Δ = 8 and 16, 3 seeds
+    python benchmarks/delayed_control.py                          # Pendulum-v1: Δ8, Δ16, U(1,16) ordered and independent
     python benchmarks/delayed_control.py --steps 2000 --seeds 0   # quick look
-    python benchmarks/delayed_control.py --env HalfCheetah-v5 --delays 32 1:32 --steps 20000 --jobs 1
+    python benchmarks/delayed_control.py --env HalfCheetah-v5 --delays 32 1:32 --steps 20000 --pretrain-updates 10000
 
-``--delays`` takes constant delays (``32``) and uniform ranges (``1:32`` is U(1,32), ordered
-arrival unless ``--arrival independent``). Every finished run is saved under ``--runs``
-(one JSON each, written atomically) and reused when the same command runs again, so a long
-comparison can be stopped and resumed; the tables are rebuilt from all saved runs.
+``--delays`` takes constant delays (``32``) and uniform ranges (``1:32`` is U(1,32)), and a
+range may name its arrival mode: ``1:32/ordered`` or ``1:32/independent`` (the paper's
+protocol). A range without one uses ``--arrival`` (ordered by default). One invocation can
+mix them: ``--delays 8 16 1:16 1:16/independent`` gives the rows ``8``, ``16``,
+``U(1,16) ordered`` and ``U(1,16) independent``.
 
-Methods (same SB3 SAC settings, budget and seeds): DFBT-SAC (N=8), DFBT-SAC(1), A-SAC (SAC
-on the flattened augmented state), BPQL, SAC on a recursive belief (RecursiveMLP), and
-delay-free SAC, which gives the reference R_sac. The beliefs are pretrained on the task's
-mixed dataset (``belief_accuracy.py`` collects it) unless ``--dfbt``/``--recursive`` name
-checkpoints. Evaluation: deterministic actions in the delayed env, seeds 10000+, never the
-training seeds. Writes ``results/delayed_control_<env>.{md,csv}``, learning curves
-``results/delayed_control_<env>.png`` and the references ``results/references.json``.
+Methods (same SB3 SAC settings, budget and seeds): DFBT-SAC (N=8) with the actor learning on
+forecasts (``actor_input="forecast"``, the paper) and on the inputs the agent acted on
+(``"acted"``), DFBT-SAC(1), A-SAC (SAC on the flattened augmented state), BPQL, SAC on a
+recursive belief (RecursiveMLP) and SAC on the DFBT belief, plus delay-free SAC, which gives
+the reference R_sac. ``transitions/step`` is the replay transitions the delay-free critic
+(DFBT-SAC, BPQL) stored per env step. For each (delay, seed), DFBT-SAC (forecast) and A-SAC
+are started together (with ``--jobs`` ≥ 2), so their wall times per step are measured side by
+side; the table ends with that ratio per delay, for both DFBT-SAC modes.
+
+Beliefs: unless ``--dfbt``/``--recursive`` name checkpoints, both are pretrained on the
+task's mixed dataset (``belief_accuracy.py`` collects it) for a fixed ``--pretrain-updates``
+(no wall-clock budget), with a test split of whole episodes held out from training and
+checkpoint selection. The time pretraining took is kept in a JSON next to the checkpoint.
+Before any agent uses a belief, it must beat the "state does not change" guess (L1) at every
+horizon 1..H it serves, on those test episodes; otherwise the script stops and names the
+checkpoint and the horizons. The table's header lists each belief's L1 per horizon beside
+the guess's.
+
+Every finished run is saved under ``--runs`` (one JSON each, written atomically; the default
+folder is committed with the results) and reused when the same command runs again, so a long
+comparison can be stopped, resumed in another session, or split over processes with
+``--methods``; the tables are rebuilt from all saved runs. Evaluation: deterministic actions
+in the delayed env, seeds 10000+, never the training seeds. Writes
+``results/delayed_control_<env>.{md,csv}``, learning curves ``results/delayed_control_<env>.png``
+and the references ``results/references.json``.
 """
 
 from __future__ import annotations
@@ -27,7 +46,9 @@ import io
 import json
 import os
 import sys
-from concurrent.futures import ProcessPoolExecutor, as_completed
+import time
+from collections import deque
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from pathlib import Path
 
 import numpy as np
@@ -38,55 +59,177 @@ from belief_accuracy import ensure_dataset, machine, slug  # noqa: E402
 
 from sb3_dfbt.cli import parse_delay_arg  # noqa: E402
 from sb3_dfbt.evaluation.methods import METHODS as ALL_METHODS  # noqa: E402
+from sb3_dfbt.evaluation.methods import NEEDS_BELIEF  # noqa: E402
 from sb3_dfbt.io import write_text_atomic  # noqa: E402
 
 RESULTS = HERE / "results"
-METHODS = [m for m in ALL_METHODS if m != "SAC (no delay)"]
+#: The compared methods (the table needs all of them); R_sac comes from "SAC (no delay)".
+METHODS = [
+    "DFBT-SAC (forecast)",
+    "DFBT-SAC (acted)",
+    "DFBT-SAC(1)",
+    "A-SAC",
+    "BPQL",
+    "SAC on recursive belief",
+    "SAC on DFBT belief",
+]
+CHOICES = [m for m in ALL_METHODS if m != "SAC (no delay)"]
+#: Measured side by side: started together for each (delay, seed).
+PAIR = ("DFBT-SAC (forecast)", "A-SAC")
+DFBT_MODES = ("DFBT-SAC (forecast)", "DFBT-SAC (acted)")
+BELIEF_MODELS = {"dfbt": ("dfbt", "DFBT"), "recursive": ("mlp", "RecursiveMLP")}
+TEST_FRACTION = 0.1
+VAL_FRACTION = 0.1
 
 
-def delay_label(delay: int | tuple[int, int] | None) -> str:
+def delay_label(delay) -> str:
+    """``8``, ``U(1,16)`` or ``none``: the delay alone (as in the run files' names)."""
     return "none" if delay is None else str(delay) if isinstance(delay, int) else f"U({delay[0]},{delay[1]})"
 
 
-def run_one(env_id: str, method: str, delay, seed: int, steps: int, eval_every: int, episodes: int, beliefs: dict[str, str],
-            arrival: str, cache: Path):
+def setting_label(delay, arrival: str) -> str:
+    """A table row's delay: ``8``, or ``U(1,16) ordered`` / ``U(1,16) independent``."""
+    return delay_label(delay) if delay is None or isinstance(delay, int) else f"{delay_label(delay)} {arrival}"
+
+
+def parse_delay_spec(text: str):
+    """``8`` -> (8, None); ``1:16`` -> ((1, 16), None); ``1:16/independent`` -> ((1, 16), "independent")."""
+    body, sep, arrival = text.partition("/")
+    delay = parse_delay_arg(body)
+    if delay == 0:
+        raise argparse.ArgumentTypeError(f"{text!r}: the delay-free reference always runs; give delays >= 1")
+    if sep:
+        if arrival not in ("ordered", "independent"):
+            raise argparse.ArgumentTypeError(f"{text!r}: the arrival mode after '/' is 'ordered' or 'independent'")
+        if isinstance(delay, int):
+            raise argparse.ArgumentTypeError(f"{text!r}: a constant delay has a single arrival mode; write {body}")
+    return delay, (arrival or None)
+
+
+def run_one(env_id: str, method: str, delay, arrival: str, seed: int, steps: int, eval_every: int, episodes: int,
+            beliefs: dict[str, str], cache: Path):
     """Train one agent with a learning curve; save and return its final evaluation (runs in a worker)."""
     import torch
 
     from sb3_dfbt.evaluation.methods import train_and_evaluate
 
     torch.set_num_threads(1)
+    started = time.time()
     result = train_and_evaluate(env_id, method, delay, seed, steps, beliefs=beliefs, arrival=arrival, eval_every=eval_every, episodes=episodes)
-    result.update(delay=delay_label(delay), beliefs=beliefs)
+    result.update(delay=delay_label(delay), setting=setting_label(delay, arrival), eval_every=eval_every, episodes=episodes,
+                  beliefs={k: Path(v).name for k, v in beliefs.items()} if method in NEEDS_BELIEF else {},
+                  started_at=started, finished_at=time.time())
     write_text_atomic(cache, json.dumps(result, indent=1))
     return result
 
 
-def pretrain(env_id: str, dataset_id: str, root: Path, model: str, horizon: int, minutes: float, out: Path, seed: int) -> str:
+def pretrain(dataset_id: str, root: Path, kind: str, horizon: int, updates: int, threads: int, out: Path, seed: int) -> str:
+    """A belief checkpoint pretrained for ``updates`` updates (reused when present), with a JSON of how it was made."""
     from sb3_dfbt.cli import main as cli
 
+    info = out.with_suffix(".json")
     if not out.is_file():
-        cli(["pretrain", "--dataset", dataset_id, "--root", str(root), "--model", model, "--horizon", str(horizon)]
-            + ["--minutes", str(minutes), "--updates", "1000000000", "--threads", "2", "--seed", str(seed), "--out", str(out)])
+        model = BELIEF_MODELS[kind][0]
+        argv = ["pretrain", "--dataset", dataset_id, "--root", str(root), "--model", model, "--horizon", str(horizon),
+                "--updates", str(updates), "--val-fraction", str(VAL_FRACTION), "--test-fraction", str(TEST_FRACTION),
+                "--threads", str(threads), "--seed", str(seed), "--out", str(out)]
+        start = time.perf_counter()
+        cli(argv)  # no --minutes: the update count alone ends training
+        seconds = time.perf_counter() - start
+        write_text_atomic(info, json.dumps(dict(
+            checkpoint=out.name, model=model, dataset=dataset_id, horizon=horizon, updates=updates, seed=seed,
+            threads=threads, val_fraction=VAL_FRACTION, test_fraction=TEST_FRACTION,
+            wall_seconds=round(seconds, 1), command="sb3-dfbt " + " ".join(argv), machine=machine(),
+            date=dt.datetime.now(dt.timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
+        ), indent=1) + "\n")
     return str(out)
+
+
+def check_belief(path: str, horizon: int) -> dict:
+    """Score a checkpoint against the no-change guess at horizons 1..horizon on its held-out episodes; stop if it loses."""
+    from sb3_dfbt.belief import load_belief
+    from sb3_dfbt.belief.evaluate import check_beats_no_change, held_out_split
+    from sb3_dfbt.data import WindowDataset, load_episodes
+
+    model = load_belief(path)
+    meta = model.checkpoint_metadata
+    if not meta.get("dataset"):
+        raise SystemExit(f"{path}: no dataset recorded in the checkpoint, so it cannot be checked on held-out episodes")
+    episodes, _ = load_episodes(meta["dataset"], root=meta.get("dataset_root"))
+    _, held, split = held_out_split(meta, episodes)
+    if not held:
+        raise SystemExit(f"{path}: its dataset split has no held-out episodes to check it on")
+    try:
+        errors = check_beats_no_change(model, WindowDataset(held, horizon), range(1, horizon + 1), n_windows=10**9, name=path)
+    except ValueError as err:
+        raise SystemExit(f"belief check failed: {err}") from None
+    info_path = Path(path).with_suffix(".json")
+    info = json.loads(info_path.read_text()) if info_path.is_file() else {}
+    return dict(path=path, model=type(model).__name__, dataset=meta["dataset"], split=split, episodes=len(held),
+                steps=sum(len(e) for e in held), best_update=meta.get("updates"), info=info,
+                split_key=(meta["dataset"], meta.get("val_fraction", 0.1), meta.get("test_fraction", 0.0), meta.get("split_seed", 0)),
+                errors={h: errors[h] for h in sorted(errors)})
+
+
+def shown_horizons(horizon: int) -> list[int]:
+    return sorted({2**j for j in range(horizon.bit_length()) if 2**j <= horizon} | {horizon})
+
+
+def belief_section(checks: dict[str, dict], horizon: int) -> list[str]:
+    hs = shown_horizons(horizon)
+    lines = [
+        f"Beliefs: before any agent used them, each beat the \"state does not change\" guess on L1 at every horizon 1..{horizon} "
+        "on held-out whole episodes (L1: mean absolute forecast error over state dims, raw units):",
+        "",
+        "| belief | checkpoint | pretraining | held-out episodes | " + " | ".join(f"L1@{h}" for h in hs) + " |",
+        "|---|---|---|---|" + "---:|" * len(hs),
+    ]
+    guessed = set()
+    for kind, c in checks.items():
+        name = BELIEF_MODELS[kind][1] if kind in BELIEF_MODELS else kind
+        held = f"{c['episodes']} ({c['split']} split of `{c['dataset']}`" + (", also used to pick the checkpoint)" if c["split"] != "test" else ")")
+        if c["split_key"] not in guessed:
+            guessed.add(c["split_key"])
+            lines.append(f"| state does not change | – | – | {held} | " + " | ".join(f"{c['errors'][h]['no_change']:.3f}" for h in hs) + " |")
+        info = c["info"]
+        if info:
+            threads = f"{info['threads']} thread" + ("s" if info["threads"] != 1 else "")
+            how = f"{info['updates']} updates in {info['wall_seconds']:.0f} s ({threads}), best at update {c['best_update']}"
+        else:
+            how = "given" + (f", best at update {c['best_update']}" if c["best_update"] is not None else "")
+        lines.append(f"| {name} | `{Path(c['path']).name}` | {how} | {held} | " + " | ".join(f"{c['errors'][h]['model']:.3f}" for h in hs) + " |")
+    return lines
+
+
+def overlap(a: dict, b: dict) -> float | None:
+    """Share of the longer of two runs' wall time during which both ran (None for runs saved without times)."""
+    if not all(k in r for r in (a, b) for k in ("started_at", "finished_at")):
+        return None
+    both = min(a["finished_at"], b["finished_at"]) - max(a["started_at"], b["started_at"])
+    longest = max(a["finished_at"] - a["started_at"], b["finished_at"] - b["started_at"])
+    return max(0.0, both) / longest if longest > 0 else None
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--env", default="Pendulum-v1")
-    parser.add_argument("--delays", type=parse_delay_arg, nargs="+", default=[8, 16], help="constant (32) or range (1:32)")
-    parser.add_argument("--arrival", choices=["ordered", "independent"], default="ordered", help="arrival mode for ranges")
+    parser.add_argument("--delays", type=parse_delay_spec, nargs="+", default=[(8, None), (16, None), ((1, 16), None), ((1, 16), "independent")],
+                        help="constant (32), range (1:32, arrival from --arrival) or range with arrival (1:32/independent)")
+    parser.add_argument("--arrival", choices=["ordered", "independent"], default="ordered", help="arrival mode for ranges that name none")
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
-    parser.add_argument("--methods", nargs="+", choices=METHODS, default=METHODS, help="train only these (tables need all of them)")
-    parser.add_argument("--steps", type=int, default=12_000, help="env steps per run")
+    parser.add_argument("--methods", nargs="+", choices=CHOICES, default=METHODS,
+                        help="train only these (to split a comparison over processes); the tables need all the default ones")
+    parser.add_argument("--steps", type=int, default=10_000, help="env steps per run")
     parser.add_argument("--eval-every", type=int, default=2_000)
     parser.add_argument("--episodes", type=int, default=10, help="final evaluation episodes")
-    parser.add_argument("--jobs", type=int, default=2)
+    parser.add_argument("--jobs", type=int, default=2, help="runs at once, one thread each (≥ 2 measures DFBT-SAC and A-SAC side by side)")
     parser.add_argument("--dfbt", type=Path, help="DFBT checkpoint (default: pretrain one)")
     parser.add_argument("--recursive", type=Path, help="RecursiveMLP checkpoint (default: pretrain one)")
-    parser.add_argument("--pretrain-minutes", type=float, default=1.5)
+    parser.add_argument("--pretrain-updates", type=int, default=3_000, help="gradient updates per pretrained belief (no time budget)")
+    parser.add_argument("--pretrain-threads", type=int, default=2, help="torch threads for pretraining (recorded with its time)")
     parser.add_argument("--data-root", type=Path, default=HERE / "data" / "minari")
-    parser.add_argument("--runs", type=Path, default=HERE / "runs" / "delayed_control")
+    parser.add_argument("--runs", type=Path, default=RESULTS / "delayed_control",
+                        help="saved runs and belief checkpoints (the default folder is committed, *.pt excepted)")
     parser.add_argument("--results", type=Path, default=RESULTS, help="where tables, plots and references go")
     args = parser.parse_args()
     results_dir = args.results
@@ -95,35 +238,82 @@ def main() -> None:
 
     from sb3_dfbt.evaluation import normalized_return, random_returns, save_references
 
-    horizon = max(d if isinstance(d, int) else d[1] for d in args.delays)
-    dataset_id = ensure_dataset(args.env, args.data_root, 0)
+    settings = list(dict.fromkeys((d, a or (args.arrival if isinstance(d, tuple) else "ordered")) for d, a in args.delays))
+    labels = [setting_label(d, a) for d, a in settings]
+    horizon = max(d if isinstance(d, int) else d[1] for d, _ in settings)
     runs = args.runs / slug(args.env)
+    kinds = sorted({NEEDS_BELIEF[m] for m in args.methods if m in NEEDS_BELIEF})
+    given = {"dfbt": args.dfbt, "recursive": args.recursive}
+    dataset_id = ensure_dataset(args.env, args.data_root, 0) if any(given[k] is None for k in kinds) else None
     beliefs = {
-        "dfbt": str(args.dfbt) if args.dfbt else pretrain(args.env, dataset_id, args.data_root, "dfbt", horizon, args.pretrain_minutes, runs / f"dfbt-h{horizon}.pt", 0),
-        "recursive": str(args.recursive) if args.recursive else pretrain(args.env, dataset_id, args.data_root, "mlp", horizon, args.pretrain_minutes, runs / f"mlp-h{horizon}.pt", 0),
+        k: str(given[k]) if given[k] else pretrain(dataset_id, args.data_root, k, horizon, args.pretrain_updates, args.pretrain_threads,
+                                                   runs / f"{BELIEF_MODELS[k][0]}-h{horizon}-u{args.pretrain_updates}.pt", 0)
+        for k in kinds
     }
-    jobs = [(args.env, "SAC (no delay)", None, s) for s in args.seeds]
-    jobs += [(args.env, m, d, s) for d in args.delays for m in args.methods for s in args.seeds]
-    results, todo = [], []
-    for job in jobs:
-        _, method, delay, seed = job
-        arrival = args.arrival if isinstance(delay, tuple) else "ordered"
-        cache = runs / "agents" / f"{slug(method)}_{slug(delay_label(delay))}_{arrival}_s{seed}_{args.steps}steps.json"
-        if cache.is_file():
-            results.append(json.loads(cache.read_text()))
-        else:
-            todo.append((*job, args.steps, args.eval_every, args.episodes, beliefs, arrival, cache))
-    print(f"{len(results)} runs reused from {runs / 'agents'}, {len(todo)} to train")
-    with ProcessPoolExecutor(max_workers=args.jobs) as pool:
-        futures = [pool.submit(run_one, *job) for job in todo]
-        for fut in tqdm(as_completed(futures), total=len(futures), desc="training agents"):
-            results.append(fut.result())
-    if set(args.methods) != set(METHODS):
-        print(f"runs saved in {runs / 'agents'}; run again without --methods to build the tables")
-        return
-    labels = [delay_label(d) for d in args.delays]
+    checks = {k: check_belief(beliefs[k], horizon) for k in kinds}
+    for k, c in checks.items():
+        info = Path(c["path"]).with_suffix(".json")
+        if c["info"]:  # keep the check's numbers next to the checkpoint, with how it was made
+            write_text_atomic(info, json.dumps({**c["info"], "held_out_check": {
+                "split": c["split"], "episodes": c["episodes"], "horizons": list(c["errors"]),
+                "l1": [c["errors"][h]["model"] for h in c["errors"]], "no_change_l1": [c["errors"][h]["no_change"] for h in c["errors"]],
+            }}, indent=1) + "\n")
+    print("\n".join(belief_section(checks, horizon)))
 
-    sac = [r for r in results if r["method"] == "SAC (no delay)"]
+    # The queue: per (delay, seed), DFBT-SAC (forecast) and A-SAC as a pair, then the other methods; the delay-free
+    # references last (a pair waits for two free workers, so nothing before the first pair may hold one).
+    def job(method, delay, arrival, seed):
+        cache = runs / "agents" / f"{slug(method)}_{slug(delay_label(delay))}_{arrival}_s{seed}_{args.steps}steps.json"
+        return (args.env, method, delay, arrival, seed, args.steps, args.eval_every, args.episodes,
+                {k: beliefs[k] for k in ([NEEDS_BELIEF[method]] if method in NEEDS_BELIEF else [])}, cache)
+
+    groups = []
+    for d, a in settings:
+        for s in args.seeds:
+            groups.append([job(m, d, a, s) for m in PAIR if m in args.methods])
+            groups += [[job(m, d, a, s)] for m in args.methods if m not in PAIR]
+    groups += [[job("SAC (no delay)", None, "ordered", s)] for s in args.seeds]
+    results, todo = [], deque()
+    for group in groups:
+        fresh = []
+        for j in group:
+            cache = j[-1]
+            if not cache.is_file():
+                fresh.append(j)
+                continue
+            r = json.loads(cache.read_text())
+            want = dict(eval_every=args.eval_every, episodes=args.episodes,
+                        beliefs={k: Path(v).name for k, v in j[-2].items()})
+            clash = {k: (r[k], v) for k, v in want.items() if k in r and r[k] != v}
+            if clash:
+                raise SystemExit(f"{cache} was saved with other settings (saved, now): {clash}; "
+                                 "use another --runs folder, or delete the file to run it again")
+            results.append(r)
+        if fresh:
+            todo.extend([fresh] if args.jobs >= 2 and len(fresh) > 1 else [[j] for j in fresh])
+    print(f"{len(results)} runs reused from {runs / 'agents'}, {sum(map(len, todo))} to train")
+    with ProcessPoolExecutor(max_workers=args.jobs) as pool, tqdm(total=sum(map(len, todo)), desc="training agents") as bar:
+        running = set()
+        while todo or running:
+            # A pair starts only when two workers are free, so its two runs start (and mostly run) together.
+            while todo and len(running) + len(todo[0]) <= max(args.jobs, 1):
+                running |= {pool.submit(run_one, *j) for j in todo.popleft()}
+            done, running = wait(running, return_when=FIRST_COMPLETED)
+            for fut in done:
+                results.append(fut.result())
+                bar.update(1)
+    if not set(METHODS) <= set(args.methods):
+        print(f"runs saved in {runs / 'agents'}; run again with all of {METHODS} (the default --methods) to build the tables")
+        return
+    shown = METHODS + [m for m in args.methods if m not in METHODS]
+
+    def row_label(r):  # runs saved before "setting" was recorded have the bare delay label and the arrival
+        return r.get("setting") or (f"{r['delay']} {r['arrival']}" if r["delay"].startswith("U(") else r["delay"])
+
+    def runs_of(method, label):
+        return [r for r in results if r["method"] == method and (method == "SAC (no delay)" or row_label(r) == label)]
+
+    sac = runs_of("SAC (no delay)", None)
     r_sac = float(np.mean([np.mean(r["returns"]) for r in sac]))
     rand = random_returns(args.env, args.episodes)
     r_random = float(np.mean(rand))
@@ -138,18 +328,20 @@ def main() -> None:
     )
 
     rows = []
-    for d in labels:
-        for m in METHODS + ["SAC (no delay)"]:
-            rs = [r for r in results if r["method"] == m and (r["delay"] == d or m == "SAC (no delay)")]
+    for label in labels:
+        for m in shown + ["SAC (no delay)"]:
+            rs = runs_of(m, label)
             norm = [normalized_return(float(np.mean(r["returns"])), r_random, r_sac) for r in rs]
-            rows.append(dict(delay=d, method=m, seeds=len(rs), return_mean=float(np.mean([np.mean(r["returns"]) for r in rs])),
+            tps = [r.get("transitions_per_step") for r in rs]
+            rows.append(dict(delay=label, method=m, seeds=len(rs), return_mean=float(np.mean([np.mean(r["returns"]) for r in rs])),
                              norm_mean=float(np.mean(norm)), norm_std=float(np.std(norm)),
-                             ms_per_step=1e3 * float(np.mean([r["seconds_per_step"] for r in rs]))))
+                             ms_per_step=1e3 * float(np.mean([r["seconds_per_step"] for r in rs])),
+                             transitions_per_step=float(np.mean(tps)) if tps and all(t is not None for t in tps) else None))
     stem = results_dir / f"delayed_control_{slug(args.env)}"
     buf = io.StringIO()
     writer = csv.DictWriter(buf, fieldnames=list(rows[0]))
     writer.writeheader()
-    writer.writerows(rows)
+    writer.writerows({**r, "transitions_per_step": "" if r["transitions_per_step"] is None else r["transitions_per_step"]} for r in rows)
     write_text_atomic(stem.with_suffix(".csv"), buf.getvalue())
 
     lines = [
@@ -158,21 +350,33 @@ def main() -> None:
         f"- command: `{command}`",
         f"- machine: {machine()}",
         f"- date: {dt.datetime.now(dt.timezone.utc).strftime('%Y-%m-%d %H:%M UTC')}",
-        f"- {args.steps} env steps per run, SB3 SAC defaults for every method, seeds {args.seeds}, {args.jobs} runs at once (one thread each); "
-        f"delay ranges use {args.arrival} arrival",
-        f"- final score: {args.episodes} deterministic episodes on seeds 10000+; R_random = {r_random:.1f} (uniform actions), R_sac = {r_sac:.1f} (delay-free SAC, same budget and seeds)",
-        f"- beliefs: DFBT `{beliefs['dfbt']}`, RecursiveMLP `{beliefs['recursive']}` "
-        + ("(given with --dfbt / --recursive)" if args.dfbt or args.recursive
-           else f"(horizon {horizon}, {args.pretrain_minutes:g} min of pretraining each on `{dataset_id}`)"),
-        "- ms/step: training wall time per env step (gradient step included), mean over seeds",
+        f"- {args.steps} env steps per run, SB3 SAC defaults for every method, seeds {args.seeds}; runs at once: {args.jobs} (one thread each)",
+        "- delays: Δ constant, or U(low,high) with ordered arrival (each state its own latency, the freshest arrived state is seen) "
+        "or independent arrival (the paper's protocol: a fresh d_t each step); the two are different tasks",
+        f"- final score: {args.episodes} deterministic episodes on seeds 10000+; R_random = {r_random:.1f} (uniform actions), "
+        f"R_sac = {r_sac:.1f} (delay-free SAC, same budget and seeds)",
+        "- ms/step: training wall time per env step (gradient step included), mean over seeds; transitions/step: replay transitions "
+        "stored per env step by the delay-free critic (DFBT-SAC, BPQL), mean over seeds",
         "",
-        "| Δ | method | normalised return (mean ± std over seeds) | return | ms/step |",
-        "|---|---|---|---:|---:|",
+        *belief_section(checks, horizon),
+        "",
+        "| delay | method | normalised return (mean ± std over seeds) | return | ms/step | transitions/step |",
+        "|---|---|---|---:|---:|---:|",
     ]
-    lines += [f"| {r['delay']} | {r['method']} | {r['norm_mean']:.2f} ± {r['norm_std']:.2f} | {r['return_mean']:.1f} | {r['ms_per_step']:.1f} |" for r in rows]
+    lines += [f"| {r['delay']} | {r['method']} | {r['norm_mean']:.2f} ± {r['norm_std']:.2f} | {r['return_mean']:.1f} | {r['ms_per_step']:.1f} | "
+              + ("–" if r["transitions_per_step"] is None else f"{r['transitions_per_step']:.2f}") + " |" for r in rows]
     ms = {(r["delay"], r["method"]): r["ms_per_step"] for r in rows}
-    lines += ["", "Wall time per env step of DFBT-SAC against plain SAC on the same delayed env (A-SAC), same run:", ""]
-    lines += [f"- Δ = {d}: {ms[(d, 'DFBT-SAC')] / ms[(d, 'A-SAC')]:.2f}× ({ms[(d, 'DFBT-SAC')]:.1f} vs {ms[(d, 'A-SAC')]:.1f} ms)" for d in labels]
+    together = ("were started together, so they ran side by side" if args.jobs >= 2
+                else "ran one after the other (--jobs 1), so not side by side")
+    lines += ["", "Wall time per env step of DFBT-SAC against plain SAC on the same delayed env (A-SAC). For each (delay, seed), "
+              f"DFBT-SAC (forecast) and A-SAC {together}; DFBT-SAC (acted) ran in the same queue, beside other runs:", ""]
+    for label in labels:
+        shares = [overlap(a, b) for s in args.seeds
+                  for a in runs_of(PAIR[0], label) if a["seed"] == s for b in runs_of(PAIR[1], label) if b["seed"] == s]
+        shares = [x for x in shares if x is not None]
+        side = f"; the pair ran side by side for {100 * np.mean(shares):.0f}% of its wall time" if shares else ""
+        lines.append(f"- {label}: " + ", ".join(f"{m} {ms[(label, m)] / ms[(label, 'A-SAC')]:.2f}× ({ms[(label, m)]:.1f} vs "
+                                                 f"{ms[(label, 'A-SAC')]:.1f} ms)" for m in DFBT_MODES) + side)
     write_text_atomic(stem.with_suffix(".md"), "\n".join(lines) + "\n")
 
     import matplotlib
@@ -183,14 +387,14 @@ def main() -> None:
     from sb3_dfbt.io import save_figure_atomic
 
     fig, axes = plt.subplots(1, len(labels), figsize=(5 * len(labels), 3.8), squeeze=False)
-    for ax, d in zip(axes[0], labels):
-        for m in METHODS + ["SAC (no delay)"]:
-            rs = [r for r in results if r["method"] == m and (r["delay"] == d or m == "SAC (no delay)")]
+    for ax, label in zip(axes[0], labels):
+        for m in shown + ["SAC (no delay)"]:
+            rs = runs_of(m, label)
             xs = [x for x, _ in rs[0]["curve"]]
             ys = np.array([[y for _, y in r["curve"]] for r in rs])
             ax.plot(xs, ys.mean(0), label=m, linestyle="--" if m.startswith("SAC (no") else "-")
             ax.fill_between(xs, ys.min(0), ys.max(0), alpha=0.15)
-        ax.set_title(f"{args.env}, Δ = {d}")
+        ax.set_title(f"{args.env}, delay {label}")
         ax.set_xlabel("env steps")
         ax.set_ylabel("return (3 eval episodes)")
         ax.grid(alpha=0.3)

@@ -19,7 +19,8 @@ from sb3_dfbt.belief import (
     make_belief,
     train_belief,
 )
-from sb3_dfbt.data import NormStats, WindowDataset, collect_random, split_episodes
+from sb3_dfbt.belief.evaluate import check_beats_no_change
+from sb3_dfbt.data import Episode, NormStats, WindowDataset, collect_random, split_episodes
 
 OBS, ACT, H = 5, 2, 12
 SMALL = {
@@ -223,3 +224,35 @@ def test_gaussian_head_trains(pendulum_windows):
     model = make_belief("dfbt", 3, 1, 8, stats, head="gaussian", **SMALL[DFBT])
     result = train_belief(model, train, val, max_updates=100, batch_size=32, val_windows=128, progress=False, evaluations=2)
     assert np.isfinite(result.best_val_mse) and result.best_val_mse < result.no_change_val_mse
+
+
+class _Integrator(torch.nn.Module):
+    """A belief for s_{k+1} = s_k + a_k: exact, or off by ``bias`` everywhere."""
+
+    def __init__(self, horizon: int, bias: float = 0.0):
+        super().__init__()
+        self.obs_dim, self.act_dim, self.horizon, self.bias = 2, 2, horizon, bias
+
+    def forecast(self, observation, actions, rewards, mask):
+        return observation[:, None] + torch.cumsum(actions, 1) + self.bias
+
+
+def test_check_beats_no_change():
+    rng = np.random.default_rng(0)
+    episodes = []
+    for _ in range(10):
+        actions = rng.uniform(-1, 1, (30, 2)).astype(np.float32)
+        obs = np.concatenate([np.zeros((1, 2), np.float32), np.cumsum(actions, 0)])
+        episodes.append(Episode(obs, actions, np.zeros(30)))
+    data = WindowDataset(episodes, 6)
+    errors = check_beats_no_change(_Integrator(6), data, name="exact.pt")
+    assert sorted(errors) == list(range(1, 7))
+    assert all(e["model"] < 1e-5 < e["no_change"] and e["n"] > 0 for e in errors.values())
+    with pytest.raises(ValueError, match=r"worse\.pt does not beat .* horizon\(s\) \[1, 2, 3, 4, 5, 6\]"):
+        check_beats_no_change(_Integrator(6, bias=3.0), data, name="worse.pt")
+    # off by 0.55: worse than the guess at h = 1 (E|a| = 0.5), better from h = 2 on (E|a_1 + a_2| = 2/3)
+    with pytest.raises(ValueError, match=r"short\.pt does not beat .* horizon\(s\) \[1\] "):
+        check_beats_no_change(_Integrator(6, bias=0.55), data, name="short.pt")
+    assert list(check_beats_no_change(_Integrator(6, bias=0.55), data, horizons=[2, 4])) == [2, 4]
+    with pytest.raises(ValueError, match="reaches horizon"):
+        check_beats_no_change(_Integrator(40), WindowDataset(episodes, 40), horizons=[31, 32], name="long.pt")

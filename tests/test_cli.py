@@ -57,7 +57,8 @@ def test_collect_pretrain_eval_belief_from_the_command_line(tmp_path, capsys):
     for model, config in (("dfbt", ["d_model=32", "n_layers=1", "n_heads=2"]), ("mlp", ["hidden=32"])):
         ckpt = tmp_path / f"{model}.pt"
         args = ["pretrain", "--dataset", "sb3-dfbt/pendulum-random-v0", "--root", str(root), "--model", model]
-        args += ["--horizon", "16", "--updates", "60", "--batch-size", "16", "--val-fraction", "0.34", "--out", str(ckpt)]
+        args += ["--horizon", "16", "--updates", "60", "--batch-size", "16", "--val-fraction", "0.34", "--test-fraction", "0.15"]
+        args += ["--out", str(ckpt)]
         assert main(args + ["--config", *config]) == 0
         assert "best validation forecast MSE" in capsys.readouterr().out
         checkpoints.append(str(ckpt))
@@ -66,6 +67,7 @@ def test_collect_pretrain_eval_belief_from_the_command_line(tmp_path, capsys):
     assert main(args) == 0
     table = capsys.readouterr().out
     assert "state does not change" in table and "| dfbt |" in table and "| mlp |" in table
+    assert "(test split): 1 episodes, 200 steps" in table  # held out from training and checkpoint selection
     assert {p.name for p in out.iterdir()} == {"belief_errors.md", "belief_errors.csv", "belief_errors.png"}
     # A horizon beyond a checkpoint's own is reported as missing, not silently clipped.
     assert main(["eval-belief", checkpoints[0], "--horizons", "1", "32", "--windows", "32", "--latency", "--out", str(out)]) == 0

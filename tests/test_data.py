@@ -15,6 +15,7 @@ from sb3_dfbt.data import (
     collect_random,
     load_episodes,
     split_episodes,
+    split_train_val_test,
     write_minari_dataset,
 )
 
@@ -82,6 +83,17 @@ def test_split_is_by_episode_and_reproducible():
     assert ids(split_episodes(episodes, 0.25, seed=4)[1]) != ids(val)
     with pytest.raises(ValueError):
         split_episodes(episodes, 1.0)
+
+
+def test_test_split_is_held_out_before_validation():
+    episodes = [counting_episode(1000 * i, 10 + i) for i in range(20)]
+    ids = lambda eps: sorted(int(e.observations[0, 0]) for e in eps)  # noqa: E731
+    train, val, test = split_train_val_test(episodes, 0.25, 0.2, seed=3)
+    assert test and val and len(train) + len(val) + len(test) == 20
+    assert set(ids(test)).isdisjoint(ids(train) + ids(val)) and set(ids(train)).isdisjoint(ids(val))
+    assert ids(test) == ids(split_train_val_test(episodes, 0.1, 0.2, seed=3)[2])  # the test set does not depend on validation
+    no_test = split_train_val_test(episodes, 0.25, 0.0, seed=3)
+    assert no_test[2] == [] and [ids(x) for x in no_test[:2]] == [ids(x) for x in split_episodes(episodes, 0.25, seed=3)]
 
 
 def test_episode_shapes_are_checked():

@@ -54,3 +54,30 @@ def test_evaluate_command(tmp_path, capsys):
     assert "over 1 episodes (seeds 10000+)" in out and "normalised" in out
     with pytest.raises(SystemExit, match="--belief"):
         main(["evaluate", str(tmp_path / "bpql.zip"), "--algo", "dfbt_sac", "--env", "Pendulum-v1", "--delay", "4"])
+
+
+def test_compared_methods_build_their_agents(tmp_path):
+    from stable_baselines3 import SAC
+
+    from sb3_dfbt import BeliefObservation, DFBTSAC
+    from sb3_dfbt.belief import make_belief
+    from sb3_dfbt.evaluation.methods import METHODS, method_env, method_model, train_and_evaluate
+
+    path = tmp_path / "dfbt.pt"
+    make_belief("dfbt", 3, 1, 4, d_model=16, n_layers=1, n_heads=2).save(path)
+    beliefs = {"dfbt": str(path), "recursive": str(path)}
+    for method, n_steps, actor_input in [("DFBT-SAC", 8, None), ("DFBT-SAC (forecast)", 8, "forecast"),
+                                         ("DFBT-SAC (acted)", 8, "acted"), ("DFBT-SAC(1)", 1, None)]:
+        model = method_model(method, method_env("Pendulum-v1", method, 4, beliefs), seed=0)
+        assert isinstance(model, DFBTSAC) and model.n_steps == n_steps
+        assert actor_input is None or model.actor_input == actor_input
+    env = method_env("Pendulum-v1", "SAC on DFBT belief", (1, 4), beliefs, arrival="independent")
+    assert isinstance(env, BeliefObservation) and env.env.arrival == "independent"
+    assert type(method_model("SAC on DFBT belief", env, seed=0)) is SAC
+    with pytest.raises(ValueError, match="unknown method"):
+        method_model("DFBT-SAC (other)", env, seed=0)
+    assert "SAC on DFBT belief" in METHODS
+    run = dict(eval_every=30, curve_episodes=1, episodes=1, sac_kwargs=dict(learning_starts=20))
+    bpql = train_and_evaluate("Pendulum-v1", "BPQL", 4, 0, 60, **run)
+    assert 0.5 < bpql["transitions_per_step"] <= 1.0  # one per delivered state; the open episode's last ones are pending
+    assert train_and_evaluate("Pendulum-v1", "A-SAC", 4, 0, 60, **run)["transitions_per_step"] is None

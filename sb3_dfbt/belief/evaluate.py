@@ -77,6 +77,63 @@ def horizon_errors(
     return out
 
 
+def held_out_split(metadata: dict, episodes: list) -> tuple[list, list, str]:
+    """``(train, held_out, kind)`` for a checkpoint's ``metadata``, as its pretraining split ``episodes``.
+
+    ``kind`` is ``"test"`` when the checkpoint was pretrained with a test split (``test_fraction``
+    > 0: episodes neither training nor checkpoint selection saw), else ``"validation"`` (held out
+    from training, but used to pick the checkpoint).
+    """
+    from sb3_dfbt.data import split_train_val_test
+
+    train, val, test = split_train_val_test(
+        episodes, metadata.get("val_fraction", 0.1), metadata.get("test_fraction", 0.0), metadata.get("split_seed", 0)
+    )
+    return (train, test, "test") if test else (train, val, "validation")
+
+
+def check_beats_no_change(
+    model: BeliefModel,
+    data: WindowDataset,
+    horizons: list[int] | range | None = None,
+    *,
+    n_windows: int = 2048,
+    seed: int = 0,
+    name: str | None = None,
+) -> dict[int, dict[str, float]]:
+    """Check that ``model`` forecasts better than "the state does not change" at every horizon.
+
+    ``data``: held-out windows (a test split of whole episodes); ``horizons``: every horizon the
+    belief will serve, by default ``1..model.horizon``. Returns, per horizon, ``model`` and
+    ``no_change`` (raw L1, as :func:`horizon_errors`) and ``n`` (windows scored). Raises
+    ``ValueError`` naming ``name`` (e.g. the checkpoint) and every horizon where the model's L1 is
+    not below the guess's, or where no held-out window reaches that far.
+    """
+    horizons = sorted(set(int(h) for h in (range(1, model.horizon + 1) if horizons is None else horizons)))
+    if not horizons or horizons[0] < 1:
+        raise ValueError(f"horizons must be >= 1, got {horizons}")
+    was_training = model.training
+    model.eval()
+    try:
+        ours = horizon_errors(model, data, horizons, n_windows=n_windows, seed=seed)
+    finally:
+        model.train(was_training)
+    guess = horizon_errors(None, data, horizons, n_windows=n_windows, seed=seed)
+    out = {h: {"model": ours[h]["l1"], "no_change": guess[h]["l1"], "n": ours[h]["n"]} for h in horizons}
+    label = name or type(model).__name__
+    unreached = [h for h in horizons if out[h]["n"] == 0]
+    if unreached:
+        raise ValueError(f"{label}: no held-out window reaches horizon(s) {unreached}; use longer or more test episodes")
+    worse = [h for h in horizons if not out[h]["model"] < out[h]["no_change"]]
+    if worse:
+        detail = ", ".join(f"h={h}: {out[h]['model']:.4g} vs {out[h]['no_change']:.4g}" for h in worse)
+        raise ValueError(
+            f"{label} does not beat the 'state does not change' guess at horizon(s) {worse} "
+            f"(held-out L1, belief vs guess: {detail}); pretrain it longer or check its data"
+        )
+    return out
+
+
 @contextmanager
 def _threads(n: int):
     before = torch.get_num_threads()
@@ -119,15 +176,16 @@ def evaluate_checkpoints(
 ) -> list[dict]:
     """Score belief checkpoints on the held-out episodes of their dataset; write table, CSV and plot.
 
-    The held-out split is the one the first checkpoint was pretrained with (its metadata).
-    Rows: one per checkpoint plus the "state does not change" guess.
+    The held-out split is the one the first checkpoint was pretrained with (its metadata): its
+    test episodes when it has a test split, else its validation episodes (see
+    :func:`held_out_split`). Rows: one per checkpoint plus the "state does not change" guess.
     """
     import csv
     import io
     from pathlib import Path
 
     from sb3_dfbt.belief.checkpoint import load_belief
-    from sb3_dfbt.data import NormStats, WindowDataset, load_episodes, split_episodes
+    from sb3_dfbt.data import NormStats, WindowDataset, load_episodes
 
     models = [load_belief(p) for p in checkpoints]
     meta = models[0].checkpoint_metadata
@@ -136,7 +194,7 @@ def evaluate_checkpoints(
         raise ValueError(f"{checkpoints[0]}: no dataset recorded in the checkpoint; pass --dataset")
     root = root if root is not None else meta.get("dataset_root")
     episodes, ds_meta = load_episodes(dataset, root=root)
-    train_eps, val_eps = split_episodes(episodes, meta.get("val_fraction", 0.1), meta.get("split_seed", 0))
+    train_eps, val_eps, split_kind = held_out_split(meta, episodes)
     if not val_eps:
         raise ValueError(f"{dataset}: no held-out episodes (val_fraction=0); pretrain with --val-fraction > 0")
     horizons = sorted(set(int(h) for h in horizons))
@@ -178,7 +236,9 @@ def evaluate_checkpoints(
 
     shown = ["belief", "updates"] + [f"L1@{h}" for h in horizons] + [f"ms@{d}" for d in latency_delays]
     md = [
-        f"Held-out episodes of `{dataset}`: {len(val_eps)} episodes, {sum(len(e) for e in val_eps)} steps; "
+        f"Held-out episodes of `{dataset}` ({split_kind} split"
+        + ("" if split_kind == "test" else ", also used to pick the checkpoint")
+        + f"): {len(val_eps)} episodes, {sum(len(e) for e in val_eps)} steps; "
         f"L1 = mean absolute error over state dims, raw units; ms = batch-1 forecast latency, one thread.",
         "",
         "| " + " | ".join(shown) + " |",

@@ -8,7 +8,7 @@ from sb3_dfbt.data.collect import (
     collect_random,
     train_sac_and_record,
 )
-from sb3_dfbt.data.episodes import Episode, split_episodes
+from sb3_dfbt.data.episodes import Episode, split_episodes, split_train_val_test
 from sb3_dfbt.data.minari_io import datasets_root, load_episodes, write_minari_dataset
 from sb3_dfbt.data.windows import NormStats, WindowDataset
 
@@ -24,6 +24,7 @@ __all__ = [
     "datasets_root",
     "load_episodes",
     "split_episodes",
+    "split_train_val_test",
     "train_sac_and_record",
     "write_minari_dataset",
 ]

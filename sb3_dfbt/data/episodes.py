@@ -59,3 +59,18 @@ def split_episodes(
     chosen = set(val_ids)
     train = [e for i, e in enumerate(episodes) if i not in chosen]
     return train, [episodes[i] for i in sorted(chosen)]
+
+
+def split_train_val_test(
+    episodes: list[Episode], val_fraction: float = 0.1, test_fraction: float = 0.0, seed: int = 0
+) -> tuple[list[Episode], list[Episode], list[Episode]]:
+    """Train, validation and test sets of whole episodes, chosen by ``seed``.
+
+    The test episodes (about ``test_fraction`` of the transitions) are held out first, so that
+    neither training nor checkpoint selection (on validation) ever sees them; validation is then
+    split off the rest as :func:`split_episodes` does. ``test_fraction=0`` gives exactly
+    ``split_episodes(episodes, val_fraction, seed)`` and no test episodes.
+    """
+    rest, test = split_episodes(episodes, test_fraction, seed)
+    train, val = split_episodes(rest, val_fraction, seed)
+    return train, val, test

@@ -3,12 +3,23 @@
 ================================  =======================================================
 method                            agent and the env it learns in
 ================================  =======================================================
-``DFBT-SAC`` / ``DFBT-SAC(1)``    :class:`~sb3_dfbt.DFBTSAC` (N = 8 / 1) on ``BeliefObservation`` (DFBT)
+``DFBT-SAC``                      :class:`~sb3_dfbt.DFBTSAC` (N = 8, the class's default ``actor_input``) on
+                                  ``BeliefObservation`` (DFBT)
+``DFBT-SAC (forecast)``           the same with ``actor_input="forecast"`` (the paper: the actor learns on
+                                  forecast n from s_j's own window)
+``DFBT-SAC (acted)``              the same with ``actor_input="acted"`` (the actor learns on the input the
+                                  agent acted on at j + n)
+``DFBT-SAC(1)``                   :class:`~sb3_dfbt.DFBTSAC` with N = 1 (default ``actor_input``)
 ``A-SAC``                         SB3 SAC on ``DelayedObservation(flatten=True)``
 ``BPQL``                          :class:`~sb3_dfbt.BPQL` on the Dict ``DelayedObservation``
 ``SAC on recursive belief``       SB3 SAC on ``BeliefObservation`` with a recursive belief
+``SAC on DFBT belief``            SB3 SAC on ``BeliefObservation`` with the DFBT checkpoint DFBT-SAC uses
 ``SAC (no delay)``                SB3 SAC on the base env: the reference R_sac
 ================================  =======================================================
+
+:func:`train_and_evaluate` also reports ``transitions_per_step``: the transitions an agent built on the
+delay-free critic (DFBT-SAC, BPQL) stored per env step (``n_transitions / num_timesteps``), ``None`` for
+plain SAC.
 """
 
 from __future__ import annotations
@@ -20,11 +31,35 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-METHODS = ("DFBT-SAC", "DFBT-SAC(1)", "A-SAC", "BPQL", "SAC on recursive belief", "SAC (no delay)")
-NEEDS_BELIEF = {"DFBT-SAC": "dfbt", "DFBT-SAC(1)": "dfbt", "SAC on recursive belief": "recursive"}
+METHODS = (
+    "DFBT-SAC",
+    "DFBT-SAC (forecast)",
+    "DFBT-SAC (acted)",
+    "DFBT-SAC(1)",
+    "A-SAC",
+    "BPQL",
+    "SAC on recursive belief",
+    "SAC on DFBT belief",
+    "SAC (no delay)",
+)
+NEEDS_BELIEF = {
+    "DFBT-SAC": "dfbt",
+    "DFBT-SAC (forecast)": "dfbt",
+    "DFBT-SAC (acted)": "dfbt",
+    "DFBT-SAC(1)": "dfbt",
+    "SAC on recursive belief": "recursive",
+    "SAC on DFBT belief": "dfbt",
+}
+#: DFBTSAC settings per method; ``actor_input`` is given only where the method names it.
+DFBT_SAC_KWARGS: dict[str, dict[str, Any]] = {
+    "DFBT-SAC": dict(n_steps=8),
+    "DFBT-SAC (forecast)": dict(n_steps=8, actor_input="forecast"),
+    "DFBT-SAC (acted)": dict(n_steps=8, actor_input="acted"),
+    "DFBT-SAC(1)": dict(n_steps=1),
+}
 
 
-def method_env(env_id: str, method: str, delay, beliefs: Mapping[str, str] | None = None, arrival: str = "ordered",
+def method_env(env_id: str, method: str, delay, beliefs: Mapping[str, Any] | None = None, arrival: str = "ordered",
                device: str = "cpu") -> gym.Env:
     """The env ``method`` learns and is scored in; ``beliefs`` maps ``"dfbt"``/``"recursive"`` to checkpoints
     (run on ``device``)."""
@@ -51,8 +86,10 @@ def method_model(method: str, env: gym.Env, seed: int, **sac_kwargs: Any):
 
     from sb3_dfbt import BPQL, DFBTSAC
 
-    if method.startswith("DFBT-SAC"):
-        return DFBTSAC("MlpPolicy", env, n_steps=1 if method.endswith("(1)") else 8, seed=seed, **sac_kwargs)
+    if method not in METHODS:
+        raise ValueError(f"unknown method {method!r}; choose from {METHODS}")
+    if method in DFBT_SAC_KWARGS:
+        return DFBTSAC("MlpPolicy", env, seed=seed, **{**DFBT_SAC_KWARGS[method], **sac_kwargs})
     if method == "BPQL":
         return BPQL("MlpPolicy", env, seed=seed, **sac_kwargs)
     return SAC("MlpPolicy", env, seed=seed, **sac_kwargs)
@@ -77,8 +114,10 @@ def train_and_evaluate(
     """Train one agent with a learning curve, then score it on the evaluation seeds.
 
     Returns ``returns`` (final, deterministic, seeds ``EVAL_SEED_OFFSET``+), ``curve``
-    (``(step, mean return)`` every ``eval_every`` steps, on other evaluation seeds) and
-    ``seconds_per_step`` (training wall time per env step, evaluations excluded).
+    (``(step, mean return)`` every ``eval_every`` steps, on other evaluation seeds),
+    ``seconds_per_step`` (training wall time per env step, evaluations excluded) and
+    ``transitions_per_step`` (replay transitions stored per env step by the delay-free
+    critic's buffer, ``model.n_transitions / model.num_timesteps``; ``None`` for plain SAC).
     ``on_steps(n)`` is called as training advances by ``n`` steps (for a progress bar);
     with ``save_path`` the trained agent is saved there (an SB3 ``.zip``).
     """
@@ -87,7 +126,10 @@ def train_and_evaluate(
     from sb3_dfbt.evaluation import EVAL_SEED_OFFSET, evaluate_returns
 
     model = method_model(method, method_env(env_id, method, delay, beliefs, arrival), seed, **dict(sac_kwargs or {}))
-    eval_env = method_env(env_id, method, delay, beliefs, arrival)
+    # DFBT-SAC's evaluation env acts with the agent's own belief object, so fine-tuned weights are scored.
+    own_belief = getattr(model, "belief", None)
+    eval_beliefs = {**(beliefs or {}), "dfbt": own_belief} if own_belief is not None else beliefs
+    eval_env = method_env(env_id, method, delay, eval_beliefs, arrival)
     curve: list[tuple[int, float]] = []
     seconds = [0.0]
     report_every = max(1, min(eval_every, 500))
@@ -115,5 +157,7 @@ def train_and_evaluate(
         model.save(save_path)
     returns = evaluate_returns(model, eval_env, episodes, EVAL_SEED_OFFSET)
     curve.append((steps, float(np.mean(returns))))
+    n_transitions = getattr(model, "n_transitions", None)
+    per_step = None if n_transitions is None or not model.num_timesteps else int(n_transitions) / model.num_timesteps
     return dict(env_id=env_id, method=method, seed=seed, steps=steps, arrival=arrival, returns=returns, curve=curve,
-                seconds_per_step=seconds[0] / steps)
+                seconds_per_step=seconds[0] / steps, transitions_per_step=per_step)
