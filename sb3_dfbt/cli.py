@@ -260,8 +260,8 @@ def build_parser() -> argparse.ArgumentParser:
         "demo", help="the whole pipeline on delayed Pendulum-v1: collect, pretrain DFBT, train DFBT-SAC, BPQL, A-SAC and SAC, compare"
     )
     demo.add_argument("--env", default="Pendulum-v1", help="Gymnasium env id (Box spaces)")
-    demo.add_argument("--delay", type=int, default=8, help="constant delay Δ")
-    demo.add_argument("--steps", type=int, default=10_000, help="env steps per agent")
+    demo.add_argument("--delay", type=int, default=16, help="constant delay Δ")
+    demo.add_argument("--steps", type=int, default=6_000, help="env steps per agent")
     demo.add_argument("--pretrain-seconds", type=float, default=60.0, help="DFBT pretraining budget")
     demo.add_argument("--episodes", type=int, default=10, help="final evaluation episodes per agent")
     demo.add_argument("--jobs", type=int, default=2, help="agents trained at once (one thread each)")

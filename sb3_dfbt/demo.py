@@ -3,14 +3,16 @@
 1. collect an offline dataset of the task (random actions, a short SAC run's replay, that
    policy's rollouts), written as a Minari dataset;
 2. pretrain DFBT on it for the delay's horizon and score its forecasts per horizon;
-3. train DFBT-SAC, BPQL and A-SAC in the delayed env, and delay-free SAC for the reference,
-   with the same SAC settings, budget and seed, several at once (one thread each);
+3. train DFBT-SAC, SAC on the same DFBT belief, BPQL and A-SAC in the delayed env, and
+   delay-free SAC for the reference, with the same SAC settings, budget and seed, several at
+   once (one thread each);
 4. evaluate each on held-out seeds in the delayed env and print the normalised returns;
    the table (``demo.md``, ``demo.csv``) and the plots (``demo.png``) go to ``--out``.
 
-The default, delayed Pendulum-v1 at Δ = 8 with 10k steps per agent, is where
-``benchmarks/delayed_control.py`` shows the gap a belief closes (A-SAC ≈ 0.25 of delay-free
-SAC, DFBT-SAC ≈ 0.9) at a budget that fits 10 minutes on 2 cores.
+The default, delayed Pendulum-v1 at Δ = 16 with 6k steps per agent, is a setting where
+``benchmarks/delayed_control.py`` shows the methods apart (see its Pendulum table), at a
+budget that fits 10 minutes on 2 cores. At Δ = 8 DFBT-SAC, BPQL and delay-free SAC all reach
+1.00 and the demo could not tell them apart.
 """
 
 from __future__ import annotations
@@ -33,7 +35,7 @@ import numpy as np
 
 from sb3_dfbt.io import save_figure_atomic, write_text_atomic
 
-DEMO_METHODS = ("DFBT-SAC", "BPQL", "A-SAC", "SAC (no delay)")
+DEMO_METHODS = ("DFBT-SAC", "SAC on DFBT belief", "BPQL", "A-SAC", "SAC (no delay)")
 
 
 @dataclass
@@ -44,8 +46,8 @@ class DemoBudget:
     sac_data_steps: int = 5_000
     policy_steps: int = 5_000
     pretrain_seconds: float = 60.0
-    agent_steps: int = 10_000
-    eval_every: int = 2_000
+    agent_steps: int = 6_000
+    eval_every: int = 1_000
     episodes: int = 10
     sac_kwargs: dict[str, Any] = field(default_factory=dict)
 
@@ -78,7 +80,7 @@ def _train_worker(job: dict[str, Any], queue) -> dict[str, Any]:
 
 def run_demo(
     env_id: str = "Pendulum-v1",
-    delay: int = 8,
+    delay: int = 16,
     out: str | os.PathLike = "demo_results",
     seed: int = 0,
     jobs: int = 2,
@@ -225,7 +227,7 @@ def _write_results(out: Path, env_id: str, delay: int, budget: DemoBudget, rows:
         axes[0].plot(xs, ys, label=r.method, linestyle="--" if r.method == "SAC (no delay)" else "-")
     axes[0].set(title=f"learning curves, {env_id} Δ = {delay}", xlabel="env steps", ylabel="return")
     axes[0].legend(fontsize=8)
-    axes[1].bar([r.method for r in rows], [r.normalized for r in rows], color=["C0", "C1", "C2", "C3"][: len(rows)])
+    axes[1].bar([r.method for r in rows], [r.normalized for r in rows], color=[f"C{i}" for i in range(len(rows))])
     axes[1].axhline(1.0, color="k", linewidth=0.8, linestyle=":")
     axes[1].set(title="normalised return", ylabel="(R − R_random) / (R_sac − R_random)")
     axes[1].tick_params(axis="x", labelrotation=20)

@@ -46,7 +46,7 @@ def test_demo_runs_the_whole_pipeline_and_writes_table_and_plots(tmp_path, capsy
     assert sum(len(e) for e in episodes) == 1200 and meta["env_id"] == "Pendulum-v1"
     table = (tmp_path / "demo.md").read_text()
     assert all(f"| {m} |" in table for m in DEMO_METHODS)
-    assert sorted(p.name for p in (tmp_path / "agents").iterdir()) == ["A-SAC.zip", "BPQL.zip", "DFBT-SAC.zip", "SAC_no_delay.zip"]
+    assert sorted(p.name for p in (tmp_path / "agents").iterdir()) == ["A-SAC.zip", "BPQL.zip", "DFBT-SAC.zip", "SAC_no_delay.zip", "SAC_on_DFBT_belief.zip"]
 
 
 def test_collect_pretrain_eval_belief_from_the_command_line(tmp_path, capsys):

@@ -239,3 +239,26 @@ def test_online_belief_finetuning_trains_the_envs_belief(tmp_path):
     model.save_belief(tmp_path / "finetuned.pt")
     assert load_belief(tmp_path / "finetuned.pt").checkpoint_metadata["finetuned_updates"] == model._finetuner.updates
     assert not DFBTSAC("MlpPolicy", belief_env(), learning_starts=10).belief_finetune  # off by default
+
+
+def test_extra_forecasts_are_one_batched_belief_call_per_step():
+    """States delivered beside a fresher one, in every env, share one belief call per VecEnv step."""
+    venv = make_vec_env(lambda: _counter_env((1, 16), "ordered", length=60), n_envs=2, seed=0)
+    model = DFBTSAC("MlpPolicy", venv, n_steps=8, actor_input="forecast", learning_starts=10_000, seed=0)
+    belief = venv.get_attr("belief")[0]
+    calls, real_forecast = [], belief.forecast
+
+    def counting_forecast(observation, *args):
+        calls.append(observation.shape[0])
+        return real_forecast(observation, *args)
+
+    for env_belief in venv.get_attr("belief"):
+        env_belief.forecast = counting_forecast
+    batches = []
+    real_windows = model._forecast_windows
+    model._forecast_windows = lambda requests: batches.append(len(requests)) or real_windows(requests)
+    model.learn(240)
+    assert model.n_transitions == 240
+    assert len(batches) < 240 / 2, "at most one extra call per VecEnv step, and none when nothing needs one"
+    assert max(batches) > 2, "one call serves several states (and both envs)"
+    assert len(calls) == 240 + len(batches)  # each env's own call per step (none at reset: d_0 = 0), plus the batched ones

@@ -1,10 +1,11 @@
-"""BPQL (Kim et al., NeurIPS 2023): a delay-free critic on observed states, 1-step, with the
+"""BPQL (Kim et al., NeurIPS 2023): a delay-free critic on delivered states, 1-step, with the
 actor on the augmented state x_t (the delayed state and the actions since).
 
-For the observed state s_k and the augmented state x_{k+1} the agent had at time k+1:
+Every delivered state s_j gives one transition, paired with the augmented state x_{j+1} the
+agent had at time j+1 (``actor_input="acted"`` of :mod:`sb3_dfbt.common.transitions`):
 
-    Q(s_k, a_k) ← r_k + γ (1 − done) [min Q̄(s_{k+1}, a') − α log π(a'|x_{k+1})],  a' ~ π(·|x_{k+1})
-    actor: minimise α log π(a|x_{k+1}) − min Q(s_{k+1}, a),  a ~ π(·|x_{k+1})
+    Q(s_j, a_j) ← r_j + γ (1 − done) [min Q̄(s_{j+1}, a') − α log π(a'|x_{j+1})],  a' ~ π(·|x_{j+1})
+    actor: minimise (1 − done) (α log π(a|x_{j+1}) − min Q(s_{j+1}, a)),  a ~ π(·|x_{j+1})
 
 It shares this machinery with DFBT-SAC (:mod:`sb3_dfbt.common.delay_free`); only the actor's
 input differs.
