@@ -9,7 +9,7 @@ method                            agent and the env it learns in
                                   forecast n from s_j's own window)
 ``DFBT-SAC (acted)``              the same with ``actor_input="acted"`` (the actor learns on the input the
                                   agent acted on at j + n)
-``DFBT-SAC(1)``                   :class:`~sb3_dfbt.DFBTSAC` with N = 1 (default ``actor_input``)
+``DFBT-SAC(1)``                   :class:`~sb3_dfbt.DFBTSAC` with N = 1 and ``actor_input="forecast"`` (the paper's)
 ``A-SAC``                         SB3 SAC on ``DelayedObservation(flatten=True)``
 ``BPQL``                          :class:`~sb3_dfbt.BPQL` on the Dict ``DelayedObservation``
 ``SAC on recursive belief``       SB3 SAC on ``BeliefObservation`` with a recursive belief
@@ -55,7 +55,7 @@ DFBT_SAC_KWARGS: dict[str, dict[str, Any]] = {
     "DFBT-SAC": dict(n_steps=8),
     "DFBT-SAC (forecast)": dict(n_steps=8, actor_input="forecast"),
     "DFBT-SAC (acted)": dict(n_steps=8, actor_input="acted"),
-    "DFBT-SAC(1)": dict(n_steps=1),
+    "DFBT-SAC(1)": dict(n_steps=1, actor_input="forecast"),  # the paper's DFBT-SAC(1): forecast 1 from s_j's window
 }
 
 
