@@ -87,7 +87,7 @@ def test_every_index_gives_exactly_one_transition(delay, arrival, mode):
 
 def test_states_delivered_beside_a_fresher_one_are_used():
     """U(1,32) ordered: most states arrive with or after a fresher one; they all give transitions, with long n."""
-    emitted, T, delivered_at, requests = run((1, 32), "ordered", n_steps=8, length=300, seed=1)
+    emitted, T, _, requests = run((1, 32), "ordered", n_steps=8, length=300, seed=1)
     assert len(emitted) == T
     assert requests, "states older than the freshest need forecasts from their own windows"
     n = np.array([tr.n for tr in emitted])
