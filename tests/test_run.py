@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 import torch as th
 from counter_env import CounterEnv, reward_for
+from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.logger import configure
 from test_belief_wrapper import CountingBelief
@@ -262,3 +263,38 @@ def test_extra_forecasts_are_one_batched_belief_call_per_step():
     assert len(batches) < 240 / 2, "at most one extra call per VecEnv step, and none when nothing needs one"
     assert max(batches) > 2, "one call serves several states (and both envs)"
     assert len(calls) == 240 + len(batches)  # each env's own call per step (none at reset: d_0 = 0), plus the batched ones
+
+
+class _StopAt(BaseCallback):
+    """Stops training (returns False, or raises) at a given env step."""
+
+    def __init__(self, step: int, raise_error: bool = False):
+        super().__init__()
+        self.step, self.raise_error = step, raise_error
+
+    def _on_step(self) -> bool:
+        if self.num_timesteps == self.step:
+            if self.raise_error:
+                raise RuntimeError("stop")
+            return False
+        return True
+
+
+@pytest.mark.parametrize("stop", ["false", "raise", "max_episodes"])
+def test_resuming_after_a_stop_keeps_every_row_exact(stop):
+    """A callback that stops learn() mid-episode (or at an episode's end) loses no step and shifts no row."""
+    from stable_baselines3.common.callbacks import StopTrainingOnMaxEpisodes
+
+    gamma, N = 0.9, 8
+    model = DFBTSAC("MlpPolicy", _counter_env((1, 8), "ordered"), n_steps=N, gamma=gamma, learning_starts=10_000, seed=0)
+    callback = {"false": _StopAt(37), "raise": _StopAt(37, raise_error=True), "max_episodes": StopTrainingOnMaxEpisodes(1)}[stop]
+    try:
+        model.learn(180, callback=callback)
+    except RuntimeError:
+        assert stop == "raise"
+    stopped_at = model.num_timesteps
+    assert stopped_at == (60 if stop == "max_episodes" else 37)
+    model.learn(180 - stopped_at, reset_num_timesteps=False)
+    assert model.num_timesteps == 180
+    k = _check_rows(model.replay_buffer, gamma, N, 60, 8)
+    assert sorted(k) == sorted(list(range(60)) * 3) and model.n_transitions == 180

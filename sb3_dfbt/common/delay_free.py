@@ -28,6 +28,7 @@ import torch.nn.functional as F
 from gymnasium import spaces
 from stable_baselines3 import SAC
 from stable_baselines3.common.buffers import BaseBuffer, ReplayBuffer
+from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.type_aliases import Schedule
 from stable_baselines3.common.utils import FloatSchedule, polyak_update, update_learning_rate
 from stable_baselines3.common.vec_env import VecEnv, VecNormalize
@@ -151,6 +152,7 @@ class DelayFreeCriticSAC(SAC):
         #: Transitions stored since the model was made (per env step: ``n_transitions / num_timesteps``).
         self.n_transitions = 0
         self._builders: list[DelayedTransitionBuilder] | None = None
+        self._stored_this_step = False
         if init_setup:
             self._setup_model()
 
@@ -209,7 +211,21 @@ class DelayFreeCriticSAC(SAC):
         return {k: v[i] for k, v in obs.items()} if isinstance(obs, dict) else obs[i]
 
     # -- storing causal transitions -----------------------------------------------------------
+    def _init_callback(self, callback=None, progress_bar: bool = False) -> BaseCallback:
+        wrapper = _StoreBeforeCallbacks(super()._init_callback(callback, progress_bar))
+        wrapper.init_callback(self)  # the user's callbacks were initialised by SB3 already
+        return wrapper
+
     def _store_transition(self, replay_buffer, buffer_action, new_obs, reward, dones, infos) -> None:
+        # SB3 calls this after the callbacks, and not at all when one stops training: the step was
+        # stored already, before them (_StoreBeforeCallbacks), so the builders never miss a step.
+        if self._stored_this_step:
+            self._stored_this_step = False
+            return
+        self._store_delivered(replay_buffer, buffer_action, new_obs, reward, dones, infos)
+
+    def _store_delivered(self, replay_buffer, buffer_action, new_obs, reward, dones, infos) -> None:
+        """Feed one VecEnv step to the transition builders and store the transitions they complete."""
         assert self._builders is not None
         env_actions = self.policy.unscale_action(buffer_action) if self.actor_input == "forecast" else buffer_action
         requests: list[list[ForecastRequest]] = []
@@ -321,7 +337,42 @@ class DelayFreeCriticSAC(SAC):
             self.logger.record("train/ent_coef_loss", np.mean(ent_coef_losses))
 
     def _excluded_save_params(self) -> list[str]:
-        return super()._excluded_save_params() + ["_builders", "actor_lr_schedule"]
+        return super()._excluded_save_params() + ["_builders", "actor_lr_schedule", "_stored_this_step"]
+
+
+class _StoreBeforeCallbacks(BaseCallback):
+    """Stores each env step's transitions before the user's callbacks run.
+
+    SB3 stores a step only after its callbacks, and skips it when one stops training (returns
+    False or raises). The transition builders follow the env step by step, so a skipped step
+    would shift every later row of the episode; storing first keeps a resumed ``learn()``
+    (``reset_num_timesteps=False``) exact.
+    """
+
+    def __init__(self, callback: BaseCallback):
+        super().__init__()
+        self.callback = callback
+
+    def _on_training_start(self) -> None:
+        self.callback.on_training_start(self.locals, self.globals)
+
+    def _on_rollout_start(self) -> None:
+        self.callback.on_rollout_start()
+
+    def _on_step(self) -> bool:
+        step = self.locals
+        self.model._store_delivered(step["replay_buffer"], step["buffer_actions"], step["new_obs"], step["rewards"], step["dones"], step["infos"])
+        self.model._stored_this_step = True
+        return self.callback.on_step()
+
+    def _on_rollout_end(self) -> None:
+        self.callback.on_rollout_end()
+
+    def _on_training_end(self) -> None:
+        self.callback.on_training_end()
+
+    def update_child_locals(self, locals_: dict[str, Any]) -> None:
+        self.callback.update_locals(locals_)
 
 
 def check_delayed_env(env: VecEnv, algo: str, need_forecast: bool) -> None:

@@ -198,7 +198,7 @@ class DFBTSAC(DelayFreeCriticSAC):
             self._assemblers = [EpisodeAssembler(self._critic_state(self._last_obs, i)) for i in range(self.n_envs)]
         return result
 
-    def _store_transition(self, replay_buffer, buffer_action, new_obs, reward, dones, infos) -> None:
+    def _store_delivered(self, replay_buffer, buffer_action, new_obs, reward, dones, infos) -> None:
         if self.belief_finetune:
             env_actions = self.policy.unscale_action(buffer_action)
             for i, info in enumerate(infos):
@@ -208,7 +208,7 @@ class DFBTSAC(DelayFreeCriticSAC):
                 if episode is not None:
                     self._finetuner.add(episode)
                     self._assemblers[i] = EpisodeAssembler(self._critic_state(new_obs, i))
-        super()._store_transition(replay_buffer, buffer_action, new_obs, reward, dones, infos)
+        super()._store_delivered(replay_buffer, buffer_action, new_obs, reward, dones, infos)
 
     def train(self, gradient_steps: int, batch_size: int = 64) -> None:
         super().train(gradient_steps, batch_size)
