@@ -63,16 +63,9 @@ from sb3_dfbt.evaluation.methods import NEEDS_BELIEF  # noqa: E402
 from sb3_dfbt.io import write_text_atomic  # noqa: E402
 
 RESULTS = HERE / "results"
-#: The compared methods (the table needs all of them); R_sac comes from "SAC (no delay)".
-METHODS = [
-    "DFBT-SAC (forecast)",
-    "DFBT-SAC (acted)",
-    "DFBT-SAC(1)",
-    "A-SAC",
-    "BPQL",
-    "SAC on recursive belief",
-    "SAC on DFBT belief",
-]
+#: The compared methods (the table needs all of them): every method of sb3_dfbt.evaluation.methods but
+#: "DFBT-SAC" (the class default, which is one of the two explicit actor inputs) and "SAC (no delay)" (R_sac).
+METHODS = [m for m in ALL_METHODS if m not in ("DFBT-SAC", "SAC (no delay)")]
 CHOICES = [m for m in ALL_METHODS if m != "SAC (no delay)"]
 #: Measured side by side: started together for each (delay, seed).
 PAIR = ("DFBT-SAC (forecast)", "A-SAC")
