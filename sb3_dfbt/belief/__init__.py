@@ -8,7 +8,7 @@ from sb3_dfbt.belief.base import BeliefModel
 from sb3_dfbt.belief.checkpoint import load_belief, save_belief
 from sb3_dfbt.belief.dfbt import DFBT, PAPER_CONFIG
 from sb3_dfbt.belief.recursive import AutoregressiveTransformer, RecurrentBelief, RecursiveMLP
-from sb3_dfbt.belief.train import TrainResult, make_belief, train_belief
+from sb3_dfbt.belief.train import TrainResult, belief_class, make_belief, train_belief
 
 __all__ = [
     "DFBT",
@@ -18,6 +18,7 @@ __all__ = [
     "RecurrentBelief",
     "RecursiveMLP",
     "TrainResult",
+    "belief_class",
     "load_belief",
     "make_belief",
     "save_belief",

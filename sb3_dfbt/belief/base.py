@@ -8,19 +8,85 @@ buffers so that they travel with the weights in every checkpoint.
 
 from __future__ import annotations
 
+import math
+import numbers
 import os
+from collections.abc import Mapping
+from dataclasses import dataclass
 from typing import Any, ClassVar
 
+import numpy as np
 import torch
 from torch import nn
 
 from sb3_dfbt.data.windows import NormStats
 
+#: Largest obs_dim, act_dim and horizon a belief may have: a bound that no real env reaches, so a
+#: forged checkpoint or a typo is refused before anything is allocated.
+MAX_DIM = 100_000
+
+
+@dataclass(frozen=True)
+class ConfigKey:
+    """One config entry of a belief model: its default, the values it accepts and what it means.
+
+    The type is the default's (``bool``, ``int``, ``float`` or ``str``); ints and floats have an
+    inclusive range, strings a set of ``choices``. Checking every value against this before a
+    model is built is what keeps a forged checkpoint config from allocating anything.
+    """
+
+    default: Any
+    doc: str
+    low: float | None = None
+    high: float | None = None
+    choices: tuple[str, ...] = ()
+
+    def check(self, owner: str, name: str, value: Any) -> Any:
+        kind = type(self.default)
+        where = f"{owner} config {name}={value!r}"
+        if kind is bool:
+            if not isinstance(value, (bool, np.bool_)):
+                raise ValueError(f"{where} must be true or false")
+            return bool(value)
+        if kind is str:
+            if value not in self.choices:
+                raise ValueError(f"{where} must be one of {list(self.choices)}")
+            return value
+        is_int = isinstance(value, numbers.Integral) and not isinstance(value, (bool, np.bool_))
+        if kind is int and not is_int:
+            raise ValueError(f"{where} must be an int (got {type(value).__name__})")
+        if kind is float:
+            if not (is_int or isinstance(value, numbers.Real)) or isinstance(value, (bool, np.bool_)):
+                raise ValueError(f"{where} must be a number (got {type(value).__name__})")
+            if not math.isfinite(value):
+                raise ValueError(f"{where} must be finite")
+        if (self.low is not None and value < self.low) or (self.high is not None and value > self.high):
+            raise ValueError(f"{where} must be in [{self.low}, {self.high}]")
+        return kind(value)
+
+
+def check_config(cls: type[BeliefModel], config: Mapping[str, Any]) -> dict[str, Any]:
+    """``config`` completed with ``cls``'s defaults, every value checked against its :class:`ConfigKey`."""
+    name = cls.__name__
+    if not isinstance(config, Mapping):
+        raise ValueError(f"{name} config must be a mapping of names to values, got {type(config).__name__}")
+    unknown = sorted(set(config) - set(cls.config_spec))
+    if unknown:
+        raise TypeError(f"{name} got unknown config {unknown}; it accepts {sorted(cls.config_spec)}")
+    return {key: spec.check(name, key, config.get(key, spec.default)) for key, spec in cls.config_spec.items()}
+
+
+def check_dims(owner: str, **dims: Any) -> None:
+    for name, value in dims.items():
+        if not isinstance(value, numbers.Integral) or isinstance(value, (bool, np.bool_)) or not 1 <= value <= MAX_DIM:
+            raise ValueError(f"{owner}: {name}={value!r} must be an int in 1..{MAX_DIM}")
+
 
 class BeliefModel(nn.Module):
     """Base class: ``Model(obs_dim, act_dim, horizon, **config)`` and ``forecast(...)``."""
 
-    default_config: ClassVar[dict[str, Any]] = {}
+    #: Every config key the model accepts (default, range, meaning); see :class:`ConfigKey`.
+    config_spec: ClassVar[dict[str, ConfigKey]] = {}
     #: Window length the model trains on; None means its full horizon.
     train_length: ClassVar[int | None] = None
     #: Train on windows of random length (constant tokens per batch) rather than full ones.
@@ -30,16 +96,9 @@ class BeliefModel(nn.Module):
 
     def __init__(self, obs_dim: int, act_dim: int, horizon: int, **config: Any):
         super().__init__()
-        unknown = sorted(set(config) - set(self.default_config))
-        if unknown:
-            raise TypeError(
-                f"{type(self).__name__} got unknown config {unknown}; it accepts {sorted(self.default_config)}"
-            )
-        for name, value in (("obs_dim", obs_dim), ("act_dim", act_dim), ("horizon", horizon)):
-            if not isinstance(value, int) or isinstance(value, bool) or value < 1:
-                raise ValueError(f"{name}={value!r} must be an int >= 1")
-        self.obs_dim, self.act_dim, self.horizon = obs_dim, act_dim, horizon
-        self.config: dict[str, Any] = {**self.default_config, **config}
+        check_dims(type(self).__name__, obs_dim=obs_dim, act_dim=act_dim, horizon=horizon)
+        self.config: dict[str, Any] = check_config(type(self), config)
+        self.obs_dim, self.act_dim, self.horizon = int(obs_dim), int(act_dim), int(horizon)
         self.register_buffer("obs_mean", torch.zeros(obs_dim))
         self.register_buffer("obs_std", torch.ones(obs_dim))
         self.register_buffer("act_mean", torch.zeros(act_dim))
@@ -48,9 +107,23 @@ class BeliefModel(nn.Module):
         self.register_buffer("rew_std", torch.ones(()))
 
     # -- normalisation ------------------------------------------------------------------------
+    @classmethod
+    def default_config(cls) -> dict[str, Any]:
+        return {key: spec.default for key, spec in cls.config_spec.items()}
+
     def set_normalization(self, stats: NormStats) -> None:
+        """Use ``stats`` (finite means, finite stds > 0) to standardise inputs and outputs."""
         for name in ("obs_mean", "obs_std", "act_mean", "act_std", "rew_mean", "rew_std"):
-            getattr(self, name).copy_(torch.as_tensor(getattr(stats, name), dtype=torch.float32))
+            value = torch.as_tensor(getattr(stats, name), dtype=torch.float32)
+            buffer = getattr(self, name)
+            if value.shape != buffer.shape:
+                raise ValueError(f"normalisation {name} has shape {tuple(value.shape)}; this belief needs {tuple(buffer.shape)}")
+            if not torch.isfinite(value).all() or (name.endswith("_std") and (value <= 0).any()):
+                raise ValueError(
+                    f"normalisation {name} is not finite{' and > 0' if name.endswith('_std') else ''}: {value.tolist()}; "
+                    "the data it was computed from holds NaN/inf (check the dataset)"
+                )
+            buffer.copy_(value)
 
     def normalize_inputs(
         self, observation: torch.Tensor, actions: torch.Tensor, rewards: torch.Tensor

@@ -8,13 +8,13 @@ from __future__ import annotations
 
 import os
 import pickle
-import tempfile
 from pathlib import Path
 from typing import Any
 
 import torch
 
-from sb3_dfbt.belief.base import BeliefModel
+from sb3_dfbt.belief.base import BeliefModel, check_config, check_dims
+from sb3_dfbt.io import remove_stale_temporaries, replace_atomic, temp_path
 
 FORMAT = "sb3-dfbt-belief"
 FORMAT_VERSION = 1
@@ -39,6 +39,8 @@ def save_belief(model: BeliefModel, path: str | os.PathLike, metadata: dict[str,
     if name not in belief_classes():
         raise TypeError(f"{name} is not a registered belief model ({sorted(belief_classes())})")
     path = Path(path)
+    state = {k: v.detach().cpu().clone() for k, v in model.state_dict().items()}
+    _check_finite(state, f"{name} (not saved to {path})")
     path.parent.mkdir(parents=True, exist_ok=True)
     payload = {
         "format": FORMAT,
@@ -48,19 +50,18 @@ def save_belief(model: BeliefModel, path: str | os.PathLike, metadata: dict[str,
         "act_dim": model.act_dim,
         "horizon": model.horizon,
         "config": dict(model.config),
-        "state_dict": {k: v.detach().cpu().clone() for k, v in model.state_dict().items()},
+        "state_dict": state,
         "versions": _versions(),
         "metadata": dict(metadata or {}),
     }
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    remove_stale_temporaries(path)
+    tmp = temp_path(path)
     try:
-        with os.fdopen(fd, "wb") as f:
+        with open(tmp, "wb") as f:
             torch.save(payload, f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
+        replace_atomic(tmp, path)
     except BaseException:
-        Path(tmp).unlink(missing_ok=True)
+        tmp.unlink(missing_ok=True)
         raise
     return path
 
@@ -84,12 +85,68 @@ def read_checkpoint(path: str | os.PathLike) -> dict[str, Any]:
         raise ValueError(f"{path}: not a sb3-dfbt belief checkpoint ({type(exc).__name__}: {exc})") from None
     if not isinstance(payload, dict) or payload.get("format") != FORMAT:
         raise ValueError(f"{path}: not a sb3-dfbt belief checkpoint (no '{FORMAT}' format marker)")
-    if payload.get("format_version", 0) > FORMAT_VERSION:
-        raise ValueError(
-            f"{path}: checkpoint format {payload['format_version']} is newer than this sb3-dfbt reads "
-            f"({FORMAT_VERSION}); upgrade sb3-dfbt"
-        )
+    version = payload.get("format_version")
+    if not isinstance(version, int) or isinstance(version, bool) or version < 1:
+        raise ValueError(f"{path}: format_version={version!r} is not a checkpoint format version (an int >= 1)")
+    if version > FORMAT_VERSION:
+        raise ValueError(f"{path}: checkpoint format {version} is newer than this sb3-dfbt reads ({FORMAT_VERSION}); upgrade sb3-dfbt")
+    expected = {"model": str, "obs_dim": int, "act_dim": int, "horizon": int, "config": dict, "state_dict": dict}
+    for key, kind in expected.items():
+        if key not in payload:
+            raise ValueError(f"{path}: not a complete belief checkpoint (no {key!r}); pretrain it again")
+        if not isinstance(payload[key], kind) or isinstance(payload[key], bool):
+            raise ValueError(f"{path}: {key} must be a {kind.__name__}, got {type(payload[key]).__name__}")
+    if not isinstance(payload.get("metadata", {}), dict):
+        raise ValueError(f"{path}: metadata must be a dict, got {type(payload['metadata']).__name__}")
+    bad = [k for k, v in payload["state_dict"].items() if not isinstance(k, str) or not isinstance(v, torch.Tensor)]
+    if bad:
+        raise ValueError(f"{path}: state_dict must map names to tensors; {bad[:3]} do not")
     return payload
+
+
+def _check_finite(state: dict[str, torch.Tensor], where: str) -> None:
+    """Refuse NaN/inf weights and standard deviations that are not > 0: they would forecast NaN."""
+    for key, tensor in state.items():
+        if tensor.is_floating_point() and not torch.isfinite(tensor).all():
+            raise ValueError(f"{where}: tensor {key!r} holds NaN or inf; retrain the belief on finite data")
+        if key.endswith("_std") and (tensor <= 0).any():
+            raise ValueError(f"{where}: normalisation {key!r} must be > 0, got {tensor.tolist()}")
+
+
+def belief_skeleton(where: str, name: Any, obs_dim: Any, act_dim: Any, horizon: Any, config: Any) -> BeliefModel:
+    """The belief these (untrusted) values describe, built on torch's ``meta`` device: shapes, no memory.
+
+    Every value is checked for type and range first, so nothing is allocated for a forged
+    config; a bad one is a ``ValueError`` that starts with ``where`` (the file it came from).
+    """
+    classes = belief_classes()
+    if name not in classes:
+        raise ValueError(f"{where}: unknown belief model {name!r}; this sb3-dfbt knows {sorted(classes)}")
+    cls = classes[name]
+    try:
+        check_dims(name, obs_dim=obs_dim, act_dim=act_dim, horizon=horizon)
+        config = check_config(cls, config)
+        with torch.device("meta"):
+            return cls(obs_dim, act_dim, horizon, **config)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"{where}: the stored belief config is not valid: {exc}") from None
+
+
+def _checked_skeleton(path: Path, payload: dict[str, Any]) -> tuple[type[BeliefModel], dict[str, Any]]:
+    """The class and config to rebuild, checked against the weights without allocating any."""
+    name = payload["model"]
+    skeleton = belief_skeleton(str(path), name, payload["obs_dim"], payload["act_dim"], payload["horizon"], payload["config"])
+    expected = {k: tuple(v.shape) for k, v in skeleton.state_dict().items()}
+    stored = {k: tuple(v.shape) for k, v in payload["state_dict"].items()}
+    if expected != stored:
+        missing, extra = sorted(set(expected) - set(stored)), sorted(set(stored) - set(expected))
+        wrong = [f"{k}: {stored[k]} vs {expected[k]}" for k in expected if k in stored and stored[k] != expected[k]]
+        raise ValueError(
+            f"{path}: weights do not match the {name} config stored with them "
+            f"(missing {missing[:3]}, unexpected {extra[:3]}, wrong shapes {wrong[:3]})"
+        )
+    _check_finite(payload["state_dict"], str(path))
+    return type(skeleton), dict(skeleton.config)
 
 
 def load_belief(
@@ -106,10 +163,7 @@ def load_belief(
     ``ValueError`` that names the file and both values.
     """
     payload = read_checkpoint(path)
-    classes = belief_classes()
-    name = payload.get("model")
-    if name not in classes:
-        raise ValueError(f"{path}: unknown belief model {name!r}; this sb3-dfbt knows {sorted(classes)}")
+    cls, config = _checked_skeleton(Path(path), payload)
     for key, expected in (("obs_dim", obs_dim), ("act_dim", act_dim)):
         if expected is not None and payload[key] != expected:
             raise ValueError(f"{path}: belief has {key}={payload[key]} but the env has {key}={expected}; pretrain one for this env")
@@ -118,10 +172,7 @@ def load_belief(
             f"{path}: belief horizon {payload['horizon']} is shorter than the env's max delay {min_horizon}; "
             f"pretrain with --horizon {min_horizon} or more"
         )
-    model = classes[name](payload["obs_dim"], payload["act_dim"], payload["horizon"], **payload["config"])
-    try:
-        model.load_state_dict(payload["state_dict"])
-    except RuntimeError as exc:
-        raise ValueError(f"{path}: weights do not match the {name} config stored with them: {exc}") from None
+    model = cls(payload["obs_dim"], payload["act_dim"], payload["horizon"], **config)
+    model.load_state_dict(payload["state_dict"])
     model.checkpoint_metadata = payload.get("metadata", {})
     return model.to(device).eval()

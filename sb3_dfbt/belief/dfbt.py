@@ -14,7 +14,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from sb3_dfbt.belief.base import BeliefModel
+from sb3_dfbt.belief.base import BeliefModel, ConfigKey
 from sb3_dfbt.belief.layers import CausalBlock, masked_mean
 
 #: The paper's size (Wu et al., appendix): pass as ``DFBT(obs_dim, act_dim, horizon, **PAPER_CONFIG)``.
@@ -22,22 +22,36 @@ PAPER_CONFIG: dict[str, Any] = dict(d_model=256, n_layers=10, n_heads=4, dropout
 
 
 class DFBT(BeliefModel):
-    # CPU-sized defaults, chosen by a calibration on HalfCheetah-v5 (see benchmarks/README.md).
-    default_config = dict(
-        d_model=64,
-        n_layers=2,
-        n_heads=4,
-        ff_mult=4,
-        dropout=0.0,
-        use_rewards=True,
-        head="mse",  # "mse" or "gaussian" (the paper's likelihood form)
-        predict_delta=True,  # forecast s_{k+i+1} - s_k: the change, not the state
+    """DFBT(obs_dim, act_dim, horizon, **config): forecasts every ŝ_{k+1..k+L} of a window in one pass.
+
+    Config keys (see :attr:`config_spec` for ranges): ``d_model``, ``n_layers``, ``n_heads``,
+    ``ff_mult``, ``dropout``, ``use_rewards``, ``head``, ``predict_delta``, ``action_kernel``,
+    ``state_hidden``. The defaults are CPU-sized (a calibration on HalfCheetah-v5, see
+    benchmarks/README.md); :data:`PAPER_CONFIG` is the paper's size.
+
+    Example:
+        >>> import torch
+        >>> from sb3_dfbt.belief import DFBT
+        >>> belief = DFBT(obs_dim=3, act_dim=1, horizon=8, d_model=16, n_layers=1)
+        >>> s, a, r, m = torch.zeros(2, 3), torch.zeros(2, 5, 1), torch.zeros(2, 5), torch.ones(2, 5)
+        >>> belief.forecast(s, a, r, m).shape  # ŝ_{k+1}, ..., ŝ_{k+5} for both windows
+        torch.Size([2, 5, 3])
+    """
+
+    config_spec = {
+        "d_model": ConfigKey(64, "width of every token and layer", 1, 8192),
+        "n_layers": ConfigKey(2, "causal transformer blocks", 1, 64),
+        "n_heads": ConfigKey(4, "attention heads (must divide d_model)", 1, 256),
+        "ff_mult": ConfigKey(4, "feed-forward width as a multiple of d_model", 1, 16),
+        "dropout": ConfigKey(0.0, "attention, residual and hidden dropout", 0.0, 0.9),
+        "use_rewards": ConfigKey(True, "tokens carry the window's rewards as well as its actions"),
+        "head": ConfigKey("mse", "'mse', or 'gaussian' (the paper's likelihood form)", choices=("mse", "gaussian")),
+        "predict_delta": ConfigKey(True, "forecast the change s_{k+i+1} - s_k, not the state"),
         # Token i also sees the action_kernel - 1 actions (and rewards) before a_{k+i}, through a
         # causal convolution: local dynamics come for free and attention is left the long range.
-        action_kernel=16,
-        # Width of a hidden layer that encodes s_k before it joins every token (0: linear).
-        state_hidden=0,
-    )
+        "action_kernel": ConfigKey(16, "causal convolution length over the window's actions", 1, 1024),
+        "state_hidden": ConfigKey(0, "hidden width of the s_k encoder (0: one linear layer)", 0, 8192),
+    }
 
     # Every prefix of a causal window is a training example; random lengths give the short
     # horizons many more of them for the same compute.
@@ -47,14 +61,10 @@ class DFBT(BeliefModel):
     def __init__(self, obs_dim: int, act_dim: int, horizon: int, **config: Any):
         super().__init__(obs_dim, act_dim, horizon, **config)
         c = self.config
-        if c["head"] not in ("mse", "gaussian"):
-            raise ValueError(f"head={c['head']!r}: use 'mse' or 'gaussian'")
         d = c["d_model"]
         h = int(c["state_hidden"])
         self.state_in = nn.Linear(obs_dim, d) if h == 0 else nn.Sequential(nn.Linear(obs_dim, h), nn.GELU(), nn.Linear(h, d))
         self.kernel = int(c["action_kernel"])
-        if self.kernel < 1:
-            raise ValueError(f"action_kernel={self.kernel} must be >= 1")
         self.window_in = nn.Conv1d(act_dim + int(c["use_rewards"]), d, self.kernel, bias=False)
         self.position = nn.Parameter(torch.randn(horizon, d) * 0.02)
         self.drop = nn.Dropout(c["dropout"])

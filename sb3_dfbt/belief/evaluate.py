@@ -48,6 +48,10 @@ def horizon_errors(
     mean over dims), ``l1_norm`` (each dim divided by ``norm_std``, the dataset's state std),
     ``l1_norm[<group>]`` per group, and ``n`` (windows that reach that far in their episode).
     """
+    if not horizons or min(horizons) < 1:
+        raise ValueError(f"horizons={list(horizons)} must be a non-empty list of ints >= 1")
+    if n_windows < 1:
+        raise ValueError(f"n_windows={n_windows} must be >= 1: an error over no windows would read as 0")
     H = max(horizons)
     if H > data.horizon or (model is not None and H > model.horizon):
         raise ValueError(f"horizon {H} exceeds the data's ({data.horizon}) or the model's window")
@@ -188,6 +192,8 @@ def evaluate_checkpoints(
     from sb3_dfbt.data import NormStats, WindowDataset, load_episodes
 
     models = [load_belief(p) for p in checkpoints]
+    if not horizons or max(horizons) > max(m.horizon for m in models):
+        raise ValueError(f"horizons {list(horizons)} exceed every checkpoint's horizon (the longest is {max(m.horizon for m in models)})")
     meta = models[0].checkpoint_metadata
     dataset = dataset or meta.get("dataset")
     if dataset is None:

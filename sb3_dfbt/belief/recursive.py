@@ -21,12 +21,25 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from sb3_dfbt.belief.base import BeliefModel
+from sb3_dfbt.belief.base import BeliefModel, ConfigKey
 from sb3_dfbt.belief.layers import CausalBlock, masked_mean, mlp
 
 
 class RecursiveMLP(BeliefModel):
-    default_config = dict(hidden=256, n_layers=3)
+    """DATS-like one-step MLP, ŝ_{j+1} = ŝ_j + f(ŝ_j, a_j), rolled out over the window.
+
+    Example:
+        >>> import torch
+        >>> from sb3_dfbt.belief import RecursiveMLP
+        >>> belief = RecursiveMLP(obs_dim=3, act_dim=1, horizon=8, hidden=32)
+        >>> belief.forecast(torch.zeros(1, 3), torch.zeros(1, 4, 1), torch.zeros(1, 4), torch.ones(1, 4)).shape
+        torch.Size([1, 4, 3])
+    """
+
+    config_spec = {
+        "hidden": ConfigKey(256, "width of each hidden layer", 1, 8192),
+        "n_layers": ConfigKey(3, "hidden layers", 1, 64),
+    }
     train_length = 8  # one-step training: a window is just several transitions in a row
 
     def __init__(self, obs_dim: int, act_dim: int, horizon: int, **config: Any):
@@ -54,7 +67,23 @@ class RecursiveMLP(BeliefModel):
 
 
 class RecurrentBelief(BeliefModel):
-    default_config = dict(deter=128, stoch=16, hidden=128, kl_scale=1.0, free_nats=0.1)
+    """D-Dreamer-like recurrent state-space model, rolled out open loop with its prior.
+
+    Example:
+        >>> import torch
+        >>> from sb3_dfbt.belief import RecurrentBelief
+        >>> belief = RecurrentBelief(obs_dim=3, act_dim=1, horizon=8, deter=16, stoch=4, hidden=16)
+        >>> belief.forecast(torch.zeros(1, 3), torch.zeros(1, 4, 1), torch.zeros(1, 4), torch.ones(1, 4)).shape
+        torch.Size([1, 4, 3])
+    """
+
+    config_spec = {
+        "deter": ConfigKey(128, "deterministic (GRU) state size", 1, 8192),
+        "stoch": ConfigKey(16, "stochastic latent size", 1, 8192),
+        "hidden": ConfigKey(128, "width of the MLPs around the GRU", 1, 8192),
+        "kl_scale": ConfigKey(1.0, "weight of the posterior-prior KL in the loss", 0.0, 1e3),
+        "free_nats": ConfigKey(0.1, "KL below this is not penalised", 0.0, 1e3),
+    }
     train_length = 32  # Dreamer trains on sequences of tens of steps
 
     def __init__(self, obs_dim: int, act_dim: int, horizon: int, **config: Any):
@@ -113,8 +142,25 @@ class RecurrentBelief(BeliefModel):
 
 
 class AutoregressiveTransformer(BeliefModel):
-    # The same size and learning rate as DFBT's defaults, so the two transformers compare fairly.
-    default_config = dict(d_model=64, n_layers=2, n_heads=4, ff_mult=4, dropout=0.0)
+    """D-SAC-like causal transformer over (s_j, a_j) tokens, rolled out on its own predictions.
+
+    The same size and learning rate as DFBT's defaults, so the two transformers compare fairly.
+
+    Example:
+        >>> import torch
+        >>> from sb3_dfbt.belief import AutoregressiveTransformer
+        >>> belief = AutoregressiveTransformer(obs_dim=3, act_dim=1, horizon=8, d_model=16, n_layers=1)
+        >>> belief.forecast(torch.zeros(1, 3), torch.zeros(1, 4, 1), torch.zeros(1, 4), torch.ones(1, 4)).shape
+        torch.Size([1, 4, 3])
+    """
+
+    config_spec = {
+        "d_model": ConfigKey(64, "width of every token and layer", 1, 8192),
+        "n_layers": ConfigKey(2, "causal transformer blocks", 1, 64),
+        "n_heads": ConfigKey(4, "attention heads (must divide d_model)", 1, 256),
+        "ff_mult": ConfigKey(4, "feed-forward width as a multiple of d_model", 1, 16),
+        "dropout": ConfigKey(0.0, "attention, residual and hidden dropout", 0.0, 0.9),
+    }
     default_lr = 2e-3
 
     def __init__(self, obs_dim: int, act_dim: int, horizon: int, **config: Any):

@@ -6,9 +6,11 @@ from __future__ import annotations
 
 import copy
 import math
+import numbers
 import os
 import time
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -16,6 +18,7 @@ import torch
 
 from sb3_dfbt.belief.base import BeliefModel
 from sb3_dfbt.data.windows import NormStats, WindowDataset
+from sb3_dfbt.io import remove_stale_temporaries, temp_path
 
 #: Names accepted by ``make_belief`` and ``sb3-dfbt pretrain --model``.
 MODEL_NAMES = {
@@ -26,20 +29,45 @@ MODEL_NAMES = {
 }
 
 
-def make_belief(
-    name: str, obs_dim: int, act_dim: int, horizon: int, stats: NormStats | None = None, **config: Any
-) -> BeliefModel:
-    """Build a belief by short name (``dfbt``, ``mlp``, ``rnn``, ``ar``) or class name."""
+def belief_class(name: str) -> type[BeliefModel]:
+    """The belief class for a short name (``dfbt``, ``mlp``, ``rnn``, ``ar``) or a class name."""
     from sb3_dfbt.belief.checkpoint import belief_classes
 
     classes = belief_classes()
     cls_name = MODEL_NAMES.get(name, name)
     if cls_name not in classes:
         raise ValueError(f"unknown belief {name!r}; choose one of {sorted(MODEL_NAMES)} or {sorted(classes)}")
-    model = classes[cls_name](obs_dim, act_dim, horizon, **config)
+    return classes[cls_name]
+
+
+def make_belief(
+    name: str, obs_dim: int, act_dim: int, horizon: int, stats: NormStats | None = None, **config: Any
+) -> BeliefModel:
+    """Build a belief by short name (``dfbt``, ``mlp``, ``rnn``, ``ar``) or class name."""
+    model = belief_class(name)(obs_dim, act_dim, horizon, **config)
     if stats is not None:
         model.set_normalization(stats)
     return model
+
+
+def _is_int(value: Any) -> bool:
+    return isinstance(value, numbers.Integral) and not isinstance(value, bool)
+
+
+def check_budget(max_updates: Any, time_budget_s: Any, batch_size: Any = 64, lr: Any = 1e-3) -> None:
+    """Refuse a training budget that could not run as asked, before any work (see ``train_belief``)."""
+    if max_updates is None and time_budget_s is None:
+        raise ValueError("give max_updates, time_budget_s or both")
+    if max_updates is not None and (not _is_int(max_updates) or max_updates < 1):
+        raise ValueError(f"max_updates={max_updates!r} must be an int >= 1 (or None with a time budget)")
+    if time_budget_s is not None and (
+        isinstance(time_budget_s, bool) or not isinstance(time_budget_s, numbers.Real) or not 0 < time_budget_s < math.inf
+    ):
+        raise ValueError(f"time_budget_s={time_budget_s!r} must be a number of seconds > 0 (or None with max_updates)")
+    if not _is_int(batch_size) or batch_size < 1:
+        raise ValueError(f"batch_size={batch_size!r} must be an int >= 1")
+    if isinstance(lr, bool) or not isinstance(lr, numbers.Real) or not 0 < lr < math.inf:
+        raise ValueError(f"lr={lr!r} must be a number > 0")
 
 
 def to_tensors(batch: dict[str, np.ndarray], device: torch.device | str = "cpu") -> dict[str, torch.Tensor]:
@@ -104,13 +132,23 @@ def train_belief(
 
     The time budget counts training only: validation pauses the clock, so a model whose
     forecasts are slow to evaluate is not charged for it. The best weights on validation
-    (forecast MSE over the full horizon) are kept, loaded back at the end and, with
-    ``checkpoint_path``, written there each time they improve.
+    (forecast MSE over the full horizon) are kept and loaded back at the end. With
+    ``checkpoint_path`` they are also written, each time they improve, to a hidden file beside
+    it, which replaces ``checkpoint_path`` in one rename only when the run finishes: a run
+    that is killed or fails leaves the previous checkpoint as it was.
     """
     lr = model.default_lr if lr is None else lr
     random_lengths = model.random_lengths if random_lengths is None else random_lengths
-    if max_updates is None and time_budget_s is None:
-        raise ValueError("give max_updates, time_budget_s or both")
+    check_budget(max_updates, time_budget_s, batch_size, lr)
+    for name, value in (("evaluations", evaluations), ("val_windows", val_windows), ("warmup_updates", warmup_updates)):
+        if not _is_int(value) or value < 1:
+            raise ValueError(f"{name}={value!r} must be an int >= 1")
+    target = None if checkpoint_path is None else Path(checkpoint_path)
+    if target is not None:
+        if target.is_dir():
+            raise IsADirectoryError(f"checkpoint_path {target} is a folder; give a file name, e.g. {target / 'belief.pt'}")
+        target.parent.mkdir(parents=True, exist_ok=True)
+        remove_stale_temporaries(target)
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
     if max_updates is not None:
@@ -155,52 +193,67 @@ def train_belief(
 
     result = TrainResult(0, 0.0, None, 0, baseline)
     best_state = None
-    next_eval, updates, train_seconds = 1.0 / evaluations, 0, 0.0
-    model.train()
-    while fraction_done(updates, train_seconds) < 1.0:
-        start = time.perf_counter()
-        frac = fraction_done(updates, train_seconds)
-        # Linear warm-up, then cosine decay over the budget (in updates or in seconds).
-        scale = min(1.0, (updates + 1) / warmup_updates) * 0.5 * (1.0 + math.cos(math.pi * frac))
-        for group in opt.param_groups:
-            group["lr"] = lr * scale
-        L = lengths[rng.choice(len(lengths), p=weights)] if len(lengths) > 1 else length
-        loss = model.loss(to_tensors(train.sample(max(1, batch_size * length // L), rng, L)))
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(model.parameters(), grad_clip)
-        opt.step()
-        loss_value = loss.item()
-        updates += 1
-        elapsed = time.perf_counter() - start
-        train_seconds += elapsed
-        bar.update(1 if time_budget_s is None else max(0.0, min(elapsed, bar.total - bar.n)))  # the last update overshoots
-        if writer is not None and updates % 20 == 0:
-            writer.add_scalar("train/loss", loss_value, updates)
-            writer.add_scalar("train/lr", lr * scale, updates)
-        frac = fraction_done(updates, train_seconds)
-        if val_starts is not None and (frac >= next_eval or frac >= 1.0):
-            next_eval += 1.0 / evaluations
-            val_mse = validation_mse(model, val, val_starts)
-            result.history.append(dict(update=updates, seconds=train_seconds, train_loss=loss_value, val_mse=val_mse))
-            if writer is not None:
-                writer.add_scalar("val/forecast_mse", val_mse, updates)
-            bar.set_postfix(loss=f"{loss_value:.4f}", val=f"{val_mse:.4f}", refresh=False)
-            if result.best_val_mse is None or val_mse < result.best_val_mse:
-                result.best_val_mse, result.best_update = val_mse, updates
-                best_state = copy.deepcopy(model.state_dict())
-                if checkpoint_path is not None:
-                    model.save(checkpoint_path, _metadata(metadata, updates, train_seconds, val_mse, baseline))
-    bar.close()
-    if writer is not None:
-        writer.close()
-    result.updates, result.train_seconds = updates, train_seconds
-    if best_state is not None:
-        model.load_state_dict(best_state)
-    elif checkpoint_path is not None:
-        model.save(checkpoint_path, _metadata(metadata, updates, train_seconds, None, baseline))
-    model.eval()
-    return result
+    running = None if target is None else temp_path(target, "running")
+    try:
+        next_eval, updates, train_seconds = 1.0 / evaluations, 0, 0.0
+        model.train()
+        while fraction_done(updates, train_seconds) < 1.0:
+            start = time.perf_counter()
+            frac = fraction_done(updates, train_seconds)
+            # Linear warm-up, then cosine decay over the budget (in updates or in seconds).
+            scale = min(1.0, (updates + 1) / warmup_updates) * 0.5 * (1.0 + math.cos(math.pi * frac))
+            for group in opt.param_groups:
+                group["lr"] = lr * scale
+            L = lengths[rng.choice(len(lengths), p=weights)] if len(lengths) > 1 else length
+            loss = model.loss(to_tensors(train.sample(max(1, batch_size * length // L), rng, L)))
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(model.parameters(), grad_clip)
+            opt.step()
+            loss_value = loss.item()
+            if not math.isfinite(loss_value):
+                raise FloatingPointError(
+                    f"the {type(model).__name__} training loss became {loss_value} at update {updates + 1}; "
+                    f"lower the learning rate (now {lr}) or check the data for extreme values"
+                    + ("" if target is None else f" ({target} was left as it was)")
+                )
+            updates += 1
+            elapsed = time.perf_counter() - start
+            train_seconds += elapsed
+            bar.update(1 if time_budget_s is None else max(0.0, min(elapsed, bar.total - bar.n)))  # the last update overshoots
+            if writer is not None and updates % 20 == 0:
+                writer.add_scalar("train/loss", loss_value, updates)
+                writer.add_scalar("train/lr", lr * scale, updates)
+            frac = fraction_done(updates, train_seconds)
+            if val_starts is not None and (frac >= next_eval or frac >= 1.0):
+                next_eval += 1.0 / evaluations
+                val_mse = validation_mse(model, val, val_starts)
+                result.history.append(dict(update=updates, seconds=train_seconds, train_loss=loss_value, val_mse=val_mse))
+                if writer is not None:
+                    writer.add_scalar("val/forecast_mse", val_mse, updates)
+                bar.set_postfix(loss=f"{loss_value:.4f}", val=f"{val_mse:.4f}", refresh=False)
+                if result.best_val_mse is None or val_mse < result.best_val_mse:
+                    result.best_val_mse, result.best_update = val_mse, updates
+                    best_state = copy.deepcopy(model.state_dict())
+                    if checkpoint_path is not None:
+                        model.save(running, _metadata(metadata, updates, train_seconds, val_mse, baseline))
+        bar.close()
+        if writer is not None:
+            writer.close()
+        result.updates, result.train_seconds = updates, train_seconds
+        if best_state is not None:
+            model.load_state_dict(best_state)
+        elif running is not None:
+            model.save(running, _metadata(metadata, updates, train_seconds, None, baseline))
+        if running is not None:
+            os.replace(running, target)  # the finished run's best checkpoint, in one rename
+        model.eval()
+        return result
+    except BaseException:
+        if running is not None:
+            running.unlink(missing_ok=True)
+        bar.close()
+        raise
 
 
 def _metadata(extra: dict[str, Any] | None, updates: int, seconds: float, val_mse: float | None, baseline: float | None):

@@ -24,7 +24,7 @@ import torch
 from stable_baselines3.common.vec_env import DummyVecEnv
 
 from sb3_dfbt.belief.base import BeliefModel
-from sb3_dfbt.belief.checkpoint import belief_classes
+from sb3_dfbt.belief.checkpoint import belief_classes, belief_skeleton
 from sb3_dfbt.common.delay_free import DelayFreeCriticSAC, check_delayed_env
 from sb3_dfbt.common.transitions import ACTOR_INPUTS, ActorInput, ForecastRequest, forecast_requests
 from sb3_dfbt.dfbt_sac.finetune import BeliefFinetuner, EpisodeAssembler
@@ -245,8 +245,17 @@ def _belief_spec(belief: BeliefModel) -> dict[str, Any] | None:
     return json.loads(json.dumps(spec))  # as it comes back from the saved agent
 
 
-def _build_belief(spec: dict[str, Any]) -> BeliefModel:
-    cls = belief_classes().get(spec["model"])
-    if cls is None:
-        raise ValueError(f"the agent's belief is a {spec['model']!r}, which this sb3-dfbt does not know ({sorted(belief_classes())})")
-    return cls(spec["obs_dim"], spec["act_dim"], spec["horizon"], **spec["config"]).eval()
+#: The most belief parameters a saved agent may ask for (2 GB of float32): its spec is untrusted data.
+MAX_BELIEF_NUMEL = 500_000_000
+
+
+def _build_belief(spec: Any) -> BeliefModel:
+    """Rebuild the agent's belief from its saved spec, checked before anything is allocated."""
+    where = "the saved agent's belief_spec"
+    if not isinstance(spec, dict) or not {"model", "obs_dim", "act_dim", "horizon", "config"} <= set(spec):
+        raise ValueError(f"{where} must be a dict with model, obs_dim, act_dim, horizon and config; got {spec!r:.200}")
+    skeleton = belief_skeleton(where, spec["model"], spec["obs_dim"], spec["act_dim"], spec["horizon"], spec["config"])
+    numel = sum(t.numel() for t in skeleton.state_dict().values())
+    if numel > MAX_BELIEF_NUMEL:
+        raise ValueError(f"{where} describes a belief of {numel:,} numbers, more than the {MAX_BELIEF_NUMEL:,} allowed")
+    return type(skeleton)(skeleton.obs_dim, skeleton.act_dim, skeleton.horizon, **skeleton.config).eval()
