@@ -1,25 +1,91 @@
-"""Atomic file writes: a temporary file beside the target, then one rename."""
+"""Atomic file writes and the clean-up of what killed writers leave behind.
+
+Every temporary name carries the writing process's id (``.<name>.<pid>.<random>``), so a
+later writer can tell the leftovers of a dead process (removed) from the files another
+live process is still writing (left alone).
+"""
 
 from __future__ import annotations
 
 import os
+import re
+import shutil
+import tempfile
 from pathlib import Path
+
+_LEFTOVER = re.compile(r"^\.(?P<name>.+)\.(?P<pid>\d+)\.[^.]*\.(tmp|running)(\.[^.]+)?$")
+
+
+def pid_alive(pid: int) -> bool:
+    """Whether process ``pid`` exists on this machine (signal 0 probes without signalling)."""
+    if pid == os.getpid():
+        return True
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # it exists, under another user
+        return True
+    return True
+
+
+def temp_path(path: Path, kind: str = "tmp") -> Path:
+    """A fresh hidden sibling of ``path`` for this process (``kind`` is ``tmp`` or ``running``)."""
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.{os.getpid()}.", suffix=f".{kind}{path.suffix}", dir=path.parent)
+    os.close(fd)
+    return Path(tmp)
+
+
+def remove_stale_temporaries(path: Path) -> list[Path]:
+    """Delete the temporary siblings of ``path`` left by processes that no longer run; returns them."""
+    removed = []
+    if not path.parent.is_dir():
+        return removed
+    for other in path.parent.glob(f".{path.name}.*"):
+        match = _LEFTOVER.match(other.name)
+        if match and match["name"] == path.name and not pid_alive(int(match["pid"])):
+            if other.is_dir():
+                shutil.rmtree(other, ignore_errors=True)
+            else:
+                other.unlink(missing_ok=True)
+            removed.append(other)
+    return removed
+
+
+def replace_atomic(tmp: Path, path: Path) -> Path:
+    """Flush ``tmp`` to disk and rename it over ``path`` (one step: readers see old or new, never half)."""
+    with open(tmp, "rb+") as f:
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+    return path
+
+
+def write_bytes_atomic(path: str | os.PathLike, data: bytes) -> Path:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    remove_stale_temporaries(path)
+    tmp = temp_path(path)
+    try:
+        tmp.write_bytes(data)
+        return replace_atomic(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
 
 
 def write_text_atomic(path: str | os.PathLike, text: str) -> Path:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
-    return path
+    return write_bytes_atomic(path, text.encode())
 
 
 def save_figure_atomic(fig, path: str | os.PathLike, dpi: int = 120) -> Path:
     """Save a matplotlib figure; the temporary name keeps the suffix so the format is right."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.stem}.tmp{path.suffix}")
-    fig.savefig(tmp, dpi=dpi)
-    os.replace(tmp, path)
-    return path
+    remove_stale_temporaries(path)
+    tmp = temp_path(path)
+    try:
+        fig.savefig(tmp, dpi=dpi)
+        return replace_atomic(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise

@@ -9,8 +9,20 @@ from sb3_dfbt.data.collect import (
     train_sac_and_record,
 )
 from sb3_dfbt.data.episodes import Episode, split_episodes, split_train_val_test
-from sb3_dfbt.data.minari_io import datasets_root, load_episodes, write_minari_dataset
+from sb3_dfbt.data.minari_io import (
+    check_dataset_absent,
+    check_dataset_id,
+    check_finite_episodes,
+    datasets_root,
+    load_episodes,
+    write_minari_dataset,
+)
 from sb3_dfbt.data.windows import NormStats, WindowDataset
+
+
+def dataset_name(env_id: str, kind: str) -> str:
+    """The id ``sb3-dfbt collect`` gives a dataset: ``sb3-dfbt/<task>-<kind>-v0``."""
+    return f"sb3-dfbt/{env_id.split('-')[0].lower()}-{kind}-v0"
 
 __all__ = [
     "Episode",
@@ -18,9 +30,13 @@ __all__ = [
     "MixedDataset",
     "NormStats",
     "WindowDataset",
+    "check_dataset_absent",
+    "check_dataset_id",
+    "check_finite_episodes",
     "collect_mixed",
     "collect_policy",
     "collect_random",
+    "dataset_name",
     "datasets_root",
     "load_episodes",
     "split_episodes",

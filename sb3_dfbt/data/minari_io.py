@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import re
 import shutil
 import tempfile
 import warnings
@@ -11,6 +12,61 @@ from pathlib import Path
 import numpy as np
 
 from sb3_dfbt.data.episodes import Episode
+from sb3_dfbt.io import pid_alive
+
+_ID_PART = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]*$")
+#: Folders a write builds in, under the datasets root: ``.sb3-dfbt-<pid>-<random>`` (the new
+#: dataset) and ``.sb3-dfbt-old-<pid>-<random>`` (the one it replaces, during the swap).
+_WORK_DIR = re.compile(r"^\.sb3-dfbt-(?P<old>old-)?(?P<pid>\d+)-")
+
+
+def check_dataset_id(dataset_id: str) -> str:
+    """Refuse an id that could name a place outside the datasets root (``..``, ``/`` at the start, ``\\``).
+
+    A Minari id is ``[namespace/]name-vN``; each part starts with a letter or digit and holds
+    only letters, digits, ``_``, ``.`` and ``-``.
+    """
+    parts = dataset_id.split("/") if isinstance(dataset_id, str) else []
+    if not parts or any(p in ("", ".", "..") or not _ID_PART.match(p) for p in parts):
+        raise ValueError(
+            f"dataset id {dataset_id!r} is not a Minari id like 'sb3-dfbt/pendulum-mixed-v0': parts separated by '/', "
+            "each made of letters, digits, '_', '.' and '-', with no '..' and no leading '/'"
+        )
+    return dataset_id
+
+
+def check_finite_episodes(episodes: list[Episode], where: str) -> None:
+    """Refuse NaN/inf anywhere in ``episodes``; the error names the episode, the step and the field."""
+    for e, ep in enumerate(episodes):
+        for field in ("observations", "actions", "rewards"):
+            values = np.asarray(getattr(ep, field))
+            if values.dtype.kind == "f" and not np.isfinite(values).all():
+                step = int(np.argwhere(~np.isfinite(values.reshape(len(values), -1)))[0, 0])
+                raise ValueError(
+                    f"{where}: episode {e} has a non-finite value in {field} at step {step} ({values[step]!r}); "
+                    "drop or repair that episode (NaN/inf would turn the normalisation and every weight into NaN)"
+                )
+
+
+def recover_interrupted_writes(root: Path) -> None:
+    """Finish what killed writers left under ``root``: put back a replaced dataset, drop half-built ones.
+
+    A write whose process died between moving the old dataset aside and moving the new one in
+    would leave its id missing; the old one is then moved back, so an id is never lost.
+    """
+    if not root.is_dir():
+        return
+    for work in root.glob(".sb3-dfbt-*"):
+        match = _WORK_DIR.match(work.name)
+        if not match or not work.is_dir() or pid_alive(int(match["pid"])):
+            continue
+        id_file, old = work / "dataset_id", work / "old"
+        if match["old"] and id_file.is_file() and old.is_dir():
+            dest = root / check_dataset_id(id_file.read_text().strip())
+            if not dest.exists():
+                dest.parent.mkdir(parents=True, exist_ok=True)
+                os.replace(old, dest)
+        shutil.rmtree(work, ignore_errors=True)
 
 
 def datasets_root(root: str | os.PathLike | None = None) -> Path:
@@ -41,12 +97,14 @@ def write_minari_dataset(
     import minari
     from minari.data_collector import EpisodeBuffer
 
+    check_dataset_id(dataset_id)
     if not episodes:
         raise ValueError(f"no episodes to write for {dataset_id!r}")
+    check_finite_episodes(episodes, f"dataset {dataset_id!r} (not written)")
     root_path = datasets_root(root)
+    recover_interrupted_writes(root_path)
     dest = root_path / dataset_id
-    if dest.exists() and not overwrite:
-        raise FileExistsError(f"dataset {dataset_id!r} already exists at {dest}; pass overwrite=True (--overwrite) to replace it")
+    check_dataset_absent(dataset_id, root_path, overwrite)
     root_path.mkdir(parents=True, exist_ok=True)
     buffers = [
         EpisodeBuffer(
@@ -59,7 +117,7 @@ def write_minari_dataset(
         )
         for i, ep in enumerate(episodes)
     ]
-    tmp_root = Path(tempfile.mkdtemp(prefix=".sb3-dfbt-", dir=root_path))
+    tmp_root = Path(tempfile.mkdtemp(prefix=f".sb3-dfbt-{os.getpid()}-", dir=root_path))
     previous = os.environ.get("MINARI_DATASETS_PATH")
     try:
         os.environ["MINARI_DATASETS_PATH"] = str(tmp_root)
@@ -77,7 +135,10 @@ def write_minari_dataset(
         dest.parent.mkdir(parents=True, exist_ok=True)
         built = tmp_root / dataset_id
         if dest.exists():
-            trash = Path(tempfile.mkdtemp(prefix=".sb3-dfbt-old-", dir=root_path))
+            # Two renames; a kill between them leaves the id to recover_interrupted_writes, which
+            # finds the old dataset and its id here and moves it back.
+            trash = Path(tempfile.mkdtemp(prefix=f".sb3-dfbt-old-{os.getpid()}-", dir=root_path))
+            (trash / "dataset_id").write_text(dataset_id)
             os.replace(dest, trash / "old")
             os.replace(built, dest)
             shutil.rmtree(trash)
@@ -95,9 +156,24 @@ def write_minari_dataset(
     return dest
 
 
+def check_dataset_absent(dataset_id: str, root: str | os.PathLike | None, overwrite: bool) -> None:
+    """Raise ``FileExistsError`` (before any work) when ``dataset_id`` exists and ``overwrite`` is not set."""
+    dest = datasets_root(root) / check_dataset_id(dataset_id)
+    if dest.exists() and not overwrite:
+        raise FileExistsError(f"dataset {dataset_id!r} already exists at {dest}; pass overwrite=True (--overwrite) to replace it")
+
+
 def _data_path(dataset: str | os.PathLike, root: str | os.PathLike | None) -> Path:
     path = Path(dataset)
-    for candidate in (path, path / "data", datasets_root(root) / str(dataset) / "data"):
+    candidates = [path, path / "data"]
+    if isinstance(dataset, str) and not path.is_dir():  # an id, looked up under the root
+        try:
+            check_dataset_id(dataset)
+        except ValueError as exc:
+            raise FileNotFoundError(f"no Minari dataset folder at {dataset!r}, and {exc}") from None
+        recover_interrupted_writes(datasets_root(root))
+        candidates.append(datasets_root(root) / dataset / "data")
+    for candidate in candidates:
         if (candidate / "metadata.json").is_file():
             return candidate
     raise FileNotFoundError(
@@ -130,6 +206,7 @@ def load_episodes(dataset: str | os.PathLike, *, root: str | os.PathLike | None 
                 truncated=bool(truncs[-1]) if len(truncs) else False,
             )
         )
+    check_finite_episodes(episodes, str(data_path))
     env_spec = ds.spec.env_spec
     meta = {
         "dataset_id": ds.spec.dataset_id,
