@@ -4,8 +4,48 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
+import os
 from collections.abc import Sequence
 from pathlib import Path
+
+from sb3_dfbt.data import dataset_name
+
+#: What a command's own work may raise for bad input: printed as a usage error, without a traceback.
+USER_ERRORS = (FileNotFoundError, FileExistsError, IsADirectoryError, NotADirectoryError, ValueError, TypeError)
+
+
+def _number(kind: type, low: float, *, strict: bool = False, high: float | None = None, what: str = ""):
+    """An argparse ``type``: ``kind`` (int or float) ``>= low`` (``> low`` if ``strict``), ``< high``; else a usage error."""
+    bound = f"> {low}" if strict else f">= {low}"
+    bound += "" if high is None else f" and < {high}"
+
+    def parse(text: str):
+        try:
+            value = kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not {'an int' if kind is int else 'a number'}{what}") from None
+        if not math.isfinite(value) or value < low or (strict and value == low) or (high is not None and value >= high):
+            raise argparse.ArgumentTypeError(f"{text!r} must be {bound}{what}")
+        return value
+
+    parse.__name__ = kind.__name__  # argparse names the type in its messages
+    return parse
+
+
+positive_int = _number(int, 1)
+nonnegative_int = _number(int, 0)
+positive_float = _number(float, 0.0, strict=True)
+fraction = _number(float, 0.0, high=1.0)
+
+
+def dataset_id_arg(text: str) -> str:
+    from sb3_dfbt.data import check_dataset_id
+
+    try:
+        return check_dataset_id(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
 
 
 def _config_value(text: str):
@@ -25,13 +65,40 @@ def parse_config(pairs: Sequence[str]) -> dict:
     return config
 
 
-def dataset_name(env_id: str, kind: str) -> str:
-    return f"sb3-dfbt/{env_id.split('-')[0].lower()}-{kind}-v0"
+DEFAULT_UPDATES = 5_000
+THREADS_HELP = "torch CPU threads (default 1: small networks gain little from more, and lose much on a busy machine)"
+
+
+def _set_threads(threads: int) -> None:
+    import torch
+
+    torch.set_num_threads(threads)
+
+
+def _collect_ids(args: argparse.Namespace) -> dict[str, str]:
+    kinds = ["random", "replay", "policy", "mixed"] if args.kind == "mixed" else [args.kind]
+    return {k: args.name if args.name is not None and k == args.kind else dataset_name(args.env, k) for k in kinds}
+
+
+def _check_collect(parser: argparse.ArgumentParser, args: argparse.Namespace) -> None:
+    from sb3_dfbt.data import check_dataset_absent
+
+    need = {"random": ["random_steps"], "replay": ["sac_steps"], "policy": ["sac_steps", "policy_steps"],
+            "mixed": ["random_steps", "sac_steps", "policy_steps"]}[args.kind]
+    for name in need:
+        if getattr(args, name) < 1:
+            parser.error(f"--{name.replace('_', '-')} must be >= 1 for --kind {args.kind}")
+    for dataset_id in _collect_ids(args).values():  # before the SAC run, not after it
+        try:
+            check_dataset_absent(dataset_id, args.root, args.overwrite)
+        except (FileExistsError, ValueError) as exc:
+            parser.error(str(exc))
 
 
 def _collect(args: argparse.Namespace) -> int:
     from sb3_dfbt.data import collect_mixed, collect_random, write_minari_dataset
 
+    _set_threads(args.threads)
     progress = not args.no_progress
     if args.kind == "random":
         parts = {"random": collect_random(args.env, args.random_steps, args.seed, progress)}
@@ -49,8 +116,9 @@ def _collect(args: argparse.Namespace) -> int:
             parts = {"random": mixed.random, "replay": mixed.replay, "policy": mixed.policy, "mixed": mixed.mixed}
         if mixed.info.get("policy_mean_return") is not None:
             print(f"trained policy: mean return {mixed.info['policy_mean_return']:.1f} over its complete episodes")
+    ids = _collect_ids(args)
     for kind, episodes in parts.items():
-        dataset_id = dataset_name(args.env, kind) if args.name is None or kind != args.kind else args.name
+        dataset_id = ids[kind]
         path = write_minari_dataset(
             dataset_id, episodes, args.env, root=args.root, algorithm_name=f"sb3-dfbt collect {kind}", overwrite=args.overwrite
         )
@@ -58,22 +126,44 @@ def _collect(args: argparse.Namespace) -> int:
     return 0
 
 
+def _pretrain_config(args: argparse.Namespace) -> dict:
+    from sb3_dfbt.belief import PAPER_CONFIG
+
+    config = parse_config(args.config)
+    return {**PAPER_CONFIG, **config} if args.paper_size else config
+
+
+def _check_pretrain(parser: argparse.ArgumentParser, args: argparse.Namespace) -> None:
+    from sb3_dfbt.belief import belief_class
+    from sb3_dfbt.belief.base import MAX_DIM, check_config
+
+    if args.updates is None and args.minutes is None:
+        args.updates = DEFAULT_UPDATES  # a budget the user gives is the budget: --minutes alone runs for the minutes
+    if args.val_fraction + args.test_fraction >= 1.0:
+        parser.error(f"--val-fraction {args.val_fraction} + --test-fraction {args.test_fraction} leave no training episodes")
+    if args.horizon > MAX_DIM:
+        parser.error(f"--horizon {args.horizon} is larger than {MAX_DIM}")
+    if args.out.is_dir() or str(args.out).endswith(os.sep):
+        parser.error(f"--out {args.out} is a folder; give the checkpoint file, e.g. {args.out / 'belief.pt'}")
+    try:
+        check_config(belief_class(args.model), _pretrain_config(args))
+    except (TypeError, ValueError) as exc:
+        parser.error(f"--model {args.model} --config: {exc}")
+
+
 def _pretrain(args: argparse.Namespace) -> int:
     import torch
 
-    from sb3_dfbt.belief import PAPER_CONFIG, make_belief, train_belief
+    from sb3_dfbt.belief import make_belief, train_belief
     from sb3_dfbt.data import NormStats, WindowDataset, load_episodes, split_train_val_test
 
-    if args.threads:
-        torch.set_num_threads(args.threads)
+    _set_threads(args.threads)
     episodes, meta = load_episodes(args.dataset, root=args.root)
     train_eps, val_eps, _test_eps = split_train_val_test(episodes, args.val_fraction, args.test_fraction, args.seed)
-    config = parse_config(args.config)
-    if args.paper_size:
-        config = {**PAPER_CONFIG, **config}
     stats = NormStats.from_episodes(train_eps)
     obs_dim, act_dim = train_eps[0].observations.shape[1], train_eps[0].actions.shape[1]
-    model = make_belief(args.model, obs_dim, act_dim, args.horizon, stats, **config)
+    torch.manual_seed(args.seed)  # the initial weights too: same data, same seed, same checkpoint
+    model = make_belief(args.model, obs_dim, act_dim, args.horizon, stats, **_pretrain_config(args))
     result = train_belief(
         model,
         WindowDataset(train_eps, args.horizon),
@@ -101,6 +191,21 @@ def _pretrain(args: argparse.Namespace) -> int:
         f"best validation forecast MSE {best} (state-does-not-change guess: {guess}) -> {args.out}"
     )
     return 0
+
+
+def _check_eval_belief(parser: argparse.ArgumentParser, args: argparse.Namespace) -> None:
+    from sb3_dfbt.belief.checkpoint import read_checkpoint
+
+    horizons = {}
+    for path in args.checkpoints:
+        try:
+            horizons[path] = read_checkpoint(path)["horizon"]
+        except (FileNotFoundError, ValueError) as exc:
+            parser.error(str(exc))
+    longest = max(horizons.values())
+    too_long = [h for h in args.horizons if h > longest]
+    if too_long:
+        parser.error(f"--horizons {too_long} exceed every checkpoint's horizon (the longest is {longest}); give horizons up to {longest}")
 
 
 def _eval_belief(args: argparse.Namespace) -> int:
@@ -151,6 +256,15 @@ def build_eval_env(env_id: str, algo: str, delay, arrival: str = "ordered", beli
     return method_env(env_id, method, delay, {"dfbt": belief, "recursive": belief}, arrival, device="auto")
 
 
+def _check_evaluate(parser: argparse.ArgumentParser, args: argparse.Namespace) -> None:
+    if not args.model.is_file():
+        parser.error(f"no saved model at {args.model}; give the .zip that model.save() wrote")
+    if args.references is not None and not args.references.is_file():
+        parser.error(f"no references file at {args.references}")
+    if args.belief is not None and not Path(args.belief).is_file():
+        parser.error(f"no belief checkpoint at {args.belief}")
+
+
 def _evaluate(args: argparse.Namespace) -> int:
     import numpy as np
     from stable_baselines3 import SAC
@@ -181,6 +295,7 @@ def _evaluate(args: argparse.Namespace) -> int:
 def _demo(args: argparse.Namespace) -> int:
     from sb3_dfbt.demo import DemoBudget, run_demo
 
+    _set_threads(args.threads)
     budget = DemoBudget(agent_steps=args.steps, pretrain_seconds=args.pretrain_seconds, episodes=args.episodes)
     if args.quick:
         budget = DemoBudget(random_steps=1_000, sac_data_steps=1_000, policy_steps=600, pretrain_seconds=5, agent_steps=600,
@@ -201,47 +316,51 @@ def build_parser() -> argparse.ArgumentParser:
         default="mixed",
         help="random actions, a SAC run's replay buffer, trained-policy rollouts, or all three (also written separately)",
     )
-    collect.add_argument("--random-steps", type=int, default=20_000)
-    collect.add_argument("--sac-steps", type=int, default=40_000, help="length of the SAC run behind replay/policy data")
-    collect.add_argument("--policy-steps", type=int, default=20_000)
+    collect.add_argument("--random-steps", type=nonnegative_int, default=20_000)
+    collect.add_argument("--sac-steps", type=nonnegative_int, default=40_000, help="length of the SAC run behind replay/policy data")
+    collect.add_argument("--policy-steps", type=nonnegative_int, default=20_000)
     collect.add_argument("--seed", type=int, default=0)
     collect.add_argument("--root", type=Path, help="datasets folder (default: $MINARI_DATASETS_PATH or ~/.minari/datasets)")
-    collect.add_argument("--name", help="dataset id for --kind (default sb3-dfbt/<env>-<kind>-v0)")
+    collect.add_argument("--name", type=dataset_id_arg, help="dataset id for --kind (default sb3-dfbt/<env>-<kind>-v0)")
     collect.add_argument("--overwrite", action="store_true", help="replace a dataset of the same id")
+    collect.add_argument("--threads", type=positive_int, default=1, help=THREADS_HELP)
     collect.add_argument("--no-progress", action="store_true")
-    collect.set_defaults(func=_collect)
+    collect.set_defaults(func=_collect, check=_check_collect)
 
     pre = sub.add_parser("pretrain", help="train a belief model on a Minari dataset and save a checkpoint")
     pre.add_argument("--dataset", required=True, help="Minari dataset id or folder")
     pre.add_argument("--root", type=Path, help="datasets folder for ids")
     pre.add_argument("--model", default="dfbt", help="dfbt, mlp (DATS-like), rnn (D-Dreamer-like), ar (D-SAC-like)")
-    pre.add_argument("--horizon", type=int, required=True, help="largest delay the belief must serve")
+    pre.add_argument("--horizon", type=positive_int, required=True, help="largest delay the belief must serve")
     pre.add_argument("--out", type=Path, required=True, help="checkpoint file to write")
-    pre.add_argument("--updates", type=int, default=5_000, help="gradient updates (with --minutes: whichever ends first)")
-    pre.add_argument("--minutes", type=float, help="wall-clock training budget")
-    pre.add_argument("--batch-size", type=int, default=64)
-    pre.add_argument("--lr", type=float, help="peak learning rate (default: the model's own, 2e-3 for transformers, 1e-3 else)")
-    pre.add_argument("--val-fraction", type=float, default=0.1, help="share of episodes held out for checkpoint selection")
     pre.add_argument(
-        "--test-fraction", type=float, default=0.0,
+        "--updates", type=positive_int,
+        help=f"gradient updates (default {DEFAULT_UPDATES} when --minutes is not given; with --minutes: whichever ends first)",
+    )
+    pre.add_argument("--minutes", type=positive_float, help="wall-clock training budget")
+    pre.add_argument("--batch-size", type=positive_int, default=64)
+    pre.add_argument("--lr", type=positive_float, help="peak learning rate (default: the model's own, 2e-3 for transformers, 1e-3 else)")
+    pre.add_argument("--val-fraction", type=fraction, default=0.1, help="share of episodes held out for checkpoint selection")
+    pre.add_argument(
+        "--test-fraction", type=fraction, default=0.0,
         help="share of episodes held out before training and selection (eval-belief then scores on them)",
     )
     pre.add_argument("--seed", type=int, default=0)
     pre.add_argument("--config", nargs="*", default=[], metavar="KEY=VALUE", help="model config, e.g. d_model=64 use_rewards=false")
     pre.add_argument("--paper-size", action="store_true", help="DFBT at the paper's size (256 wide, 10 layers, dropout 0.1)")
-    pre.add_argument("--threads", type=int, help="torch CPU threads")
+    pre.add_argument("--threads", type=positive_int, default=1, help=THREADS_HELP)
     pre.add_argument("--log-dir", type=Path, help="TensorBoard folder")
-    pre.set_defaults(func=_pretrain)
+    pre.set_defaults(func=_pretrain, check=_check_pretrain)
 
     ev = sub.add_parser("eval-belief", help="L1 forecast error per horizon on held-out episodes: table and plot")
     ev.add_argument("checkpoints", nargs="+", type=Path)
     ev.add_argument("--dataset", help="Minari dataset id or folder (default: the one the first checkpoint was trained on)")
     ev.add_argument("--root", type=Path)
-    ev.add_argument("--horizons", type=int, nargs="+", default=[1, 8, 32, 64, 128])
-    ev.add_argument("--windows", type=int, default=2048, help="held-out windows to score")
-    ev.add_argument("--latency", type=int, nargs="*", default=[8, 32, 128], help="delays for the batch-1 latency column")
+    ev.add_argument("--horizons", type=positive_int, nargs="+", default=[1, 8, 32, 64, 128])
+    ev.add_argument("--windows", type=positive_int, default=2048, help="held-out windows to score")
+    ev.add_argument("--latency", type=positive_int, nargs="*", default=[8, 32, 128], help="delays for the batch-1 latency column")
     ev.add_argument("--out", type=Path, default=Path("belief_eval"), help="folder for the table, CSV and plot")
-    ev.set_defaults(func=_eval_belief)
+    ev.set_defaults(func=_eval_belief, check=_check_eval_belief)
 
     ev2 = sub.add_parser("evaluate", help="return (and normalised return) of a trained agent in the delayed env")
     ev2.add_argument("model", type=Path, help="saved SB3 model (.zip)")
@@ -251,28 +370,39 @@ def build_parser() -> argparse.ArgumentParser:
     ev2.add_argument("--arrival", choices=["ordered", "independent"], default="ordered")
     ev2.add_argument("--belief", help="belief checkpoint (DFBT-SAC, or SAC on a belief)")
     ev2.add_argument("--flatten", action="store_true", help="the flattened augmented state (A-SAC)")
-    ev2.add_argument("--episodes", type=int, default=10)
-    ev2.add_argument("--seed", type=int, default=10_000, help="first evaluation seed (keep clear of training seeds)")
+    ev2.add_argument("--episodes", type=positive_int, default=10)
+    ev2.add_argument("--seed", type=nonnegative_int, default=10_000, help="first evaluation seed (keep clear of training seeds)")
     ev2.add_argument("--references", type=Path, help="references JSON (R_random, R_sac) for the normalised return")
-    ev2.set_defaults(func=_evaluate)
+    ev2.set_defaults(func=_evaluate, check=_check_evaluate)
 
     demo = sub.add_parser(
         "demo", help="the whole pipeline on delayed Pendulum-v1: collect, pretrain DFBT, train DFBT-SAC, BPQL, A-SAC and SAC, compare"
     )
     demo.add_argument("--env", default="Pendulum-v1", help="Gymnasium env id (Box spaces)")
-    demo.add_argument("--delay", type=int, default=16, help="constant delay Δ")
-    demo.add_argument("--steps", type=int, default=6_000, help="env steps per agent")
-    demo.add_argument("--pretrain-seconds", type=float, default=60.0, help="DFBT pretraining budget")
-    demo.add_argument("--episodes", type=int, default=10, help="final evaluation episodes per agent")
-    demo.add_argument("--jobs", type=int, default=2, help="agents trained at once (one thread each)")
+    demo.add_argument("--delay", type=positive_int, default=16, help="constant delay Δ")
+    demo.add_argument("--steps", type=positive_int, default=6_000, help="env steps per agent")
+    demo.add_argument("--pretrain-seconds", type=positive_float, default=60.0, help="DFBT pretraining budget")
+    demo.add_argument("--episodes", type=positive_int, default=10, help="final evaluation episodes per agent")
+    demo.add_argument("--jobs", type=positive_int, default=2, help="agents trained at once (one thread each)")
     demo.add_argument("--out", type=Path, default=Path("demo_results"), help="folder for data, belief, agents, table and plots")
     demo.add_argument("--seed", type=int, default=0)
     demo.add_argument("--quick", action="store_true", help="a 1-minute smoke run with tiny budgets (the numbers mean nothing)")
+    demo.add_argument("--threads", type=positive_int, default=1, help=THREADS_HELP + " (the demo's own process)")
     demo.add_argument("--no-progress", action="store_true")
     demo.set_defaults(func=_demo)
+    for command_parser in sub.choices.values():
+        command_parser.set_defaults(command_parser=command_parser)
     return parser
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    return args.func(args)
+    """Parse, check every argument before any work, run; bad input ends as a usage error (exit 2), not a traceback."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    sub = args.command_parser  # the command's own parser, for its usage line
+    if getattr(args, "check", None) is not None:
+        args.check(sub, args)
+    try:
+        return args.func(args)
+    except USER_ERRORS as exc:
+        sub.error(str(exc))

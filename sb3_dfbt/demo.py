@@ -94,8 +94,7 @@ def run_demo(
 
     from sb3_dfbt.belief import make_belief, train_belief
     from sb3_dfbt.belief.evaluate import horizon_errors
-    from sb3_dfbt.cli import dataset_name
-    from sb3_dfbt.data import NormStats, WindowDataset, collect_mixed, split_episodes, write_minari_dataset
+    from sb3_dfbt.data import NormStats, WindowDataset, collect_mixed, dataset_name, split_episodes, write_minari_dataset
     from sb3_dfbt.evaluation import normalized_return, random_returns
 
     budget = budget or DemoBudget()

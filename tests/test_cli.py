@@ -69,9 +69,10 @@ def test_collect_pretrain_eval_belief_from_the_command_line(tmp_path, capsys):
     assert "state does not change" in table and "| dfbt |" in table and "| mlp |" in table
     assert "(test split): 1 episodes, 200 steps" in table  # held out from training and checkpoint selection
     assert {p.name for p in out.iterdir()} == {"belief_errors.md", "belief_errors.csv", "belief_errors.png"}
-    # A horizon beyond a checkpoint's own is reported as missing, not silently clipped.
-    assert main(["eval-belief", checkpoints[0], "--horizons", "1", "32", "--windows", "32", "--latency", "--out", str(out)]) == 0
-    assert "–" in capsys.readouterr().out
+    # A horizon beyond every checkpoint's own is refused before any work, not clipped or reported empty.
+    with pytest.raises(SystemExit) as exc:
+        main(["eval-belief", checkpoints[0], "--horizons", "1", "32", "--windows", "32", "--latency", "--out", str(out)])
+    assert exc.value.code == 2 and "exceed every checkpoint's horizon (the longest is 16)" in capsys.readouterr().err
 
 
 def test_delay_arguments_parse_or_say_what_to_give():

@@ -193,11 +193,13 @@ class _PositiveActionEnv(CounterEnv):
 @pytest.mark.parametrize(
     "delay, error, match",
     [
-        (0, ValueError, "int >= 1"),
-        (-3, ValueError, "int >= 1"),
+        (0, ValueError, "int in 1..100000"),
+        (-3, ValueError, "int in 1..100000"),
+        (10**9, ValueError, "int in 1..100000"),
+        ((1, 10**9), ValueError, "1 <= high <= 100000"),
         ((5, 2), ValueError, "low <= high"),
         ((-1, 2), ValueError, "0 <= low"),
-        ((0, 0), ValueError, "high >= 1"),
+        ((0, 0), ValueError, "1 <= high"),
         ((1, 2, 3), TypeError, "two ints"),
         ((1.0, 2), TypeError, "two ints"),
         (2.5, TypeError, "float"),

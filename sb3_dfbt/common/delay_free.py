@@ -20,6 +20,9 @@ transition storage and its ``train``.
 
 from __future__ import annotations
 
+import io
+import os
+import pathlib
 from typing import Any, NamedTuple
 
 import numpy as np
@@ -34,6 +37,10 @@ from stable_baselines3.common.utils import FloatSchedule, polyak_update, update_
 from stable_baselines3.common.vec_env import VecEnv, VecNormalize
 
 from sb3_dfbt.common.transitions import ActorInput, DelayedTransitionBuilder, ForecastRequest, Transition
+from sb3_dfbt.io import write_bytes_atomic
+
+BUFFER_FORMAT = "sb3-dfbt-delay-free-buffer-v1"
+_BUFFER_ARRAYS = ("observations", "next_observations", "next_actor_inputs", "actions", "rewards", "discounts", "dones")
 
 
 class DelayFreeSamples(NamedTuple):
@@ -96,6 +103,48 @@ class DelayFreeReplayBuffer(ReplayBuffer):
         self.pos = (p + 1) % self.buffer_size
         self.full = self.full or self.pos == 0
 
+    # -- files: plain arrays, never a pickle ------------------------------------------------------
+    def to_bytes(self) -> bytes:
+        """The buffer as an ``.npz`` archive of arrays (no pickled objects, so loading runs no code)."""
+        size = self.size()
+        arrays = {name: getattr(self, name)[:size] for name in _BUFFER_ARRAYS}
+        meta = np.array([self.pos, int(self.full), self.buffer_size], dtype=np.int64)
+        buf = io.BytesIO()
+        np.savez(buf, format=np.array(BUFFER_FORMAT), meta=meta, **arrays)
+        return buf.getvalue()
+
+    def load_arrays(self, source: str | os.PathLike | io.IOBase) -> None:
+        """Fill this buffer from :meth:`to_bytes`'s archive, after checking it fits this buffer's shapes."""
+        where = str(source) if not isinstance(source, io.IOBase) else "the replay buffer file"
+        try:
+            with np.load(source, allow_pickle=False) as archive:
+                data = {k: archive[k] for k in archive.files}
+        except (ValueError, OSError, EOFError) as exc:
+            raise ValueError(
+                f"{where}: not a delay-free replay buffer saved by sb3-dfbt ({exc}); save it again with model.save_replay_buffer()"
+            ) from None
+        if str(data.get("format", "")) != BUFFER_FORMAT or set(_BUFFER_ARRAYS) - set(data) or data["meta"].shape != (3,):
+            raise ValueError(f"{where}: not a delay-free replay buffer saved by sb3-dfbt ({BUFFER_FORMAT})")
+        size = len(data["observations"])
+        for name in _BUFFER_ARRAYS:
+            mine = getattr(self, name)
+            if data[name].shape[1:] != mine.shape[1:] or len(data[name]) != size:
+                raise ValueError(
+                    f"{where}: {name} rows have shape {data[name].shape[1:]}, this agent's buffer needs {mine.shape[1:]}: "
+                    "the buffer was saved by an agent with other spaces (another algorithm, env or delay)"
+                )
+            if not np.isfinite(data[name]).all():
+                raise ValueError(f"{where}: {name} holds NaN or inf")
+        if size > self.buffer_size:
+            raise ValueError(f"{where}: {size} transitions do not fit this agent's buffer_size={self.buffer_size}")
+        pos, full, saved_size = (int(v) for v in data["meta"])
+        for name in _BUFFER_ARRAYS:
+            getattr(self, name)[:size] = data[name]
+        # A full ring of the same size keeps its write position (the oldest row is overwritten
+        # next); otherwise the rows were copied to the front and writing continues after them.
+        self.full = size == self.buffer_size
+        self.pos = pos if (self.full and full and saved_size == self.buffer_size) else size % self.buffer_size
+
     def sample(self, batch_size: int, env: VecNormalize | None = None) -> DelayFreeSamples:
         return self._get_samples(np.random.randint(0, self.size(), size=batch_size), env)
 
@@ -140,8 +189,13 @@ class DelayFreeCriticSAC(SAC):
     ):
         if kwargs.pop("replay_buffer_class", None) not in (None, DelayFreeReplayBuffer):
             raise ValueError(f"{type(self).__name__} builds its own DelayFreeReplayBuffer; do not pass replay_buffer_class")
-        if int(n_steps) < 1:
-            raise ValueError(f"n_steps={n_steps} must be >= 1")
+        if not isinstance(n_steps, (int, np.integer)) or isinstance(n_steps, (bool, np.bool_)) or n_steps < 1:
+            raise ValueError(f"n_steps={n_steps!r} must be an int >= 1 (the N of the multi-step target)")
+        if kwargs.get("optimize_memory_usage"):
+            raise ValueError(
+                f"{type(self).__name__} does not support optimize_memory_usage=True: its buffer stores one row per "
+                "delivered transition, with s_{j+n} beside s_j; leave it False"
+            )
         if not isinstance(policy_delay, int) or isinstance(policy_delay, bool) or policy_delay < 1:
             raise ValueError(f"policy_delay={policy_delay!r} must be an int >= 1 (1 updates the actor with every critic update)")
         init_setup = kwargs.pop("_init_setup_model", True)
@@ -338,6 +392,29 @@ class DelayFreeCriticSAC(SAC):
 
     def _excluded_save_params(self) -> list[str]:
         return super()._excluded_save_params() + ["_builders", "actor_lr_schedule", "_stored_this_step"]
+
+    # -- replay buffer files: arrays only, checked against this agent's spaces ---------------------
+    def save_replay_buffer(self, path: str | pathlib.Path | io.BufferedIOBase) -> None:
+        """Save the buffer as plain arrays (``.pkl`` is added to a path without it, as SB3 does).
+
+        Unlike SB3's pickle, loading the file runs no code, and the file is written atomically.
+        """
+        assert self.replay_buffer is not None, "the replay buffer is not built yet"
+        if isinstance(path, io.IOBase):
+            path.write(self.replay_buffer.to_bytes())
+            return
+        path = pathlib.Path(path)
+        write_bytes_atomic(path if path.suffix == ".pkl" else path.with_name(path.name + ".pkl"), self.replay_buffer.to_bytes())
+
+    def load_replay_buffer(self, path: str | pathlib.Path | io.BufferedIOBase, truncate_last_traj: bool = True) -> None:
+        """Load a buffer saved by :meth:`save_replay_buffer` of an agent with the same spaces (else ``ValueError``)."""
+        if not isinstance(path, io.IOBase):
+            path = pathlib.Path(path)
+            path = path if path.suffix == ".pkl" or path.is_file() else path.with_name(path.name + ".pkl")
+            if not path.is_file():
+                raise FileNotFoundError(f"no replay buffer at {path}; save one with model.save_replay_buffer()")
+        assert isinstance(self.replay_buffer, DelayFreeReplayBuffer)
+        self.replay_buffer.load_arrays(path)
 
 
 class _StoreBeforeCallbacks(BaseCallback):

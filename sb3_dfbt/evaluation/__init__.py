@@ -35,6 +35,8 @@ def evaluate_returns(
     ``policy`` is an SB3 model (its ``predict`` is used, deterministic by default) or a
     function ``obs -> action``.
     """
+    if isinstance(episodes, bool) or not isinstance(episodes, int) or episodes < 1:
+        raise ValueError(f"episodes={episodes!r} must be an int >= 1: a mean over no episodes is not a result")
     act = policy if callable(policy) and not hasattr(policy, "predict") else (lambda o: policy.predict(o, deterministic=deterministic)[0])
     returns = []
     for ep in range(episodes):

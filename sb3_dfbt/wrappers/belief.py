@@ -27,7 +27,7 @@ def _find_delay_wrapper(env: gym.Env) -> DelayedObservation:
 
 def pretrain_commands(env_id: str, horizon: int, out: str | os.PathLike) -> str:
     """The two shell commands that make a DFBT checkpoint for ``env_id`` (collect data, pretrain)."""
-    from sb3_dfbt.cli import dataset_name
+    from sb3_dfbt.data import dataset_name
 
     return (
         f"sb3-dfbt collect --env {env_id} --kind mixed\n"

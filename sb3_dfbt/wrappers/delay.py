@@ -19,6 +19,9 @@ Arrival = Literal["ordered", "independent"]
 WINDOW_KEYS = ("observation", "actions", "rewards", "mask", "delay")
 # Delays are drawn in blocks: one generator call per step would dominate the wrapper's cost.
 _DRAW_BLOCK = 512
+#: The longest delay a window may hold: far beyond any episode, and small enough that the
+#: window's buffers (a few copies of H rows) always fit in memory.
+MAX_DELAY = 100_000
 
 
 def _is_int(value: Any) -> bool:
@@ -30,16 +33,16 @@ def parse_delay(delay: int | tuple[int, int] | list[int]) -> tuple[int, int]:
 
     Raises ``TypeError``/``ValueError`` with the accepted forms when ``delay`` is not one.
     """
-    usage = "use an int >= 1 (constant delay) or a pair (low, high) with 0 <= low <= high and high >= 1"
+    usage = f"use an int in 1..{MAX_DELAY} (constant delay) or a pair (low, high) with 0 <= low <= high, 1 <= high <= {MAX_DELAY}"
     if _is_int(delay):
-        if delay < 1:
-            raise ValueError(f"delay={delay!r} is not a delay: {usage}.")
+        if not 1 <= delay <= MAX_DELAY:
+            raise ValueError(f"delay={delay!r} is not a delay this wrapper can hold: {usage}.")
         return int(delay), int(delay)
     if isinstance(delay, (tuple, list)):
         if len(delay) != 2 or not all(_is_int(v) for v in delay):
             raise TypeError(f"delay={delay!r} must hold exactly two ints: {usage}.")
         low, high = int(delay[0]), int(delay[1])
-        if low < 0 or low > high or high < 1:
+        if low < 0 or low > high or not 1 <= high <= MAX_DELAY:
             raise ValueError(f"delay={delay!r} is not a valid range: {usage}.")
         return low, high
     raise TypeError(f"delay={delay!r} has type {type(delay).__name__}: {usage}.")
@@ -84,6 +87,11 @@ class DelayedObservation(gym.Wrapper, gym.utils.RecordConstructorArgs):
         flatten: return one flat ``Box`` instead of the Dict.
         privileged_info: also put the true current state in ``info["true_observation"]``
             (for evaluation and tests only).
+
+    Actions are clipped to the action space before the env gets them, and recorded as clipped:
+    the window holds what the env applied, so observations stay inside their declared space.
+    A NaN action, an action of the wrong size, and a non-finite observation or reward from
+    the env raise a ``ValueError`` that names the step.
 
     Rewards, ``terminated`` and ``truncated`` are not delayed. ``info`` carries ``"delay"``,
     ``"observed_index"``, the states delivered this step (``"arrived_indices"``,
@@ -172,14 +180,31 @@ class DelayedObservation(gym.Wrapper, gym.utils.RecordConstructorArgs):
         return value
 
     # -- gymnasium API ------------------------------------------------------------------------
+    def _checked_action(self, action) -> np.ndarray:
+        space: spaces.Box = self.env.action_space
+        flat = np.asarray(action, dtype=np.float32).reshape(-1)
+        if flat.size != self.act_dim:
+            raise ValueError(f"action of shape {np.shape(action)} does not fit the action space {space} (shape {space.shape})")
+        if not np.isfinite(flat).all():
+            raise ValueError(f"action {flat.tolist()} at step {self._t + 1} is not finite; the policy produced NaN/inf")
+        return np.clip(flat, space.low.reshape(-1), space.high.reshape(-1)).reshape(space.shape).astype(space.dtype)
+
+    def _check_finite(self, obs, reward: float | None = None) -> None:
+        where = "reset()" if reward is None else f"step {self._t}"
+        if not np.isfinite(np.asarray(obs, dtype=np.float64)).all():
+            raise ValueError(f"{self.env} returned a non-finite observation at {where}: {np.asarray(obs).tolist()}")
+        if reward is not None and not np.isfinite(reward):
+            raise ValueError(f"{self.env} returned a non-finite reward {reward} at {where}")
+
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         obs, info = self.env.reset(seed=seed, options=options)
+        self._t = 0
+        self._check_finite(obs)
         if seed is not None or self._rng is None:
             # A stream of its own, so delays do not depend on how much randomness the env uses.
             entropy = None if seed is None else [int(seed), 0xDE1A7]
             self._rng = np.random.default_rng(entropy)
             self._draw_pos = len(self._draws)
-        self._t = 0
         self._observed = 0
         self._states[0] = obs
         self._undelivered: dict[int, np.ndarray] = {}
@@ -193,8 +218,10 @@ class DelayedObservation(gym.Wrapper, gym.utils.RecordConstructorArgs):
             raise RuntimeError(
                 "DelayedObservation.step() called before reset() or after the episode ended; call reset() first."
             )
+        action = self._checked_action(action)
         obs, reward, terminated, truncated, info = self.env.step(action)
         t = self._t = self._t + 1
+        self._check_finite(obs, float(reward))
         H = self.horizon
         slot = (t - 1) % H
         flat_action = np.asarray(action, dtype=np.float32).reshape(-1)

@@ -57,7 +57,8 @@ def register_delayed_envs() -> list[str]:
         for delay in [*CONSTANT_DELAYS, *((1, k) for k in RANGE_HIGHS)]:
             env_id = delayed_env_id(base_id, delay)
             if env_id not in gym.registry:
-                gym.register(env_id, entry_point=make_delayed_env, kwargs={"base_id": base_id, "delay": delay})
+                # A string entry point keeps the spec serialisable (spec.to_json()), like any Gymnasium id.
+                gym.register(env_id, entry_point=f"{__name__}:make_delayed_env", kwargs={"base_id": base_id, "delay": delay})
             ids.append(env_id)
     return ids
 
