@@ -13,7 +13,7 @@ import shutil
 import tempfile
 from pathlib import Path
 
-_LEFTOVER = re.compile(r"^\.(?P<name>.+)\.(?P<pid>\d+)\.[^.]*\.(tmp|running)(\.[^.]+)?$")
+_KIND = re.compile(r"\.(tmp|running)(\.[^.]+)?$")
 
 
 def pid_alive(pid: int) -> bool:
@@ -41,9 +41,11 @@ def remove_stale_temporaries(path: Path) -> list[Path]:
     removed = []
     if not path.parent.is_dir():
         return removed
-    for other in path.parent.glob(f".{path.name}.*"):
-        match = _LEFTOVER.match(other.name)
-        if match and match["name"] == path.name and not pid_alive(int(match["pid"])):
+    # ".<name>.<pid>.<random>.tmp[.sfx]", and the temporaries of those (".<that>.<pid>.<random>.tmp[.sfx]")
+    owner = re.compile(rf"^\.+{re.escape(path.name)}\.(?P<pid>\d+)\.")
+    for other in path.parent.glob(f".*{path.name}.*"):
+        match = owner.match(other.name)
+        if match and _KIND.search(other.name) and not pid_alive(int(match["pid"])):
             if other.is_dir():
                 shutil.rmtree(other, ignore_errors=True)
             else:

@@ -14,7 +14,7 @@ import numpy as np
 from sb3_dfbt.data.episodes import Episode
 from sb3_dfbt.io import pid_alive
 
-_ID_PART = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]*$")
+_ID_PART = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_-]*$")
 #: Folders a write builds in, under the datasets root: ``.sb3-dfbt-<pid>-<random>`` (the new
 #: dataset) and ``.sb3-dfbt-old-<pid>-<random>`` (the one it replaces, during the swap).
 _WORK_DIR = re.compile(r"^\.sb3-dfbt-(?P<old>old-)?(?P<pid>\d+)-")
@@ -23,14 +23,17 @@ _WORK_DIR = re.compile(r"^\.sb3-dfbt-(?P<old>old-)?(?P<pid>\d+)-")
 def check_dataset_id(dataset_id: str) -> str:
     """Refuse an id that could name a place outside the datasets root (``..``, ``/`` at the start, ``\\``).
 
-    A Minari id is ``[namespace/]name-vN``; each part starts with a letter or digit and holds
-    only letters, digits, ``_``, ``.`` and ``-``.
+    A Minari id is ``[namespace/]name-vN`` (Minari's own pattern); each part starts with a
+    letter or digit and holds only letters, digits, ``_`` and ``-``.
     """
+    from minari.dataset.minari_dataset import DATASET_ID_RE  # lazy: minari is a heavy import, needed only here
+
     parts = dataset_id.split("/") if isinstance(dataset_id, str) else []
-    if not parts or any(p in ("", ".", "..") or not _ID_PART.match(p) for p in parts):
+    bad_part = any(p in ("", ".", "..") or not _ID_PART.match(p) for p in parts)
+    if not parts or bad_part or not DATASET_ID_RE.fullmatch(dataset_id):
         raise ValueError(
             f"dataset id {dataset_id!r} is not a Minari id like 'sb3-dfbt/pendulum-mixed-v0': parts separated by '/', "
-            "each made of letters, digits, '_', '.' and '-', with no '..' and no leading '/'"
+            "each made of letters, digits, '_' and '-', with no '..' and no leading '/'"
         )
     return dataset_id
 
@@ -166,7 +169,7 @@ def check_dataset_absent(dataset_id: str, root: str | os.PathLike | None, overwr
 def _data_path(dataset: str | os.PathLike, root: str | os.PathLike | None) -> Path:
     path = Path(dataset)
     candidates = [path, path / "data"]
-    if isinstance(dataset, str) and not path.is_dir():  # an id, looked up under the root
+    if isinstance(dataset, str) and (not dataset or not path.is_dir()):  # an id, looked up under the root
         try:
             check_dataset_id(dataset)
         except ValueError as exc:

@@ -1,0 +1,267 @@
+"""Hostile and broken files, and writers killed at each write point: nothing half-written, nothing lost.
+
+A kill is injected in a child process: ``os.replace`` (every atomic write ends in one) is
+patched to ``os._exit`` at its N-th call, so no ``finally`` runs, exactly as with ``kill -9``.
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from sb3_dfbt.belief import DFBT, RecurrentBelief, RecursiveMLP, load_belief, train_belief
+from sb3_dfbt.belief.checkpoint import read_checkpoint
+from sb3_dfbt.data import Episode, NormStats, WindowDataset, check_dataset_id, load_episodes, write_minari_dataset
+from sb3_dfbt.io import write_text_atomic
+
+KILL = """
+import os
+_real_replace, _calls = os.replace, [0]
+def _replace(a, b):
+    _calls[0] += 1
+    if {kill_when}:
+        os._exit(137)
+    return _real_replace(a, b)
+os.replace = _replace
+"""
+
+
+def run_killed(code: str, kill_at: int | str, cwd: Path) -> int:
+    """Run ``code`` in a child that dies (no clean-up) at its ``kill_at``-th ``os.replace`` (or the first call
+    ``os.replace(a, b)`` for which the expression ``kill_at`` holds); return the child's exit code."""
+    script = KILL.format(kill_when=f"_calls[0] == {kill_at}" if isinstance(kill_at, int) else kill_at) + textwrap.dedent(code)
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(Path(__file__).parent), *sys.path])}
+    return subprocess.run([sys.executable, "-c", script], cwd=cwd, env=env, capture_output=True, text=True).returncode
+
+
+def episodes(n=6, length=30, seed=0, obs_dim=3, act_dim=1):
+    rng = np.random.default_rng(seed)
+    return [Episode(rng.normal(size=(length + 1, obs_dim)), rng.uniform(-1, 1, (length, act_dim)), rng.normal(size=length))
+            for _ in range(n)]
+
+
+def leftovers(folder: Path) -> list[str]:
+    return sorted(p.name for p in folder.iterdir() if p.name.startswith("."))
+
+
+# -- untrusted checkpoint configs -------------------------------------------------------------------
+@pytest.fixture
+def checkpoint(tmp_path):
+    path = tmp_path / "belief.pt"
+    DFBT(3, 1, 8, d_model=16, n_layers=1, n_heads=2).save(path)
+    return path
+
+
+def forge(path: Path, tmp_path: Path, **changes) -> Path:
+    payload = read_checkpoint(path)
+    for key, value in changes.items():
+        if key.startswith("config."):
+            payload["config"][key[7:]] = value
+        elif value is None:
+            payload.pop(key)
+        else:
+            payload[key] = value
+    out = tmp_path / "forged.pt"
+    torch.save(payload, out)
+    return out
+
+
+@pytest.mark.parametrize(
+    "changes, match",
+    [
+        ({"config.d_model": 2**30}, r"d_model=1073741824 must be in \[1, 8192\]"),  # would allocate terabytes
+        ({"config.n_layers": 10**9}, r"n_layers=1000000000 must be in \[1, 64\]"),  # would loop for ever
+        ({"config.d_model": 4096}, r"wrong shapes \['position: \(8, 16\) vs \(8, 4096\)"),  # in range, but not these weights
+        ({"config.d_model": "16"}, "d_model='16' must be an int"),  # a string number
+        ({"config.dropout": float("nan")}, "dropout=nan must be finite"),
+        ({"config.use_rewards": 1}, "use_rewards=1 must be true or false"),
+        ({"config.head": "evil"}, "head='evil' must be one of"),
+        ({"config.extra": 1}, r"unknown config \['extra'\]"),
+        ({"horizon": 10**12}, "horizon=1000000000000 must be an int in 1..100000"),
+        ({"obs_dim": -3}, "obs_dim=-3 must be an int"),
+        ({"format_version": "1"}, "format_version='1' is not a checkpoint format version"),
+        ({"format_version": True}, "format_version=True"),
+        ({"state_dict": None}, "no 'state_dict'"),
+        ({"config": None}, "no 'config'"),
+        ({"config": [1, 2]}, "config must be a dict"),
+        ({"model": "Evil"}, "unknown belief model 'Evil'"),
+    ],
+)
+def test_forged_checkpoint_configs_are_refused_before_any_allocation(checkpoint, tmp_path, changes, match):
+    forged = forge(checkpoint, tmp_path, **changes)
+    with pytest.raises(ValueError, match=match) as exc:
+        load_belief(forged)
+    assert str(forged) in str(exc.value)  # the error names the file
+
+
+def test_non_finite_weights_and_zero_std_are_refused(checkpoint, tmp_path):
+    payload = read_checkpoint(checkpoint)
+    payload["state_dict"]["head.bias"][0] = float("nan")
+    torch.save(payload, tmp_path / "nan.pt")
+    with pytest.raises(ValueError, match="'head.bias' holds NaN or inf"):
+        load_belief(tmp_path / "nan.pt")
+    payload = read_checkpoint(checkpoint)
+    payload["state_dict"]["obs_std"][1] = 0.0
+    torch.save(payload, tmp_path / "std.pt")
+    with pytest.raises(ValueError, match="'obs_std' must be > 0"):
+        load_belief(tmp_path / "std.pt")
+    model = load_belief(checkpoint)
+    with torch.no_grad():
+        model.head.weight[0, 0] = float("inf")
+    with pytest.raises(ValueError, match="holds NaN or inf"):
+        model.save(tmp_path / "inf.pt")
+    assert not (tmp_path / "inf.pt").exists()
+
+
+def test_a_saved_agent_with_a_forged_belief_spec_allocates_nothing():
+    from sb3_dfbt.dfbt_sac.dfbt_sac import _build_belief
+
+    spec = {"model": "DFBT", "obs_dim": 3, "act_dim": 1, "horizon": 8, "config": {"d_model": 8192, "n_layers": 64, "n_heads": 4}}
+    with pytest.raises(ValueError, match="more than the 500,000,000 allowed"):
+        _build_belief(spec)
+    with pytest.raises(ValueError, match="must be a dict with model"):
+        _build_belief(["DFBT"])
+    with pytest.raises(ValueError, match="d_model='8' must be an int"):
+        _build_belief({**spec, "config": {"d_model": "8"}})
+
+
+@pytest.mark.parametrize("cls, config", [(DFBT, {"d_model": 8.0}), (RecursiveMLP, {"hidden": True}), (RecurrentBelief, {"kl_scale": "1"})])
+def test_config_types_are_checked_when_building_too(cls, config):
+    with pytest.raises(ValueError, match="config"):
+        cls(3, 1, 8, **config)
+
+
+def test_set_normalization_refuses_non_finite_statistics():
+    stats = NormStats.from_episodes(episodes())
+    stats.obs_mean[0] = np.nan
+    with pytest.raises(ValueError, match="obs_mean is not finite"):
+        DFBT(3, 1, 8).set_normalization(stats)
+    stats = NormStats.from_episodes(episodes())
+    stats.rew_std = 0.0
+    with pytest.raises(ValueError, match=r"rew_std is not finite and > 0"):
+        DFBT(3, 1, 8).set_normalization(stats)
+
+
+# -- datasets ---------------------------------------------------------------------------------------
+@pytest.mark.parametrize("bad", ["../evil-v0", "/abs/evil-v0", "a/../../b-v0", "a//b-v0", "a\\b-v0", "", ".hidden-v0", "a/./b"])
+def test_dataset_ids_that_leave_the_root_are_refused_before_touching_disk(tmp_path, bad):
+    root = tmp_path / "root"
+    with pytest.raises(ValueError, match="is not a Minari id"):
+        write_minari_dataset(bad, episodes(), "Pendulum-v1", root=root)
+    assert list(tmp_path.iterdir()) == []
+    with pytest.raises(FileNotFoundError, match="not a Minari id"):
+        load_episodes(bad, root=root)
+    assert check_dataset_id("sb3-dfbt/pendulum-mixed-v0") == "sb3-dfbt/pendulum-mixed-v0"
+
+
+@pytest.mark.parametrize("field, step", [("observations", 4), ("actions", 7), ("rewards", 0)])
+def test_non_finite_data_is_refused_at_write_and_at_read(tmp_path, field, step):
+    eps = episodes()
+    getattr(eps[2], field)[step] = np.nan
+    with pytest.raises(ValueError, match=f"episode 2 has a non-finite value in {field} at step {step}"):
+        write_minari_dataset("tt/nan-v0", eps, "Pendulum-v1", root=tmp_path)
+    assert not (tmp_path / "tt" / "nan-v0").exists()
+    # A dataset written by someone else can still hold NaN: reading it refuses too, naming the file.
+    good = write_minari_dataset("tt/good-v0", episodes(), "Pendulum-v1", root=tmp_path)
+    import h5py
+
+    with h5py.File(good / "data" / "main_data.hdf5", "r+") as f:
+        f["episode_3"][field][step] = np.nan
+    with pytest.raises(ValueError, match=f"data: episode 3 has a non-finite value in {field} at step {step}"):
+        load_episodes("tt/good-v0", root=tmp_path)
+
+
+WRITE = """
+import numpy as np
+from test_faults_files import episodes
+from sb3_dfbt.data import write_minari_dataset
+write_minari_dataset("tt/data-v0", episodes(seed=1), "Pendulum-v1", root="root", overwrite=True)
+"""
+
+
+@pytest.mark.parametrize("kill_at", [1, 2])
+def test_a_killed_overwrite_never_loses_the_dataset(tmp_path, kill_at):
+    """kill_at=1: killed before the swap; kill_at=2: between moving the old one aside and the new one in."""
+    root = tmp_path / "root"
+    write_minari_dataset("tt/data-v0", episodes(seed=0), "Pendulum-v1", root=root)
+    assert run_killed(WRITE, kill_at, tmp_path) == 137
+    assert leftovers(root), "the killed writer left its work folder"
+    if kill_at == 2:
+        assert not (root / "tt" / "data-v0").exists()  # the id is missing until someone next opens it
+    eps, _ = load_episodes("tt/data-v0", root=root)  # reading recovers the old dataset
+    np.testing.assert_array_equal(eps[0].observations, episodes(seed=0)[0].observations)
+    assert leftovers(root) == []
+    write_minari_dataset("tt/data-v0", episodes(seed=1), "Pendulum-v1", root=root, overwrite=True)
+    np.testing.assert_array_equal(load_episodes("tt/data-v0", root=root)[0][0].observations, episodes(seed=1)[0].observations)
+
+
+# -- checkpoints and pretraining ----------------------------------------------------------------------
+PRETRAIN = """
+import torch
+from test_faults_files import episodes
+from sb3_dfbt.belief import DFBT, train_belief
+from sb3_dfbt.data import NormStats, WindowDataset
+eps = episodes(seed=3)
+model = DFBT(3, 1, 8, d_model=16, n_layers=1, n_heads=2)
+model.set_normalization(NormStats.from_episodes(eps))
+train_belief(model, WindowDataset(eps[:4], 8), WindowDataset(eps[4:], 8), max_updates=40, evaluations=4, progress=False,
+             checkpoint_path="out.pt", metadata={"run": "new"})
+"""
+
+
+@pytest.mark.parametrize("kill_at", [1, 2, "os.path.basename(b) == 'out.pt'"])
+def test_a_killed_or_failed_pretrain_run_keeps_the_previous_checkpoint(tmp_path, kill_at):
+    """Killed at the first or second write of its running best, or at the final swap itself."""
+    eps = episodes(seed=3)
+    old = DFBT(3, 1, 8, d_model=16, n_layers=1, n_heads=2)
+    old.save(tmp_path / "out.pt", {"run": "old"})
+    before = (tmp_path / "out.pt").read_bytes()
+    assert run_killed(PRETRAIN, kill_at, tmp_path) == 137
+    assert (tmp_path / "out.pt").read_bytes() == before
+    assert leftovers(tmp_path)
+    # A run that fails (here: its loss becomes NaN) keeps it too, and cleans up after itself.
+    model = DFBT(3, 1, 8, d_model=16, n_layers=1, n_heads=2)
+    model.set_normalization(NormStats.from_episodes(eps))
+    with pytest.raises(FloatingPointError, match="training loss became (nan|inf)"):
+        train_belief(model, WindowDataset(eps[:4], 8), WindowDataset(eps[4:], 8), max_updates=40, lr=1e30,
+                     progress=False, checkpoint_path=tmp_path / "out.pt")
+    assert (tmp_path / "out.pt").read_bytes() == before
+    # The next run that finishes removes the dead run's leftovers and replaces the checkpoint.
+    assert subprocess.run([sys.executable, "-c", PRETRAIN], cwd=tmp_path, capture_output=True,
+                          env={**os.environ, "PYTHONPATH": os.pathsep.join([str(Path(__file__).parent), *sys.path])}).returncode == 0
+    assert load_belief(tmp_path / "out.pt").checkpoint_metadata["run"] == "new"
+    assert leftovers(tmp_path) == []
+
+
+def test_a_killed_text_write_leaves_the_old_file(tmp_path):
+    write_text_atomic(tmp_path / "table.md", "old\n")
+    code = "from sb3_dfbt.io import write_text_atomic; write_text_atomic('table.md', 'new\\n')"
+    assert run_killed(code, 1, tmp_path) == 137
+    assert (tmp_path / "table.md").read_text() == "old\n" and leftovers(tmp_path)
+    write_text_atomic(tmp_path / "table.md", "newer\n")
+    assert (tmp_path / "table.md").read_text() == "newer\n" and leftovers(tmp_path) == []
+
+
+def test_a_budget_that_cannot_run_is_refused_before_training():
+    eps = episodes()
+    model = DFBT(3, 1, 8, d_model=16, n_layers=1, n_heads=2)
+    data = WindowDataset(eps, 8)
+    for kwargs, match in [
+        (dict(max_updates=-5), "max_updates=-5 must be an int >= 1"),
+        (dict(max_updates=0), "max_updates=0"),
+        (dict(max_updates=2.5), "max_updates=2.5"),
+        (dict(max_updates=None, time_budget_s=0), "time_budget_s=0 must be"),
+        (dict(max_updates=None, time_budget_s=-1.0), "time_budget_s=-1.0"),
+        (dict(max_updates=None, time_budget_s=None), "give max_updates, time_budget_s or both"),
+        (dict(batch_size=0), "batch_size=0 must be an int >= 1"),
+        (dict(lr=0.0), "lr=0.0 must be a number > 0"),
+    ]:
+        with pytest.raises(ValueError, match=match):
+            train_belief(model, data, **kwargs, progress=False)
