@@ -57,8 +57,9 @@ class BPQL(DelayFreeCriticSAC):
     actor_input = "acted"
 
     def __init__(self, policy, env, **kwargs: Any):
-        if kwargs.pop("n_steps", 1) != 1:
-            raise ValueError("BPQL is a 1-step method; use DFBTSAC for n-step targets")
+        n_steps = kwargs.pop("n_steps", 1)
+        if type(n_steps) is not int or n_steps != 1:
+            raise ValueError(f"n_steps={n_steps!r}: BPQL is a 1-step method; use DFBTSAC for n-step targets")
         env = self._flat(env)
         if hasattr(env, "get_attr") and isinstance(env.observation_space, spaces.Dict):
             raise ValueError(
