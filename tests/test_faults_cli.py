@@ -1,0 +1,160 @@
+"""Every command checks its arguments before any work: argparse-style errors (exit 2), no traceback."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+import sb3_dfbt.belief
+import sb3_dfbt.data
+import sb3_dfbt.demo
+from sb3_dfbt.belief import DFBT
+from sb3_dfbt.cli import main
+from sb3_dfbt.data import Episode, write_minari_dataset
+
+
+@pytest.fixture
+def no_work(monkeypatch):
+    """Any of the commands' real work fails the test: a bad argument must be refused before it."""
+
+    def work(*args, **kwargs):
+        raise AssertionError("the command started its work before refusing a bad argument")
+
+    for module, name in [(sb3_dfbt.data, "collect_mixed"), (sb3_dfbt.data, "collect_random"), (sb3_dfbt.data, "load_episodes"),
+                         (sb3_dfbt.belief, "train_belief"), (sb3_dfbt.demo, "run_demo")]:
+        monkeypatch.setattr(module, name, work)
+
+
+@pytest.fixture
+def h8(tmp_path):
+    path = tmp_path / "h8.pt"
+    DFBT(3, 1, 8, d_model=16, n_layers=1, n_heads=2).save(path)
+    return str(path)
+
+
+def refused(argv, capsys) -> str:
+    with pytest.raises(SystemExit) as exc:
+        main(argv)
+    err = capsys.readouterr().err
+    assert exc.value.code == 2 and "Traceback" not in err, err
+    return err
+
+
+PRE = ["pretrain", "--dataset", "sb3-dfbt/pendulum-mixed-v0", "--horizon", "8", "--out"]
+
+
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["--updates", "-5"], "argument --updates: '-5' must be >= 1"),
+        (["--updates", "0"], "argument --updates: '0' must be >= 1"),
+        (["--minutes", "0"], "argument --minutes: '0' must be > 0.0"),
+        (["--minutes", "-1"], "argument --minutes: '-1' must be > 0.0"),
+        (["--minutes", "nan"], "argument --minutes: 'nan' must be > 0.0"),
+        (["--batch-size", "0"], "argument --batch-size: '0' must be >= 1"),
+        (["--lr", "0"], "argument --lr: '0' must be > 0.0"),
+        (["--horizon", "0"], "argument --horizon: '0' must be >= 1"),
+        (["--val-fraction", "1.5"], "argument --val-fraction: '1.5' must be >= 0.0 and < 1.0"),
+        (["--val-fraction", "0.5", "--test-fraction", "0.5"], "leave no training episodes"),
+        (["--config", 'd_model="64"'], "d_model='64' must be an int"),
+        (["--config", "bogus=1"], r"unknown config ['bogus']"),
+        (["--model", "nope"], "unknown belief 'nope'"),
+        (["--threads", "0"], "argument --threads: '0' must be >= 1"),
+    ],
+)
+def test_bad_pretrain_arguments(args, message, tmp_path, capsys, no_work):
+    assert message in refused(PRE + [str(tmp_path / "out.pt")] + args, capsys)
+
+
+def test_pretrain_out_folder_is_refused_before_training(tmp_path, capsys, no_work):
+    assert f"--out {tmp_path} is a folder" in refused(PRE + [str(tmp_path)], capsys)
+
+
+def test_pretrain_minutes_alone_runs_for_the_minutes(tmp_path, monkeypatch):
+    rng = np.random.default_rng(0)
+    eps = [Episode(rng.normal(size=(41, 3)), rng.uniform(-1, 1, (40, 1)), rng.normal(size=40)) for _ in range(5)]
+    write_minari_dataset("sb3-dfbt/pendulum-mixed-v0", eps, "Pendulum-v1", root=tmp_path)
+    seen = {}
+    threads = []
+    monkeypatch.setattr(sb3_dfbt.belief, "train_belief", lambda model, *a, **kw: seen.update(kw) or sb3_dfbt.belief.TrainResult(0, 0.0, None, 0, None))
+    import torch
+
+    monkeypatch.setattr(torch, "set_num_threads", threads.append)
+    args = PRE + [str(tmp_path / "out.pt"), "--root", str(tmp_path)]
+    assert main(args + ["--minutes", "4"]) == 0
+    assert seen["max_updates"] is None and seen["time_budget_s"] == 240.0  # not the 5000-update default
+    assert main(args) == 0
+    assert seen["max_updates"] == 5000 and seen["time_budget_s"] is None
+    assert main(args + ["--minutes", "4", "--updates", "10"]) == 0
+    assert seen["max_updates"] == 10 and seen["time_budget_s"] == 240.0  # both given: whichever ends first
+    assert main(args + ["--threads", "3"]) == 0
+    assert threads == [1, 1, 1, 3]  # one torch thread unless told otherwise
+
+
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["--name", "../../evil-v0"], "is not a Minari id"),
+        (["--name", "/tmp/evil-v0"], "is not a Minari id"),
+        (["--kind", "random", "--random-steps", "0"], "--random-steps must be >= 1 for --kind random"),
+        (["--sac-steps", "0"], "--sac-steps must be >= 1 for --kind mixed"),
+        (["--policy-steps", "-1"], "argument --policy-steps: '-1' must be >= 0"),
+    ],
+)
+def test_bad_collect_arguments(args, message, tmp_path, capsys, no_work):
+    assert message in refused(["collect", "--env", "Pendulum-v1", "--root", str(tmp_path)] + args, capsys)
+    assert list(tmp_path.iterdir()) == []  # nothing created, inside the root or outside it
+
+
+def test_collect_refuses_an_existing_dataset_before_the_sac_run(tmp_path, capsys, no_work):
+    rng = np.random.default_rng(0)
+    eps = [Episode(rng.normal(size=(11, 3)), rng.uniform(-1, 1, (10, 1)), rng.normal(size=10))]
+    write_minari_dataset("sb3-dfbt/pendulum-policy-v0", eps, "Pendulum-v1", root=tmp_path)
+    err = refused(["collect", "--env", "Pendulum-v1", "--kind", "mixed", "--root", str(tmp_path)], capsys)
+    assert "'sb3-dfbt/pendulum-policy-v0' already exists" in err and "--overwrite" in err
+
+
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["--delay", "0"], "argument --delay: '0' must be >= 1"),
+        (["--jobs", "0"], "argument --jobs: '0' must be >= 1"),
+        (["--steps", "0"], "argument --steps: '0' must be >= 1"),
+        (["--episodes", "0"], "argument --episodes: '0' must be >= 1"),
+        (["--pretrain-seconds", "-3"], "argument --pretrain-seconds: '-3' must be > 0.0"),
+    ],
+)
+def test_bad_demo_arguments(args, message, capsys, no_work):
+    assert message in refused(["demo"] + args, capsys)
+
+
+def test_bad_evaluate_arguments(tmp_path, capsys):
+    assert "no saved model at nope.zip" in refused(["evaluate", "nope.zip", "--algo", "sac", "--env", "Pendulum-v1"], capsys)
+    (tmp_path / "agent.zip").write_bytes(b"")
+    base = ["evaluate", str(tmp_path / "agent.zip"), "--algo", "sac", "--env", "Pendulum-v1"]
+    assert "argument --episodes: '0' must be >= 1" in refused(base + ["--episodes", "0"], capsys)
+    assert "no belief checkpoint at missing.pt" in refused(base + ["--belief", "missing.pt"], capsys)
+
+
+def test_bad_eval_belief_arguments(h8, capsys, no_work):
+    assert "argument --windows: '0' must be >= 1" in refused(["eval-belief", h8, "--windows", "0"], capsys)
+    assert "--horizons [64] exceed every checkpoint's horizon (the longest is 8)" in refused(["eval-belief", h8, "--horizons", "64"], capsys)
+    assert "argument --horizons: '0' must be >= 1" in refused(["eval-belief", h8, "--horizons", "0"], capsys)
+    assert "no belief checkpoint at missing.pt" in refused(["eval-belief", "missing.pt"], capsys)
+
+
+def test_results_that_would_look_like_success_are_refused_in_the_api_too():
+    import gymnasium as gym
+
+    from sb3_dfbt.belief.evaluate import horizon_errors
+    from sb3_dfbt.data import WindowDataset
+    from sb3_dfbt.evaluation import evaluate_returns
+
+    rng = np.random.default_rng(0)
+    data = WindowDataset([Episode(rng.normal(size=(21, 3)), rng.normal(size=(20, 1)), rng.normal(size=20))], 8)
+    with pytest.raises(ValueError, match="n_windows=0 must be >= 1"):
+        horizon_errors(None, data, [1, 8], n_windows=0)
+    with pytest.raises(ValueError, match="must be a non-empty list"):
+        horizon_errors(None, data, [])
+    with pytest.raises(ValueError, match="episodes=0 must be an int >= 1"):
+        evaluate_returns(lambda obs: np.zeros(1), gym.make("Pendulum-v1"), episodes=0)
