@@ -51,6 +51,14 @@ class DemoBudget:
     episodes: int = 10
     sac_kwargs: dict[str, Any] = field(default_factory=dict)
 
+    def __post_init__(self) -> None:
+        for name in ("random_steps", "sac_data_steps", "policy_steps", "agent_steps", "eval_every", "episodes"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                raise ValueError(f"DemoBudget.{name}={value!r} must be an int >= 1")
+        if not isinstance(self.pretrain_seconds, (int, float)) or not 0 < self.pretrain_seconds < float("inf"):
+            raise ValueError(f"DemoBudget.pretrain_seconds={self.pretrain_seconds!r} must be a number of seconds > 0")
+
 
 @dataclass
 class DemoRow:
@@ -98,6 +106,9 @@ def run_demo(
     from sb3_dfbt.evaluation import normalized_return, random_returns
 
     budget = budget or DemoBudget()
+    for name, value in (("delay", delay), ("jobs", jobs)):  # checked before the minutes of data collection
+        if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+            raise ValueError(f"{name}={value!r} must be an int >= 1")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     console = Console(width=None if Console().is_terminal else 120)

@@ -158,3 +158,18 @@ def test_results_that_would_look_like_success_are_refused_in_the_api_too():
         horizon_errors(None, data, [])
     with pytest.raises(ValueError, match="episodes=0 must be an int >= 1"):
         evaluate_returns(lambda obs: np.zeros(1), gym.make("Pendulum-v1"), episodes=0)
+
+
+def test_the_demo_api_checks_its_arguments_before_collecting(tmp_path, monkeypatch):
+    from sb3_dfbt.demo import DemoBudget, run_demo
+
+    monkeypatch.setattr(sb3_dfbt.data, "collect_mixed", lambda *a, **k: pytest.fail("collected before checking"))
+    with pytest.raises(ValueError, match="delay=0 must be an int >= 1"):
+        run_demo(delay=0, out=tmp_path)
+    with pytest.raises(ValueError, match="jobs=0 must be an int >= 1"):
+        run_demo(jobs=0, out=tmp_path)
+    with pytest.raises(ValueError, match="DemoBudget.agent_steps=0"):
+        DemoBudget(agent_steps=0)
+    with pytest.raises(ValueError, match="DemoBudget.pretrain_seconds=-1"):
+        DemoBudget(pretrain_seconds=-1)
+    assert list(tmp_path.iterdir()) == []
