@@ -1,4 +1,4 @@
-"""Start-up hook that lets rl-zoo3 train sb3-dfbt's algorithms (``--algo dfbt_sac`` / ``bpql``).
+"""Start-up hook that lets rl-zoo3 train sb3-dfbt's algorithms (``--algo dfbt_sac`` / ``bpql`` / ``adrl``).
 
 rl-zoo3 has no plugin entry point and builds its ``--algo`` choices from
 ``rl_zoo3.utils.ALGOS`` before it imports ``--gym-packages``. So ``sb3_dfbt_zoo.pth``
@@ -39,7 +39,7 @@ class _RegisteringLoader:
         except Exception as err:  # never break rl-zoo3 for algorithms that are not ours
             import warnings
 
-            warnings.warn(f"sb3-dfbt could not register with {module.__name__} ({err!r}); --algo dfbt_sac/bpql are unavailable", stacklevel=2)
+            warnings.warn(f"sb3-dfbt could not register with {module.__name__} ({err!r}); --algo dfbt_sac/bpql/adrl are unavailable", stacklevel=2)
 
     def __getattr__(self, name: str):
         return getattr(self._loader, name)

@@ -46,9 +46,9 @@ def test_interpreter_start_and_import_do_not_load_torch():
 def test_importing_rl_zoo3_registers_algorithms_samplers_and_envs():
     out = python(
         "from rl_zoo3.utils import ALGOS; from rl_zoo3.hyperparams_opt import HYPERPARAMS_SAMPLER, HYPERPARAMS_CONVERTER; "
-        "import gymnasium as gym; from sb3_dfbt import DFBTSAC, BPQL; "
-        "assert ALGOS['dfbt_sac'] is DFBTSAC and ALGOS['bpql'] is BPQL; "
-        "assert {'dfbt_sac', 'bpql'} <= set(HYPERPARAMS_SAMPLER) and {'dfbt_sac', 'bpql'} <= set(HYPERPARAMS_CONVERTER); "
+        "import gymnasium as gym; from sb3_dfbt import ADRL, DFBTSAC, BPQL; "
+        "assert ALGOS['dfbt_sac'] is DFBTSAC and ALGOS['bpql'] is BPQL and ALGOS['adrl'] is ADRL; "
+        "assert {'dfbt_sac', 'bpql', 'adrl'} <= set(HYPERPARAMS_SAMPLER) and {'dfbt_sac', 'bpql', 'adrl'} <= set(HYPERPARAMS_CONVERTER); "
         "assert 'HalfCheetah-Delay32-v5' in gym.registry; print('ok')"
     )
     assert out.returncode == 0 and out.stdout.strip() == "ok", out.stderr
@@ -117,7 +117,7 @@ def load_config(algo: str) -> dict:
     return {k: v for k, v in yaml.safe_load((HYPERPARAMS / f"{algo}.yml").read_text()).items() if k in gym.registry}
 
 
-@pytest.mark.parametrize("algo", ["dfbt_sac", "bpql", "sac"])
+@pytest.mark.parametrize("algo", ["dfbt_sac", "bpql", "adrl", "sac"])
 def test_configs_cover_the_papers_settings(algo):
     config = load_config(algo)
     for base in BASE_ENVS:
@@ -125,8 +125,10 @@ def test_configs_cover_the_papers_settings(algo):
             assert delayed_env_id(base, delay) in config, (algo, base, delay)
     for env_id, params in config.items():
         assert params["policy"] == "MlpPolicy"
-        if algo in ("sac", "bpql"):
+        if algo in ("sac", "bpql", "adrl"):
             assert params["env_kwargs"] == {"flatten": True}
+        if algo == "adrl":
+            assert params["n_steps"] == 3
         if algo == "dfbt_sac":
             assert params["n_steps"] == 8
             (wrapper,) = params["env_wrapper"]
@@ -205,7 +207,7 @@ def test_zoo_train_and_enjoy_dfbt_sac(zoo_dir):
     assert "Episode Reward" in result.stdout
 
 
-@pytest.mark.parametrize("algo", ["bpql", "sac"])
+@pytest.mark.parametrize("algo", ["bpql", "adrl", "sac"])
 def test_zoo_train_baselines(zoo_dir, algo):
     zoo(["rl_zoo3.train", "--algo", algo, "--env", "Pendulum-Delay8-v1", "--conf-file", str(HYPERPARAMS / f"{algo}.yml"), *TINY], zoo_dir)
     assert (zoo_dir / "logs" / algo / "Pendulum-Delay8-v1_1" / "Pendulum-Delay8-v1.zip").is_file()

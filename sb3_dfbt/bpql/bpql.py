@@ -59,7 +59,11 @@ class BPQL(DelayFreeCriticSAC):
     def __init__(self, policy, env, **kwargs: Any):
         n_steps = kwargs.pop("n_steps", 1)
         if type(n_steps) is not int or n_steps != 1:
-            raise ValueError(f"n_steps={n_steps!r}: BPQL is a 1-step method; use DFBTSAC for n-step targets")
+            raise ValueError(f"n_steps={n_steps!r}: BPQL is a 1-step method; use DFBTSAC (or ADRL) for n-step targets")
+        self._init_augmented(policy, env, n_steps=1, **kwargs)
+
+    def _init_augmented(self, policy, env, n_steps: int, **kwargs: Any) -> None:
+        """Everything but the choice of N: the flat augmented-state env and the critic's state space."""
         env = self._flat(env)
         if hasattr(env, "get_attr") and isinstance(env.observation_space, spaces.Dict):
             raise ValueError(
@@ -72,7 +76,7 @@ class BPQL(DelayFreeCriticSAC):
             policy_kwargs = {**(kwargs.pop("policy_kwargs", None) or {}), "critic_observation_space": state_space}
         else:
             policy_kwargs = kwargs.pop("policy_kwargs", None)  # loading: the saved policy kwargs come back
-        super().__init__(policy, env, n_steps=1, policy_kwargs=policy_kwargs, **kwargs)
+        DelayFreeCriticSAC.__init__(self, policy, env, n_steps=n_steps, policy_kwargs=policy_kwargs, **kwargs)
 
     def _critic_space(self) -> spaces.Box:
         return self.policy_kwargs["critic_observation_space"]

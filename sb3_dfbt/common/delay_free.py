@@ -317,6 +317,12 @@ class DelayFreeCriticSAC(SAC):
         next_q = th.min(next_q, dim=1, keepdim=True)[0] - ent_coef * next_log_prob.reshape(-1, 1)
         return data.rewards + (1 - data.dones) * data.discounts * next_q
 
+    def _actor_optimizers(self) -> list[th.optim.Optimizer]:
+        return [self.actor.optimizer]
+
+    def _update_other_actors(self, data: DelayFreeSamples, alive: th.Tensor, n_alive: th.Tensor) -> None:
+        """Called after each actor update, on the same batch: for algorithms with more than one actor (ADRL)."""
+
     def train(self, gradient_steps: int, batch_size: int = 64) -> None:
         if self.replay_buffer.size() == 0:
             return  # nothing delivered yet: early steps of a long delay
@@ -326,7 +332,8 @@ class DelayFreeCriticSAC(SAC):
             optimizers += [self.ent_coef_optimizer]
         self._update_learning_rate(optimizers)
         actor_lr = self.actor_lr_schedule(self._current_progress_remaining)
-        update_learning_rate(self.actor.optimizer, actor_lr)
+        for actor_optimizer in self._actor_optimizers():
+            update_learning_rate(actor_optimizer, actor_lr)
         self.logger.record("train/actor_learning_rate", actor_lr)
 
         ent_coef_losses, ent_coefs, actor_losses, critic_losses = [], [], [], []
@@ -375,6 +382,7 @@ class DelayFreeCriticSAC(SAC):
                 self.actor.optimizer.zero_grad()
                 actor_loss.backward()
                 self.actor.optimizer.step()
+                self._update_other_actors(data, alive, n_alive)
 
             if gradient_step % self.target_update_interval == 0:
                 polyak_update(self.critic.parameters(), self.critic_target.parameters(), self.tau)

@@ -12,13 +12,15 @@ method                            agent and the env it learns in
 ``DFBT-SAC(1)``                   :class:`~sb3_dfbt.DFBTSAC` with N = 1 and ``actor_input="forecast"`` (the paper's)
 ``A-SAC``                         SB3 SAC on ``DelayedObservation(flatten=True)``
 ``BPQL``                          :class:`~sb3_dfbt.BPQL` on the Dict ``DelayedObservation``
+``ADRL``                          :class:`~sb3_dfbt.ADRL` (AD-SAC, N = 3, auxiliary delay 0) on the Dict
+                                  ``DelayedObservation``
 ``SAC on recursive belief``       SB3 SAC on ``BeliefObservation`` with a recursive belief
 ``SAC on DFBT belief``            SB3 SAC on ``BeliefObservation`` with the DFBT checkpoint DFBT-SAC uses
 ``SAC (no delay)``                SB3 SAC on the base env: the reference R_sac
 ================================  =======================================================
 
 :func:`train_and_evaluate` also reports ``transitions_per_step``: the transitions an agent built on the
-delay-free critic (DFBT-SAC, BPQL) stored per env step (``n_transitions / num_timesteps``), ``None`` for
+delay-free critic (DFBT-SAC, BPQL, ADRL) stored per env step (``n_transitions / num_timesteps``), ``None`` for
 plain SAC.
 """
 
@@ -38,6 +40,7 @@ METHODS = (
     "DFBT-SAC(1)",
     "A-SAC",
     "BPQL",
+    "ADRL",
     "SAC on recursive belief",
     "SAC on DFBT belief",
     "SAC (no delay)",
@@ -72,7 +75,7 @@ def method_env(env_id: str, method: str, delay, beliefs: Mapping[str, Any] | Non
         return base
     if method == "A-SAC":
         return DelayedObservation(base, delay, arrival=arrival, flatten=True)
-    if method == "BPQL":
+    if method in ("BPQL", "ADRL"):
         return DelayedObservation(base, delay, arrival=arrival)
     kind = NEEDS_BELIEF[method]
     if not beliefs or kind not in beliefs:
@@ -84,7 +87,7 @@ def method_model(method: str, env: gym.Env, seed: int, **sac_kwargs: Any):
     """A fresh agent for ``method``, with the same SAC settings for every method."""
     from stable_baselines3 import SAC
 
-    from sb3_dfbt import BPQL, DFBTSAC
+    from sb3_dfbt import ADRL, BPQL, DFBTSAC
 
     if method not in METHODS:
         raise ValueError(f"unknown method {method!r}; choose from {METHODS}")
@@ -92,6 +95,8 @@ def method_model(method: str, env: gym.Env, seed: int, **sac_kwargs: Any):
         return DFBTSAC("MlpPolicy", env, seed=seed, **{**DFBT_SAC_KWARGS[method], **sac_kwargs})
     if method == "BPQL":
         return BPQL("MlpPolicy", env, seed=seed, **sac_kwargs)
+    if method == "ADRL":
+        return ADRL("MlpPolicy", env, seed=seed, **sac_kwargs)
     return SAC("MlpPolicy", env, seed=seed, **sac_kwargs)
 
 

@@ -1,4 +1,4 @@
-"""rl-zoo3 integration: ``--algo dfbt_sac`` and ``--algo bpql``, delayed env ids, Optuna samplers.
+"""rl-zoo3 integration: ``--algo dfbt_sac``, ``--algo bpql`` and ``--algo adrl``, delayed env ids, Optuna samplers.
 
 Nothing here runs unless rl-zoo3 is imported: the start-up hook ``_sb3_dfbt_zoo`` (installed
 as ``sb3_dfbt_zoo.pth``) calls these functions right after the rl-zoo3 module they extend
@@ -22,16 +22,18 @@ import inspect
 from pathlib import Path
 from types import ModuleType
 
-ALGO_NAMES = ("dfbt_sac", "bpql")
+ALGO_NAMES = ("dfbt_sac", "bpql", "adrl")
 
 
 def register_algos(utils: ModuleType) -> None:
+    from sb3_dfbt.adrl import ADRL
     from sb3_dfbt.bpql import BPQL
     from sb3_dfbt.dfbt_sac import DFBTSAC
     from sb3_dfbt.zoo.envs import register_delayed_envs
 
     utils.ALGOS.setdefault("dfbt_sac", DFBTSAC)
     utils.ALGOS.setdefault("bpql", BPQL)
+    utils.ALGOS.setdefault("adrl", ADRL)
     register_delayed_envs()
 
 
@@ -40,9 +42,10 @@ def register_samplers(hyperparams_opt: ModuleType) -> None:
 
     hyperparams_opt.HYPERPARAMS_SAMPLER.setdefault("dfbt_sac", sample_dfbt_sac_params)
     hyperparams_opt.HYPERPARAMS_CONVERTER.setdefault("dfbt_sac", convert_dfbt_sac_params)
-    # BPQL tunes what SAC tunes.
-    hyperparams_opt.HYPERPARAMS_SAMPLER.setdefault("bpql", hyperparams_opt.sample_sac_params)
-    hyperparams_opt.HYPERPARAMS_CONVERTER.setdefault("bpql", hyperparams_opt.convert_offpolicy_params)
+    # BPQL and ADRL tune what SAC tunes.
+    for algo in ("bpql", "adrl"):
+        hyperparams_opt.HYPERPARAMS_SAMPLER.setdefault(algo, hyperparams_opt.sample_sac_params)
+        hyperparams_opt.HYPERPARAMS_CONVERTER.setdefault(algo, hyperparams_opt.convert_offpolicy_params)
 
 
 def default_config(algo: str) -> Path | None:

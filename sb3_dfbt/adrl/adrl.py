@@ -1,0 +1,147 @@
+"""ADRL / AD-SAC (Wu et al., ICML 2024, "Boosting Reinforcement Learning with Strongly Delayed
+Feedback Through Auxiliary Short Delays"), as the DFBT paper compares it.
+
+The long-delayed task (delay Δ, augmented state x) is learned through an auxiliary task with a
+short delay δ. With δ = 0, ADRL's default, the auxiliary state is the delivered state s itself,
+so the critic Q(s, a) is delay-free, as in BPQL and DFBT-SAC. Two actors share it: π(a|x), which
+the agent acts with, and the auxiliary π_aux(a|s). For a stored transition
+(s_j, a_j, R, γ^n, done, s_{j+n}, x_{j+n}) with n = min(N, t_j − j) (N = 3 by default):
+
+    a₁ ~ π_aux(·|s_{j+n}),  a₂ ~ π(·|x_{j+n})
+    target = R + (1 − done) γ^n min(Q̄₁(s_{j+n}, a₁) − α_aux log π_aux(a₁|s_{j+n}),
+                                    Q̄₂(s_{j+n}, a₂) − α log π(a₂|x_{j+n}))
+    critic:  minimise ½ Σ_i (Q_i(s_j, a_j) − target)²
+    π:       minimise E[(1 − done) (α log π(a|x_{j+n}) − min_i Q_i(s_{j+n}, a))],          a ~ π(·|x_{j+n})
+    π_aux:   minimise E[(1 − done) (α_aux log π_aux(a|s_{j+n}) − min_i Q_i(s_{j+n}, a))],  a ~ π_aux(·|s_{j+n})
+
+with one entropy coefficient per actor, each tuned to the target entropy.
+
+Kept causal, like every method here:
+
+- ADRL's own code picks, at each training step, whichever actor's action the critic values
+  more, and evaluating that needs the current state s_t, which the delayed agent does not
+  have. Here the agent always acts with π(·|x_t); π_aux only shapes the critic's target.
+- Transitions are built from delivered states only, each when its states have arrived
+  (:mod:`sb3_dfbt.common.transitions`), so stochastic delays are handled like BPQL's.
+- ADRL updates one of its two actors per actor step, at random; here both are updated on the
+  same batch at every actor step (``policy_delay``), which removes a source of noise.
+
+``aux_delay`` δ > 0 (an auxiliary state (s_{j−δ}, a_{j−δ..j−1})) is refused: such a state can
+be needed before s_{j−δ} has been delivered under stochastic delays, and the transition
+builder does not assemble it.
+"""
+
+from __future__ import annotations
+
+from typing import Any, ClassVar
+
+import numpy as np
+import torch as th
+from stable_baselines3.common.utils import update_learning_rate
+
+from sb3_dfbt.adrl.policies import ADRLPolicy
+from sb3_dfbt.bpql.bpql import BPQL
+from sb3_dfbt.common.delay_free import DelayFreeSamples
+
+#: ADRL's default auxiliary delay (its code's ``AUX_DELAY_STEPS``) and N-step length (``N_STEPS``).
+DEFAULT_AUX_DELAY = 0
+DEFAULT_N_STEPS = 3
+
+
+class ADRL(BPQL):
+    """ADRL (AD-SAC): ``ADRL("MlpPolicy", DelayedObservation(env, delay))``.
+
+    :param env: a Dict ``DelayedObservation`` (flattened here for the actor), or an env / VecEnv
+        built with ``DelayedObservation(..., flatten=True)``.
+    :param n_steps: N of the multi-step target (ADRL's default: 3).
+    :param aux_delay: the auxiliary task's delay δ; 0 (ADRL's default) is the one supported.
+    :param kwargs: everything else goes to :class:`~stable_baselines3.SAC` (``actor_learning_rate``
+        and ``policy_delay`` as in :class:`~sb3_dfbt.DFBTSAC`); both actors use the actor's
+        learning rate.
+
+    Example:
+        >>> import gymnasium as gym
+        >>> from sb3_dfbt import ADRL, DelayedObservation
+        >>> model = ADRL("MlpPolicy", DelayedObservation(gym.make("Pendulum-v1"), 4), learning_starts=50).learn(100)
+        >>> model.predict(model.env.reset())[0].shape
+        (1, 1)
+    """
+
+    policy_aliases: ClassVar[dict] = {"MlpPolicy": ADRLPolicy}
+
+    def __init__(self, policy, env, n_steps: int = DEFAULT_N_STEPS, aux_delay: int = DEFAULT_AUX_DELAY, **kwargs: Any):
+        if type(aux_delay) is not int or aux_delay != 0:
+            raise ValueError(
+                f"aux_delay={aux_delay!r}: only δ = 0 (ADRL's default, a delay-free auxiliary task) is supported; "
+                "an auxiliary state with δ > 0 can need states that have not been delivered yet"
+            )
+        n_critics = (kwargs.get("policy_kwargs") or {}).get("n_critics", 2)
+        if n_critics != 2:
+            raise ValueError(f"n_critics={n_critics}: ADRL pairs Q̄₁ with the auxiliary actor and Q̄₂ with the agent's; use 2")
+        self.aux_delay = aux_delay
+        self._init_augmented(policy, env, n_steps=n_steps, **kwargs)
+
+    # -- set-up: the auxiliary actor and its entropy coefficient ------------------------------------
+    def _setup_model(self) -> None:
+        super()._setup_model()
+        self.aux_actor = self.policy.aux_actor
+        if self.ent_coef_optimizer is not None:  # "auto": α_aux starts where α does and is tuned alike
+            start = float(th.exp(self.log_ent_coef.detach()).item())
+            self.log_ent_coef_aux = th.log(th.ones(1, device=self.device) * start).requires_grad_(True)
+            self.ent_coef_aux_optimizer = th.optim.Adam([self.log_ent_coef_aux], lr=self.lr_schedule(1))
+        else:
+            self.log_ent_coef_aux, self.ent_coef_aux_optimizer = None, None
+
+    def _aux_ent_coef(self) -> th.Tensor:
+        return self.ent_coef_tensor if self.log_ent_coef_aux is None else th.exp(self.log_ent_coef_aux.detach())
+
+    def _actor_optimizers(self) -> list[th.optim.Optimizer]:
+        return [self.actor.optimizer, self.aux_actor.optimizer]
+
+    # -- the update ----------------------------------------------------------------------------------
+    @th.no_grad()
+    def critic_target_values(self, data: DelayFreeSamples, ent_coef: th.Tensor) -> th.Tensor:
+        """R + (1 − done) γ^n min(Q̄₁(s', a₁) − α_aux log π_aux(a₁|s'), Q̄₂(s', a₂) − α log π(a₂|x')),
+        a₁ ~ π_aux(·|s'), a₂ ~ π(·|x'), with s' = s_{j+n} and x' = x_{j+n}."""
+        a_aux, log_prob_aux = self.aux_actor.action_log_prob(data.next_observations)
+        a_agent, log_prob = self.actor.action_log_prob(data.next_actor_inputs)
+        q_aux = self.critic_target(data.next_observations, a_aux)[0] - self._aux_ent_coef() * log_prob_aux.reshape(-1, 1)
+        q_agent = self.critic_target(data.next_observations, a_agent)[1] - ent_coef * log_prob.reshape(-1, 1)
+        return data.rewards + (1 - data.dones) * data.discounts * th.min(q_aux, q_agent)
+
+    def _update_other_actors(self, data: DelayFreeSamples, alive: th.Tensor, n_alive: th.Tensor) -> None:
+        # π_aux: (1 − done) (α_aux log π_aux(a|s_{j+n}) − min_i Q_i(s_{j+n}, a)),  a ~ π_aux(·|s_{j+n})
+        actions, log_prob = self.aux_actor.action_log_prob(data.next_observations)
+        log_prob = log_prob.reshape(-1, 1)
+        if self.ent_coef_aux_optimizer is not None:
+            # α_aux: −log α_aux (log π_aux(a|s_{j+n}) + target entropy), masked by (1 − done)
+            ent_loss = -(alive * self.log_ent_coef_aux * (log_prob + self.target_entropy).detach()).sum() / n_alive
+            self.ent_coef_aux_optimizer.zero_grad()
+            ent_loss.backward()
+            self.ent_coef_aux_optimizer.step()
+        q = th.cat(self.critic(data.next_observations, actions), dim=1)
+        loss = (alive * (self._aux_ent_coef() * log_prob - th.min(q, dim=1, keepdim=True)[0])).sum() / n_alive
+        self.aux_actor.optimizer.zero_grad()
+        loss.backward()
+        self.aux_actor.optimizer.step()
+        self._aux_losses.append(loss.item())
+
+    def train(self, gradient_steps: int, batch_size: int = 64) -> None:
+        if self.ent_coef_aux_optimizer is not None:
+            update_learning_rate(self.ent_coef_aux_optimizer, self.lr_schedule(self._current_progress_remaining))
+        self._aux_losses: list[float] = []
+        super().train(gradient_steps, batch_size)
+        if self._aux_losses:
+            self.logger.record("train/aux_actor_loss", np.mean(self._aux_losses))
+        self.logger.record("train/ent_coef_aux", float(self._aux_ent_coef().item()))
+
+    # -- saving --------------------------------------------------------------------------------------
+    def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
+        state_dicts, variables = super()._get_torch_save_params()
+        state_dicts = state_dicts + ["aux_actor.optimizer"]
+        if self.ent_coef_aux_optimizer is not None:
+            state_dicts, variables = state_dicts + ["ent_coef_aux_optimizer"], variables + ["log_ent_coef_aux"]
+        return state_dicts, variables
+
+    def _excluded_save_params(self) -> list[str]:
+        return super()._excluded_save_params() + ["aux_actor", "_aux_losses"]
