@@ -63,14 +63,17 @@ from sb3_dfbt.evaluation.methods import NEEDS_BELIEF  # noqa: E402
 from sb3_dfbt.io import write_text_atomic  # noqa: E402
 
 RESULTS = HERE / "results"
-#: The compared methods (the table needs all of them): every method of sb3_dfbt.evaluation.methods but
-#: "DFBT-SAC" (the class default, which is one of the two explicit actor inputs) and "SAC (no delay)" (R_sac).
-METHODS = [m for m in ALL_METHODS if m not in ("DFBT-SAC", "SAC (no delay)")]
+#: The compared methods (the table needs all of them): the methods of sb3_dfbt.evaluation.methods but
+#: "DFBT-SAC" (the class default, which is one of the two explicit actor inputs), "SAC (no delay)" (R_sac),
+#: and those only the paper matrix runs (benchmarks/paper_matrix.py: ADRL, the other beliefs, fine-tuning).
+PAPER_MATRIX_ONLY = ("ADRL", "DFBT-SAC (fine-tuned)", "SAC on GRU belief", "SAC on AR belief")
+METHODS = [m for m in ALL_METHODS if m not in ("DFBT-SAC", "SAC (no delay)", *PAPER_MATRIX_ONLY)]
 CHOICES = [m for m in ALL_METHODS if m != "SAC (no delay)"]
 #: Measured side by side: started together for each (delay, seed).
 PAIR = ("DFBT-SAC (forecast)", "A-SAC")
 DFBT_MODES = ("DFBT-SAC (forecast)", "DFBT-SAC (acted)")
-BELIEF_MODELS = {"dfbt": ("dfbt", "DFBT"), "recursive": ("mlp", "RecursiveMLP")}
+BELIEF_MODELS = {"dfbt": ("dfbt", "DFBT"), "recursive": ("mlp", "RecursiveMLP"), "rnn": ("rnn", "RecurrentBelief"),
+                 "ar": ("ar", "AutoregressiveTransformer")}
 TEST_FRACTION = 0.1
 VAL_FRACTION = 0.1
 

@@ -10,11 +10,14 @@ method                            agent and the env it learns in
 ``DFBT-SAC (acted)``              the same with ``actor_input="acted"`` (the actor learns on the input the
                                   agent acted on at j + n)
 ``DFBT-SAC(1)``                   :class:`~sb3_dfbt.DFBTSAC` with N = 1 and ``actor_input="forecast"`` (the paper's)
+``DFBT-SAC (fine-tuned)``         ``DFBT-SAC (forecast)`` with online belief fine-tuning (the paper's Table 4)
 ``A-SAC``                         SB3 SAC on ``DelayedObservation(flatten=True)``
 ``BPQL``                          :class:`~sb3_dfbt.BPQL` on the Dict ``DelayedObservation``
 ``ADRL``                          :class:`~sb3_dfbt.ADRL` (AD-SAC, N = 3, auxiliary delay 0) on the Dict
                                   ``DelayedObservation``
-``SAC on recursive belief``       SB3 SAC on ``BeliefObservation`` with a recursive belief
+``SAC on recursive belief``       SB3 SAC on ``BeliefObservation`` with a recursive belief (the DATS-like MLP)
+``SAC on GRU belief``             the same with the D-Dreamer-like ``RecurrentBelief``
+``SAC on AR belief``              the same with the D-SAC-like ``AutoregressiveTransformer``
 ``SAC on DFBT belief``            SB3 SAC on ``BeliefObservation`` with the DFBT checkpoint DFBT-SAC uses
 ``SAC (no delay)``                SB3 SAC on the base env: the reference R_sac
 ================================  =======================================================
@@ -44,6 +47,9 @@ METHODS = (
     "SAC on recursive belief",
     "SAC on DFBT belief",
     "SAC (no delay)",
+    "DFBT-SAC (fine-tuned)",
+    "SAC on GRU belief",
+    "SAC on AR belief",
 )
 NEEDS_BELIEF = {
     "DFBT-SAC": "dfbt",
@@ -52,6 +58,9 @@ NEEDS_BELIEF = {
     "DFBT-SAC(1)": "dfbt",
     "SAC on recursive belief": "recursive",
     "SAC on DFBT belief": "dfbt",
+    "DFBT-SAC (fine-tuned)": "dfbt",
+    "SAC on GRU belief": "rnn",
+    "SAC on AR belief": "ar",
 }
 #: DFBTSAC settings per method; ``actor_input`` is given only where the method names it.
 DFBT_SAC_KWARGS: dict[str, dict[str, Any]] = {
@@ -59,13 +68,14 @@ DFBT_SAC_KWARGS: dict[str, dict[str, Any]] = {
     "DFBT-SAC (forecast)": dict(n_steps=8, actor_input="forecast"),
     "DFBT-SAC (acted)": dict(n_steps=8, actor_input="acted"),
     "DFBT-SAC(1)": dict(n_steps=1, actor_input="forecast"),  # the paper's DFBT-SAC(1): forecast 1 from s_j's window
+    "DFBT-SAC (fine-tuned)": dict(n_steps=8, actor_input="forecast", belief_finetune=True),
 }
 
 
 def method_env(env_id: str, method: str, delay, beliefs: Mapping[str, Any] | None = None, arrival: str = "ordered",
                device: str = "cpu") -> gym.Env:
-    """The env ``method`` learns and is scored in; ``beliefs`` maps ``"dfbt"``/``"recursive"`` to checkpoints
-    (run on ``device``)."""
+    """The env ``method`` learns and is scored in; ``beliefs`` maps the kinds of ``NEEDS_BELIEF``
+    (``"dfbt"``, ``"recursive"``, ``"rnn"``, ``"ar"``) to checkpoints (run on ``device``)."""
     from sb3_dfbt import BeliefObservation, DelayedObservation
 
     if method not in METHODS:

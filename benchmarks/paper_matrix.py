@@ -1,0 +1,343 @@
+"""Every method of the DFBT paper's agent tables, under the paper's protocol, one resumable matrix.
+
+    python benchmarks/paper_matrix.py --phase 1                  # HalfCheetah Δ32, Δ128, U(1,32) independent
+    python benchmarks/paper_matrix.py --phase 1 --list           # what is done and what is pending, nothing run
+    python benchmarks/paper_matrix.py --phase 1 2 --tables       # rebuild the tables and plots from the saved runs
+    python benchmarks/paper_matrix.py --phase 1 --workers 16 --stop-after 9   # a bigger machine, 9 minutes
+
+Phase 1 is HalfCheetah-v5 at Δ32, Δ128 and U(1,32) with independent arrival (the paper's
+protocol: a fresh d_t each step), 50k steps, 3 seeds, for DFBT-SAC, DFBT-SAC(1), SAC on the DFBT
+belief, SAC on the MLP belief (DATS-like), BPQL, ADRL, A-SAC and delay-free SAC (R_sac). Phase 2
+adds SAC on the GRU (D-Dreamer-like) and AR (D-SAC-like) beliefs and DFBT-SAC with online
+fine-tuning at Δ32, U(1,32) with ordered arrival (rows of their own), and Hopper-v5 at Δ32 and
+U(1,32) independent.
+
+Every method uses the same SB3 SAC settings: SB3's defaults (learning rate 3e-4 for actor, critic
+and α; batch 256; τ 0.005; γ 0.99; [256, 256]) with the paper's 5000 random steps first
+(``learning_starts``). The paper's split learning rates and actor delay are options of our own
+algorithms only, so they are left at SAC's values here, and every method is on the same footing.
+
+Beliefs are pretrained on the task's mixed dataset for a fixed number of updates (``--pretrain-updates``;
+never a wall-clock budget), one per horizon (32 serves Δ32 and U(1,32), 128 serves Δ128), with a
+test split of whole episodes; before any agent uses one it must beat the "state does not change"
+guess at every horizon it serves on those test episodes. The tables name each checkpoint with its
+L1 per horizon.
+
+Every run is saved when it finishes (one JSON under ``results/paper_matrix/<env>/agents/``,
+written atomically, committed; the trained agent under ``runs/paper_matrix/``, not committed),
+so the matrix grows over several sessions and machines: a run that is killed is simply run again.
+``--workers N`` runs N at once, one torch thread each; ``--stop-after M`` starts no run that
+could not be started before M minutes and, at M minutes, stops the ones still running (their
+JSON is never written, so nothing half-done is kept) and exits 0 with every finished run saved.
+The tables show how many of the planned runs each cell has, the normalised return (by
+delay-free SAC at the same budget), the raw return, and the paper's number for the same cell
+(``paper_numbers.json``, 1M steps, so a budget of 50k is expected to sit below it).
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime as dt
+import json
+import multiprocessing as mp
+import os
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE))
+from belief_accuracy import ensure_dataset, machine, slug  # noqa: E402
+from delayed_control import BELIEF_MODELS, belief_section, check_belief, delay_label, pretrain, setting_label  # noqa: E402
+
+from sb3_dfbt.evaluation.methods import NEEDS_BELIEF  # noqa: E402
+from sb3_dfbt.io import write_text_atomic  # noqa: E402
+
+RESULTS = HERE / "results" / "paper_matrix"
+AGENTS = HERE / "runs" / "paper_matrix"  # trained agents (zip): large, kept out of git
+PAPER = json.loads((HERE / "paper_numbers.json").read_text())
+STEPS, EVAL_EVERY, EPISODES, SEEDS = 50_000, 5_000, 10, (0, 1, 2)
+SAC_KWARGS = {"learning_starts": 5_000}
+PRETRAIN_UPDATES = 20_000
+#: Our method -> the paper's column.
+PAPER_COLUMN = {
+    "A-SAC": "A-SAC", "BPQL": "BPQL", "ADRL": "ADRL", "SAC on recursive belief": "DATS", "SAC on GRU belief": "D-Dreamer",
+    "SAC on AR belief": "D-SAC", "DFBT-SAC(1)": "DFBT-SAC(1)", "DFBT-SAC (forecast)": "DFBT-SAC",
+}
+PHASE1_METHODS = ("DFBT-SAC (forecast)", "DFBT-SAC(1)", "SAC on DFBT belief", "SAC on recursive belief", "BPQL", "ADRL", "A-SAC")
+REFERENCE = "SAC (no delay)"
+
+
+@dataclass(frozen=True)
+class Budget:
+    """Where runs go and how long they are (the defaults are the matrix's; smaller ones are for a quick look)."""
+
+    steps: int = STEPS
+    eval_every: int = EVAL_EVERY
+    episodes: int = EPISODES
+    results: Path = RESULTS
+    agents: Path = AGENTS
+
+
+@dataclass(frozen=True)
+class Run:
+    env_id: str
+    method: str
+    delay: int | tuple[int, int] | None
+    arrival: str
+    seed: int
+
+    @property
+    def setting(self) -> str:
+        return "none" if self.delay is None else setting_label(self.delay, self.arrival)
+
+    def name(self, budget: Budget) -> str:
+        return f"{slug(self.method)}_{slug(delay_label(self.delay))}_{self.arrival}_s{self.seed}_{budget.steps}steps"
+
+    def result_path(self, budget: Budget) -> Path:
+        return budget.results / slug(self.env_id) / "agents" / f"{self.name(budget)}.json"
+
+    @property
+    def horizon(self) -> int | None:
+        return None if self.delay is None else self.delay if isinstance(self.delay, int) else self.delay[1]
+
+
+def phase_runs(phase: int) -> list[Run]:
+    """The planned runs of a phase, in the order they are worth running."""
+    runs: list[Run] = []
+
+    def add(env_id, settings, methods):
+        for seed in SEEDS:
+            runs.append(Run(env_id, REFERENCE, None, "ordered", seed))  # R_sac first: every cell needs it
+            for delay, arrival in settings:
+                runs.extend(Run(env_id, m, delay, arrival, seed) for m in methods)
+
+    if phase == 1:
+        add("HalfCheetah-v5", [(32, "ordered"), ((1, 32), "independent"), (128, "ordered")], PHASE1_METHODS)
+    elif phase == 2:
+        add("HalfCheetah-v5", [(32, "ordered")], ("SAC on GRU belief", "SAC on AR belief", "DFBT-SAC (fine-tuned)"))
+        add("HalfCheetah-v5", [((1, 32), "ordered")], PHASE1_METHODS)
+        add("Hopper-v5", [(32, "ordered"), ((1, 32), "independent")], PHASE1_METHODS)
+    else:
+        raise SystemExit(f"--phase {phase}: the phases are 1 and 2")
+    return list(dict.fromkeys(runs))  # the reference runs are shared between settings
+
+
+def belief_path(env_id: str, kind: str, horizon: int, budget: Budget) -> Path:
+    return budget.results / slug(env_id) / f"{BELIEF_MODELS[kind][0]}-h{horizon}-u{PRETRAIN_UPDATES}.pt"
+
+
+def beliefs_for(run: Run, budget: Budget) -> dict[str, str]:
+    if run.method not in NEEDS_BELIEF:
+        return {}
+    kind = NEEDS_BELIEF[run.method]
+    return {kind: str(belief_path(run.env_id, kind, 32 if run.horizon <= 32 else 128, budget))}
+
+
+def prepare_beliefs(runs: list[Run], budget: Budget, data_root: Path, threads: int, train: bool = True) -> dict[Path, dict]:
+    """Pretrain (or reuse) and check every belief the runs need (``train=False``: only those that exist)."""
+    checks = {}
+    for env_id in dict.fromkeys(r.env_id for r in runs):
+        needed = sorted({(kind, Path(path)) for r in runs if r.env_id == env_id for kind, path in beliefs_for(r, budget).items()})
+        needed = [(kind, path) for kind, path in needed if train or path.is_file()]
+        if not needed:
+            continue
+        dataset_id = ensure_dataset(env_id, data_root, 0) if train else None
+        for kind, path in needed:
+            horizon = int(path.stem.split("-h")[1].split("-")[0])
+            if train:
+                pretrain(dataset_id, data_root, kind, horizon, PRETRAIN_UPDATES, threads, path, 0)
+            checks[path] = {**check_belief(str(path), horizon), "kind": kind}
+    return checks
+
+
+def train_one(run: Run, budget: Budget, beliefs: dict[str, str]) -> str:
+    """One run in a worker process: train, score, save the agent and then the result JSON (last, atomically)."""
+    import torch
+
+    from sb3_dfbt.evaluation.methods import train_and_evaluate
+
+    torch.set_num_threads(1)
+    started = time.time()
+    agent = budget.agents / slug(run.env_id) / f"{run.name(budget)}.zip"
+    agent.parent.mkdir(parents=True, exist_ok=True)
+    result = train_and_evaluate(run.env_id, run.method, run.delay, run.seed, budget.steps, beliefs=beliefs, arrival=run.arrival,
+                                eval_every=budget.eval_every, episodes=budget.episodes, sac_kwargs=SAC_KWARGS, save_path=str(agent))
+    result.update(delay=delay_label(run.delay), setting=run.setting, eval_every=budget.eval_every, episodes=budget.episodes,
+                  sac_kwargs=SAC_KWARGS, beliefs={k: Path(v).name for k, v in beliefs.items()}, agent=agent.name,
+                  started_at=started, finished_at=time.time(), machine=machine())
+    write_text_atomic(run.result_path(budget), json.dumps(result, indent=1) + "\n")
+    return run.name(budget)
+
+
+def run_pending(pending: list[Run], budget: Budget, workers: int, stop_after_min: float | None) -> tuple[int, int]:
+    """Run ``pending`` on ``workers`` processes; returns (finished, not finished: stopped or failed)."""
+    from tqdm.auto import tqdm
+
+    deadline = None if stop_after_min is None else time.monotonic() + 60.0 * stop_after_min
+    ctx = mp.get_context("spawn")  # fresh interpreters: torch threads do not survive a fork
+    pool = ctx.Pool(workers, maxtasksperchild=1)
+    finished, failed = 0, 0
+    try:
+        handles = [(run, pool.apply_async(train_one, (run, budget, beliefs_for(run, budget)))) for run in pending]
+        pool.close()
+        with tqdm(total=len(handles), desc="matrix runs", unit="run") as bar:
+            for run, handle in handles:
+                while not handle.ready():
+                    if deadline is not None and time.monotonic() > deadline:
+                        raise TimeoutError
+                    handle.wait(5.0)
+                try:
+                    handle.get()
+                    finished += 1
+                except Exception as exc:  # one failed run must not stop the others; it is reported and runs again next time
+                    failed += 1
+                    print(f"FAILED: {run} ({type(exc).__name__}: {exc})", flush=True)
+                bar.update(1)
+    except TimeoutError:
+        pool.terminate()  # unfinished runs leave no JSON: they will simply run again
+        finished = sum(1 for r in pending if r.result_path(budget).is_file())
+        print(f"stopped at the {stop_after_min:g}-minute limit: {finished} runs finished and saved, "
+              f"{len(pending) - finished} left for next time")
+        return finished, len(pending) - finished
+    finally:
+        pool.terminate()
+        pool.join()
+    return finished, failed
+
+
+# -- tables ------------------------------------------------------------------------------------------
+def paper_value(env_id: str, method: str, setting: str) -> str:
+    if method == "DFBT-SAC (fine-tuned)":
+        v = PAPER["fine_tune_delta32"].get(env_id, {}).get("offline + fine-tune") if setting == "32" else None
+        return "–" if v is None else f"{v:.2f}"
+    column = PAPER_COLUMN.get(method)
+    if column is None:
+        return "–"
+    if setting.endswith("independent"):
+        cell = PAPER["stochastic"].get(env_id, {}).get(setting.split()[0], {}).get(column)
+    elif setting.endswith("ordered"):
+        return "–"  # the paper has no ordered-arrival rows
+    else:
+        cell = PAPER["deterministic"].get(env_id, {}).get(setting, {}).get(column)
+    if cell is None:
+        return "–"
+    return f"{cell[0]:.2f}" + ("" if cell[1] is None else f" ± {cell[1]:.2f}")
+
+
+def build_tables(planned: list[Run], budget: Budget, checks: dict[Path, dict], command: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from sb3_dfbt.evaluation import normalized_return, random_returns
+    from sb3_dfbt.io import save_figure_atomic
+
+    for env_id in dict.fromkeys(r.env_id for r in planned):
+        mine = [r for r in planned if r.env_id == env_id]
+        done = {r: json.loads(r.result_path(budget).read_text()) for r in mine if r.result_path(budget).is_file()}
+        sac = [np.mean(done[r]["returns"]) for r in mine if r.method == REFERENCE and r in done]
+        r_random = float(np.mean(random_returns(env_id, budget.episodes)))
+        r_sac = float(np.mean(sac)) if sac else None
+        settings = list(dict.fromkeys(r.setting for r in mine if r.method != REFERENCE))
+        methods = list(dict.fromkeys(r.method for r in mine if r.method != REFERENCE))
+        lines = [
+            f"# Paper-protocol matrix: {env_id}",
+            "",
+            f"- command: `{command}`",
+            f"- machine: {machine()}; one torch thread per run",
+            f"- date: {dt.datetime.now(dt.timezone.utc).strftime('%Y-%m-%d %H:%M UTC')}",
+            f"- {budget.steps} env steps per run, seeds {list(SEEDS)}, the same SB3 SAC settings for every method "
+            f"(SB3 defaults with learning_starts={SAC_KWARGS['learning_starts']}); final score: {budget.episodes} deterministic episodes "
+            f"on seeds 10000+; learning curves every {budget.eval_every} steps (3 episodes, other seeds)",
+            "- U(1,K) independent: a fresh d_t each step (the paper's protocol); U(1,K) ordered: each state its own latency "
+            "(a different task, with rows of its own)",
+            f"- normalised = (R − R_random) / (R_sac − R_random); R_random = {r_random:.1f} (uniform actions), R_sac = "
+            + (f"{r_sac:.1f} (delay-free SAC, {len(sac)} of {len(SEEDS)} seeds, same budget)" if sac else "not run yet (raw returns only)"),
+            f"- runs: {len(done)} of {len(mine)} planned; a cell shows how many of its {len(SEEDS)} seeds are done",
+            "- paper: the DFBT paper's normalised return for the same cell (1M steps, 5 seeds, D4RL data): a ceiling for this budget",
+            "",
+        ]
+        env_checks = {p: c for p, c in checks.items() if slug(env_id) in str(p)}
+        for horizon in sorted({int(p.stem.split("-h")[1].split("-")[0]) for p in env_checks}):
+            lines += belief_section({c["kind"]: c for p, c in env_checks.items() if f"-h{horizon}-" in p.name}, horizon) + [""]
+        lines += ["| delay | method | runs | normalised (mean ± std) | return (mean ± std) | paper |", "|---|---|---:|---|---:|---|"]
+        for setting in settings:
+            for method in methods:
+                cell = [r for r in mine if r.setting == setting and r.method == method]
+                if not cell:
+                    continue
+                rets = [float(np.mean(done[r]["returns"])) for r in cell if r in done]
+                norm = [normalized_return(x, r_random, r_sac) for x in rets] if r_sac is not None else []
+                shown_norm = f"{np.mean(norm):.2f} ± {np.std(norm):.2f}" if norm else "–"
+                shown_ret = f"{np.mean(rets):.1f} ± {np.std(rets):.1f}" if rets else "–"
+                lines.append(f"| {setting} | {method} | {len(rets)}/{len(cell)} | {shown_norm} | {shown_ret} | "
+                             f"{paper_value(env_id, method, setting)} |")
+        if sac:
+            lines.append(f"| none | {REFERENCE} | {len(sac)}/{len(SEEDS)} | 1.00 | {np.mean(sac):.1f} ± {np.std(sac):.1f} | 1.00 |")
+        stem = budget.results / f"{slug(env_id)}"
+        write_text_atomic(stem.with_suffix(".md"), "\n".join(lines) + "\n")
+
+        fig, axes = plt.subplots(1, max(1, len(settings)), figsize=(5 * max(1, len(settings)), 3.8), squeeze=False)
+        for ax, setting in zip(axes[0], settings):
+            for method in methods + [REFERENCE]:
+                rs = [done[r] for r in mine if r in done and r.method == method and (r.setting == setting or method == REFERENCE)]
+                if not rs:
+                    continue
+                xs = [x for x, _ in rs[0]["curve"]]
+                ys = np.array([[y for _, y in r["curve"]] for r in rs])
+                ax.plot(xs, ys.mean(0), label=f"{method} ({len(rs)})", linestyle="--" if method == REFERENCE else "-")
+                ax.fill_between(xs, ys.min(0), ys.max(0), alpha=0.12)
+            ax.set_title(f"{env_id}, delay {setting}")
+            ax.set_xlabel("env steps")
+            ax.set_ylabel("return (3 eval episodes)")
+            ax.grid(alpha=0.3)
+        axes[0][0].legend(fontsize=7)
+        fig.tight_layout()
+        save_figure_atomic(fig, stem.with_suffix(".png"))
+        plt.close(fig)
+        print("\n".join(lines))
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--phase", type=int, nargs="+", default=[1], help="which phases' runs (1, 2)")
+    parser.add_argument("--workers", type=int, default=2, help="runs at once, one torch thread each")
+    parser.add_argument("--stop-after", type=float, help="minutes: stop cleanly then, keeping every finished run")
+    parser.add_argument("--methods", nargs="+", help="only these methods' runs (to split the matrix by hand)")
+    parser.add_argument("--list", action="store_true", help="print what is done and pending, run nothing")
+    parser.add_argument("--tables", action="store_true", help="only rebuild the tables and plots from saved runs")
+    parser.add_argument("--pretrain-threads", type=int, default=1)
+    parser.add_argument("--data-root", type=Path, default=HERE / "data" / "minari")
+    parser.add_argument("--steps", type=int, default=STEPS, help="env steps per run (other values: a quick look, saved apart by name)")
+    parser.add_argument("--eval-every", type=int, default=EVAL_EVERY)
+    parser.add_argument("--episodes", type=int, default=EPISODES)
+    parser.add_argument("--results", type=Path, default=RESULTS, help="where run JSONs, beliefs and tables go")
+    parser.add_argument("--agents", type=Path, default=AGENTS, help="where trained agents go")
+    args = parser.parse_args()
+    if args.workers < 1 or (args.stop_after is not None and args.stop_after <= 0) or min(args.steps, args.eval_every, args.episodes) < 1:
+        parser.error("--workers, --steps, --eval-every and --episodes must be >= 1, and --stop-after > 0")
+    budget = Budget(args.steps, args.eval_every, args.episodes, args.results, args.agents)
+    planned = [r for p in args.phase for r in phase_runs(p)]
+    selected = [r for r in planned if args.methods is None or r.method in args.methods]
+    pending = [r for r in selected if not r.result_path(budget).is_file()]
+    print(f"{len(planned)} runs planned, {sum(r.result_path(budget).is_file() for r in planned)} done, "
+          f"{len(pending)} pending in this selection")
+    if args.list:
+        for r in pending:
+            print(f"  pending: {r.env_id} {r.setting} {r.method} seed {r.seed}")
+        return
+    train = not args.tables
+    checks = prepare_beliefs(pending if train else planned, budget, args.data_root, args.pretrain_threads, train=train)
+    checks.update(prepare_beliefs(planned, budget, args.data_root, args.pretrain_threads, train=False))
+    if train and pending:
+        run_pending(pending, budget, args.workers, args.stop_after)
+    build_tables(planned, budget, checks, "python " + " ".join([os.path.relpath(__file__)] + sys.argv[1:]))
+
+
+if __name__ == "__main__":
+    main()
