@@ -81,3 +81,28 @@ def test_compared_methods_build_their_agents(tmp_path):
     bpql = train_and_evaluate("Pendulum-v1", "BPQL", 4, 0, 60, **run)
     assert 0.5 < bpql["transitions_per_step"] <= 1.0  # one per delivered state; the open episode's last ones are pending
     assert train_and_evaluate("Pendulum-v1", "A-SAC", 4, 0, 60, **run)["transitions_per_step"] is None
+
+
+def test_the_paper_matrix_methods_build_their_agents(tmp_path):
+    from stable_baselines3 import SAC
+
+    from sb3_dfbt import ADRL, DFBTSAC, BeliefObservation
+    from sb3_dfbt.belief import RecurrentBelief, make_belief
+    from sb3_dfbt.evaluation.methods import NEEDS_BELIEF, method_env, method_model
+
+    beliefs = {}
+    for kind, name, config in [("dfbt", "dfbt", dict(d_model=16, n_layers=1, n_heads=2)), ("rnn", "rnn", dict(deter=8, stoch=2, hidden=8)),
+                               ("ar", "ar", dict(d_model=16, n_layers=1, n_heads=2))]:
+        beliefs[kind] = str(tmp_path / f"{name}.pt")
+        make_belief(name, 3, 1, 4, **config).save(beliefs[kind])
+    adrl = method_model("ADRL", method_env("Pendulum-v1", "ADRL", (1, 4), arrival="independent"), seed=0)
+    assert isinstance(adrl, ADRL) and adrl.n_steps == 3
+    tuned = method_model("DFBT-SAC (fine-tuned)", method_env("Pendulum-v1", "DFBT-SAC (fine-tuned)", 4, beliefs), seed=0)
+    assert isinstance(tuned, DFBTSAC) and tuned.belief_finetune and tuned.n_steps == 8
+    for method in ("SAC on GRU belief", "SAC on AR belief"):
+        env = method_env("Pendulum-v1", method, 4, beliefs)
+        assert isinstance(env, BeliefObservation) and type(method_model(method, env, seed=0)) is SAC
+    assert isinstance(method_env("Pendulum-v1", "SAC on GRU belief", 4, beliefs).belief, RecurrentBelief)
+    with pytest.raises(ValueError, match="pass beliefs=\\{'ar'"):
+        method_env("Pendulum-v1", "SAC on AR belief", 4, {"dfbt": beliefs["dfbt"]})
+    assert set(NEEDS_BELIEF.values()) == {"dfbt", "recursive", "rnn", "ar"}
