@@ -238,3 +238,36 @@ def test_bpql_explains_what_to_do_with_a_dict_vecenv():
 
     with pytest.raises(ValueError, match="flatten: true"):
         BPQL("MlpPolicy", DummyVecEnv([lambda: DelayedObservation(gym.make("Pendulum-v1"), 4)]))
+
+
+# --- Optuna on a real PostgreSQL server (several machines share one study) ---------------------
+
+
+@pytest.fixture(scope="module")
+def postgres_url():
+    from postgres_server import postgres_server, server_binaries
+
+    if server_binaries() is None:
+        pytest.skip("no PostgreSQL server binaries (initdb, pg_ctl) on this machine; `.ci/run` installs the postgresql package")
+    with postgres_server() as url:
+        yield url
+
+
+def test_two_zoo_workers_share_one_study_on_postgresql(zoo_dir, postgres_url):
+    """``-optimize --storage postgresql://...`` from two processes at once: every trial lands in one study."""
+    import optuna
+
+    base = ["-m", "rl_zoo3.train", "--algo", "dfbt_sac", "--env", "Pendulum-Delay8-v1", "--conf-file", str(HYPERPARAMS / "dfbt_sac.yml"),
+            "-n", "300", "--hyperparams", "learning_starts:100", "-optimize", "--n-trials", "1", "--n-jobs", "1",
+            "--n-startup-trials", "1", "--n-evaluations", "1", "--eval-episodes", "1", "--pruner", "none",
+            "--storage", postgres_url, "--study-name", "dfbt-pendulum-pg", "--no-optim-plots"]
+    # Each worker gets its own log folder: two zoo processes in one folder pick the same experiment id.
+    workers = [subprocess.Popen([sys.executable, *base, "--log-folder", f"logs-worker{i}", "--seed", str(i)], cwd=zoo_dir,
+                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) for i in range(2)]
+    outputs = [w.communicate(timeout=600) for w in workers]
+    for w, (out, err) in zip(workers, outputs):
+        assert w.returncode == 0, f"{out[-2000:]}\n{err[-3000:]}"
+    study = optuna.load_study(study_name="dfbt-pendulum-pg", storage=postgres_url)
+    done = [t for t in study.trials if t.state == optuna.trial.TrialState.COMPLETE]
+    assert len(study.trials) == len(done) == 2, [t.state for t in study.trials]
+    assert all(1 <= t.params["n_steps"] <= 8 and t.user_attrs["sb3_dfbt_max_n_steps"] == 8 for t in done)
