@@ -4,6 +4,7 @@
     python benchmarks/paper_matrix.py --phase 1 --list           # what is done and what is pending, nothing run
     python benchmarks/paper_matrix.py --phase 1 2 --tables       # rebuild the tables and plots from the saved runs
     python benchmarks/paper_matrix.py --phase 1 --workers 16 --stop-after 9   # a bigger machine, 9 minutes
+    python benchmarks/paper_matrix.py --phase 1 --storage postgresql://... --study matrix   # one worker of many
 
 Phase 1 is HalfCheetah-v5 at Δ32, Δ128 and U(1,32) with independent arrival (the paper's
 protocol: a fresh d_t each step), 50k steps, 3 seeds, for DFBT-SAC, DFBT-SAC(1), SAC on the DFBT
@@ -29,6 +30,14 @@ so the matrix grows over several sessions and machines: a run that is killed is 
 ``--workers N`` runs N at once, one torch thread each; ``--stop-after M`` starts no run that
 could not be started before M minutes and, at M minutes, stops the ones still running (their
 JSON is never written, so nothing half-done is kept) and exits 0 with every finished run saved.
+With ``--storage URL --study NAME`` the matrix is an Optuna study with a ``GridSampler`` over
+its runs (one trial per run, its result JSON in the trial's user attributes), and this process
+is one worker: start any number, on any machines that reach the storage, one torch thread
+each. The grid gives trial k the k-th run, so no two workers start the same run. A worker
+that dies leaves its trial RUNNING; its heartbeat stops, and after the grace period the next
+worker marks it FAIL and queues it again (Optuna's ``RetryFailedTrialCallback``). A run that
+raised is queued again when a worker starts. The tables are then built from the study.
+
 The tables show how many of the planned runs each cell has, the normalised return (by
 delay-free SAC at the same budget), the raw return, and the paper's number for the same cell
 (``paper_numbers.json``, 1M steps, so a budget of 50k is expected to sit below it).
@@ -41,6 +50,8 @@ import datetime as dt
 import json
 import multiprocessing as mp
 import os
+import signal
+import socket
 import sys
 import time
 from dataclasses import dataclass
@@ -180,6 +191,7 @@ def run_pending(pending: list[Run], budget: Budget, workers: int, stop_after_min
     deadline = None if stop_after_min is None else time.monotonic() + 60.0 * stop_after_min
     ctx = mp.get_context("spawn")  # fresh interpreters: torch threads do not survive a fork
     pool = ctx.Pool(workers, maxtasksperchild=1)
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))  # `kill` stops the workers too (via finally), not only this process
     finished, failed = 0, 0
     try:
         handles = [(run, pool.apply_async(train_one, (run, budget, beliefs_for(run, budget)))) for run in pending]
@@ -209,6 +221,69 @@ def run_pending(pending: list[Run], budget: Budget, workers: int, stop_after_min
     return finished, failed
 
 
+# -- the matrix as an Optuna grid study (any number of workers, on any machines) -------------------------
+def open_study(url: str, name: str, cells: list[str], heartbeat: float):
+    """The study, created by whichever worker comes first; a heartbeat on each trial marks dead workers."""
+    import optuna
+
+    if url.endswith(".log"):  # a journal file: workers on one machine or a shared disk
+        storage = optuna.storages.JournalStorage(optuna.storages.journal.JournalFileBackend(url))
+    else:
+        storage = optuna.storages.RDBStorage(
+            url, heartbeat_interval=max(1, int(heartbeat)), grace_period=max(2, int(2 * heartbeat)),
+            failed_trial_callback=optuna.storages.RetryFailedTrialCallback(max_retry=3),
+        )
+    sampler = optuna.samplers.GridSampler({"cell": cells}, seed=0)
+    return optuna.create_study(study_name=name, storage=storage, sampler=sampler, load_if_exists=True, direction="maximize")
+
+
+def study_worker(runs: list[Run], budget: Budget, url: str, name: str, heartbeat: float, stop_after_min: float | None) -> int:
+    """Work on the study's cells until none is left; returns how many runs this worker did."""
+    import optuna
+    import torch
+
+    torch.set_num_threads(1)
+    cells = {r.name(budget): r for r in runs}
+    study = open_study(url, name, sorted(cells), heartbeat)
+    state = optuna.trial.TrialState
+    trials = study.get_trials(deepcopy=False)
+    # A run that raised is FAIL and counts as visited for the grid: queue it again, once.
+    settled = {t.params.get("cell") for t in trials if t.state in (state.COMPLETE, state.RUNNING, state.WAITING)}
+    for cell in sorted({t.params.get("cell") for t in trials if t.state == state.FAIL} - settled - {None}):
+        study.enqueue_trial({"cell": cell})
+    worker, done = f"{socket.gethostname()}-{os.getpid()}", [0]
+
+    def objective(trial) -> float:
+        cell = trial.suggest_categorical("cell", sorted(cells))
+        others = [t for t in study.get_trials(deepcopy=False) if t.number != trial.number and t.params.get("cell") == cell]
+        if any(t.state in (state.COMPLETE, state.RUNNING) for t in others):
+            # The grid is used up and this is a repeat: leave it to the trial that has it, and stop.
+            study.stop()
+            raise optuna.TrialPruned(f"{cell} is done or running in another trial")
+        run = cells[cell]
+        trial.set_user_attr("worker", worker)
+        if not run.result_path(budget).is_file():  # a run saved before (another worker's disk, an earlier session) counts
+            train_one(run, budget, beliefs_for(run, budget))
+        result = json.loads(run.result_path(budget).read_text())
+        trial.set_user_attr("result", result)
+        done[0] += 1
+        return float(np.mean(result["returns"]))
+
+    optuna.logging.set_verbosity(optuna.logging.WARNING)
+    study.optimize(objective, timeout=None if stop_after_min is None else 60.0 * stop_after_min, gc_after_trial=True)
+    print(f"worker {worker}: {done[0]} runs", flush=True)
+    return done[0]
+
+
+def study_results(planned: list[Run], budget: Budget, url: str, name: str, heartbeat: float) -> dict[Run, dict]:
+    import optuna
+
+    cells = {r.name(budget): r for r in planned}
+    study = open_study(url, name, sorted(cells), heartbeat)
+    return {cells[t.params["cell"]]: t.user_attrs["result"] for t in study.get_trials(deepcopy=False)
+            if t.state == optuna.trial.TrialState.COMPLETE and t.params.get("cell") in cells and "result" in t.user_attrs}
+
+
 # -- tables ------------------------------------------------------------------------------------------
 def paper_value(env_id: str, method: str, setting: str) -> str:
     if method == "DFBT-SAC (fine-tuned)":
@@ -228,7 +303,11 @@ def paper_value(env_id: str, method: str, setting: str) -> str:
     return f"{cell[0]:.2f}" + ("" if cell[1] is None else f" ± {cell[1]:.2f}")
 
 
-def build_tables(planned: list[Run], budget: Budget, checks: dict[Path, dict], command: str) -> None:
+def saved_results(planned: list[Run], budget: Budget) -> dict[Run, dict]:
+    return {r: json.loads(r.result_path(budget).read_text()) for r in planned if r.result_path(budget).is_file()}
+
+
+def build_tables(planned: list[Run], budget: Budget, results: dict[Run, dict], checks: dict[Path, dict], command: str) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -239,7 +318,7 @@ def build_tables(planned: list[Run], budget: Budget, checks: dict[Path, dict], c
 
     for env_id in dict.fromkeys(r.env_id for r in planned):
         mine = [r for r in planned if r.env_id == env_id]
-        done = {r: json.loads(r.result_path(budget).read_text()) for r in mine if r.result_path(budget).is_file()}
+        done = {r: results[r] for r in mine if r in results}
         sac = [np.mean(done[r]["returns"]) for r in mine if r.method == REFERENCE and r in done]
         r_random = float(np.mean(random_returns(env_id, budget.episodes)))
         r_sac = float(np.mean(sac)) if sac else None
@@ -318,6 +397,9 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=EPISODES)
     parser.add_argument("--results", type=Path, default=RESULTS, help="where run JSONs, beliefs and tables go")
     parser.add_argument("--agents", type=Path, default=AGENTS, help="where trained agents go")
+    parser.add_argument("--storage", help="Optuna storage URL (postgresql://..., sqlite:///..., or a journal *.log): be one worker of a study")
+    parser.add_argument("--study", default="sb3-dfbt-paper-matrix", help="the study's name (with --storage)")
+    parser.add_argument("--heartbeat", type=float, default=60.0, help="seconds between a worker's signs of life (with --storage)")
     args = parser.parse_args()
     if args.workers < 1 or (args.stop_after is not None and args.stop_after <= 0) or min(args.steps, args.eval_every, args.episodes) < 1:
         parser.error("--workers, --steps, --eval-every and --episodes must be >= 1, and --stop-after > 0")
@@ -334,9 +416,16 @@ def main() -> None:
     train = not args.tables
     checks = prepare_beliefs(pending if train else planned, budget, args.data_root, args.pretrain_threads, train=train)
     checks.update(prepare_beliefs(planned, budget, args.data_root, args.pretrain_threads, train=False))
+    command = "python " + " ".join([os.path.relpath(__file__)] + sys.argv[1:])
+    if args.storage:
+        if train:
+            study_worker(selected, budget, args.storage, args.study, args.heartbeat, args.stop_after)
+        # The study's grid is this selection: its table is the selection's.
+        build_tables(selected, budget, study_results(selected, budget, args.storage, args.study, args.heartbeat), checks, command)
+        return
     if train and pending:
         run_pending(pending, budget, args.workers, args.stop_after)
-    build_tables(planned, budget, checks, "python " + " ".join([os.path.relpath(__file__)] + sys.argv[1:]))
+    build_tables(planned, budget, saved_results(planned, budget), checks, command)
 
 
 if __name__ == "__main__":

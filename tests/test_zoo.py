@@ -243,16 +243,6 @@ def test_bpql_explains_what_to_do_with_a_dict_vecenv():
 # --- Optuna on a real PostgreSQL server (several machines share one study) ---------------------
 
 
-@pytest.fixture(scope="module")
-def postgres_url():
-    from postgres_server import postgres_server, server_binaries
-
-    if server_binaries() is None:
-        pytest.skip("no PostgreSQL server binaries (initdb, pg_ctl) on this machine; `.ci/run` installs the postgresql package")
-    with postgres_server() as url:
-        yield url
-
-
 def test_two_zoo_workers_share_one_study_on_postgresql(zoo_dir, postgres_url):
     """``-optimize --storage postgresql://...`` from two processes at once: every trial lands in one study."""
     import optuna

@@ -1,0 +1,59 @@
+"""The paper matrix as an Optuna grid study on a real PostgreSQL server: workers share it, and none duplicates a run."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from collections import Counter
+from pathlib import Path
+
+import optuna
+
+SCRIPT = Path(__file__).resolve().parents[1] / "benchmarks" / "paper_matrix.py"
+#: A tiny matrix: phase 1's belief-free runs (R_sac and A-SAC at three delays, three seeds), 200 steps each.
+TINY = ["--phase", "1", "--methods", "SAC (no delay)", "A-SAC", "--steps", "200", "--eval-every", "200", "--episodes", "1"]
+
+
+def worker(tmp_path: Path, url: str, study: str) -> subprocess.Popen:
+    args = [sys.executable, str(SCRIPT), *TINY, "--results", str(tmp_path / "results"), "--agents", str(tmp_path / "agents"),
+            "--storage", url, "--study", study, "--heartbeat", "1"]
+    return subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env={**os.environ, "OMP_NUM_THREADS": "1"})
+
+
+def test_workers_share_the_matrix_and_a_dead_workers_run_is_picked_up(tmp_path, postgres_url):
+    study_name = "matrix-test"
+    # A first worker is killed (SIGKILL: no clean-up at all) while it trains a run.
+    first = worker(tmp_path, postgres_url, study_name)
+    deadline = time.monotonic() + 180
+    while time.monotonic() < deadline:
+        try:
+            trials = optuna.load_study(study_name=study_name, storage=postgres_url).get_trials(deepcopy=False)
+        except KeyError:  # the study does not exist yet
+            trials = []
+        if any(t.state == optuna.trial.TrialState.RUNNING and "cell" in t.params for t in trials):
+            break
+        time.sleep(0.2)
+    os.kill(first.pid, signal.SIGKILL)
+    first.communicate()
+    time.sleep(3)  # past the grace period: its trial is stale
+    # Two workers then finish the matrix together.
+    workers = [worker(tmp_path, postgres_url, study_name) for _ in range(2)]
+    outputs = [w.communicate(timeout=600) for w in workers]
+    for w, (out, err) in zip(workers, outputs):
+        assert w.returncode == 0, f"{out[-2000:]}\n{err[-3000:]}"
+    study = optuna.load_study(study_name=study_name, storage=postgres_url)
+    trials = study.get_trials(deepcopy=False)
+    done = [t for t in trials if t.state == optuna.trial.TrialState.COMPLETE]
+    cells = Counter(t.params["cell"] for t in done)
+    assert len(cells) == 12 and set(cells.values()) == {1}, cells  # every run exactly once
+    per_worker = Counter(t.user_attrs["worker"] for t in done)
+    assert len(per_worker) >= 2 and all(n >= 1 for n in per_worker.values()), per_worker
+    assert any(t.state == optuna.trial.TrialState.FAIL for t in trials)  # the dead worker's trial, marked and retried
+    assert all("returns" in t.user_attrs["result"] for t in done)
+    print("runs per worker:", dict(per_worker))
+    # The table is built from the study: complete, every cell 3/3.
+    table = (tmp_path / "results" / "halfcheetah-v5.md").read_text()
+    assert "- runs: 12 of 12 planned" in table and table.count("| 3/3 |") == 4
