@@ -242,3 +242,20 @@ def test_invariants_hold_for_any_delay_range(low, width, arrival, length, seed):
     assert len(delays) == length + 1
     if low == high:
         assert delays == [min(t, low) for t in range(length + 1)]
+
+
+def test_a_longer_window_keeps_the_shape_under_shorter_delays():
+    """horizon=H: the observation of Δ8 in a 32-row window, so an agent trained at U(1,32) can be scored at Δ8."""
+    from counter_env import action_for
+
+    env = DelayedObservation(CounterEnv(length=40), 8, horizon=32)
+    obs, _ = env.reset(seed=0)
+    assert obs["actions"].shape == (32, 2) and env.observation_space["mask"].shape == (32,)
+    for t in range(20):
+        obs, *_ = env.step(action_for(t))
+    assert obs["mask"].sum() == 8 and obs["observation"][0] == 20 - 8
+    np.testing.assert_array_equal(obs["actions"][:8, 0], np.arange(12, 20))
+    assert not obs["actions"][8:].any()
+    for bad in (4, 10**6, 8.0):
+        with pytest.raises(ValueError, match="the window must hold the largest delay"):
+            DelayedObservation(CounterEnv(), 8, horizon=bad)

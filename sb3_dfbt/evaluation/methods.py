@@ -73,9 +73,10 @@ DFBT_SAC_KWARGS: dict[str, dict[str, Any]] = {
 
 
 def method_env(env_id: str, method: str, delay, beliefs: Mapping[str, Any] | None = None, arrival: str = "ordered",
-               device: str = "cpu") -> gym.Env:
+               device: str = "cpu", horizon: int | None = None) -> gym.Env:
     """The env ``method`` learns and is scored in; ``beliefs`` maps the kinds of ``NEEDS_BELIEF``
-    (``"dfbt"``, ``"recursive"``, ``"rnn"``, ``"ar"``) to checkpoints (run on ``device``)."""
+    (``"dfbt"``, ``"recursive"``, ``"rnn"``, ``"ar"``) to checkpoints (run on ``device``).
+    ``horizon`` is the delay window's length (default: the largest delay; see ``DelayedObservation``)."""
     from sb3_dfbt import BeliefObservation, DelayedObservation
 
     if method not in METHODS:
@@ -84,13 +85,13 @@ def method_env(env_id: str, method: str, delay, beliefs: Mapping[str, Any] | Non
     if method == "SAC (no delay)":
         return base
     if method == "A-SAC":
-        return DelayedObservation(base, delay, arrival=arrival, flatten=True)
+        return DelayedObservation(base, delay, arrival=arrival, flatten=True, horizon=horizon)
     if method in ("BPQL", "ADRL"):
-        return DelayedObservation(base, delay, arrival=arrival)
+        return DelayedObservation(base, delay, arrival=arrival, horizon=horizon)
     kind = NEEDS_BELIEF[method]
     if not beliefs or kind not in beliefs:
         raise ValueError(f"{method} acts on a belief: pass beliefs={{{kind!r}: <checkpoint>}}")
-    return BeliefObservation(DelayedObservation(base, delay, arrival=arrival), beliefs[kind], device=device)
+    return BeliefObservation(DelayedObservation(base, delay, arrival=arrival, horizon=horizon), beliefs[kind], device=device)
 
 
 def method_model(method: str, env: gym.Env, seed: int, **sac_kwargs: Any):

@@ -85,6 +85,9 @@ class DelayedObservation(gym.Wrapper, gym.utils.RecordConstructorArgs):
             freshest state that has arrived (never goes backwards). ``"independent"``: ``d_t``
             is drawn afresh each step (the observed state may go backwards).
         flatten: return one flat ``Box`` instead of the Dict.
+        horizon: the window's length H (default: the largest delay). A longer window keeps the
+            observation's shape when the delays change, so an agent trained at U(1,32) can be
+            scored at Δ8 with ``horizon=32``.
         privileged_info: also put the true current state in ``info["true_observation"]``
             (for evaluation and tests only).
 
@@ -120,12 +123,17 @@ class DelayedObservation(gym.Wrapper, gym.utils.RecordConstructorArgs):
         arrival: Arrival = "ordered",
         flatten: bool = False,
         privileged_info: bool = False,
+        horizon: int | None = None,
     ) -> None:
         gym.utils.RecordConstructorArgs.__init__(
-            self, delay=delay, arrival=arrival, flatten=flatten, privileged_info=privileged_info
+            self, delay=delay, arrival=arrival, flatten=flatten, privileged_info=privileged_info, horizon=horizon
         )
         gym.Wrapper.__init__(self, env)
         self.delay_low, self.delay_high = parse_delay(delay)
+        if horizon is not None and (not _is_int(horizon) or not self.delay_high <= horizon <= MAX_DELAY):
+            raise ValueError(
+                f"horizon={horizon!r}: the window must hold the largest delay, so give an int in {self.delay_high}..{MAX_DELAY} (or None)"
+            )
         if arrival not in ("ordered", "independent"):
             raise ValueError(f"arrival={arrival!r}: use 'ordered' (network-like) or 'independent' (redrawn each step).")
         for name, space in (("observation", env.observation_space), ("action", env.action_space)):
@@ -137,7 +145,7 @@ class DelayedObservation(gym.Wrapper, gym.utils.RecordConstructorArgs):
         self.arrival: Arrival = arrival
         self.flatten = bool(flatten)
         self.privileged_info = bool(privileged_info)
-        self.horizon = self.delay_high
+        self.horizon = self.delay_high if horizon is None else int(horizon)
         self.act_dim = int(np.prod(env.action_space.shape))
 
         base_obs: spaces.Box = env.observation_space

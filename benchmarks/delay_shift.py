@@ -1,0 +1,131 @@
+"""Robustness to a delay shift: the paper matrix's final agents, scored at delays they did not train on.
+
+    python benchmarks/delay_shift.py                  # HalfCheetah-v5, every finished phase-1 agent
+    python benchmarks/delay_shift.py --episodes 3     # a quicker look
+
+Users ask what happens when the delay at deployment is not the one trained for (Karamzade et
+al. 2025 report it for random out-of-sequence delays). This costs evaluations only: every final
+agent of the matrix (``paper_matrix.py``, saved under ``runs/paper_matrix/``) is scored
+
+- trained at U(1,32) independent: at Δ8, Δ32 and U(1,64) independent;
+- trained at Δ32: at U(1,32) independent;
+
+beside its score where it was trained. The delay window keeps the length the agent trained
+with (32 rows), so every agent reads the shape it learnt on. U(1,64) needs a 64-row window:
+agents that read the window itself (A-SAC, BPQL, ADRL) cannot take it, so their cells say
+n/a; agents on a belief read the belief's forecast, and are given the matrix's h128 checkpoint
+of the same belief for it (they trained with the h32 one). Scores are normalised by the
+matrix's delay-free SAC and uniform-random returns, with the same evaluation seeds (10000+).
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime as dt
+import json
+import os
+import sys
+from pathlib import Path
+
+import numpy as np
+
+HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE))
+from paper_matrix import AGENTS, PHASE1_METHODS, REFERENCE, RESULTS, Budget, belief_path, phase_runs, saved_results  # noqa: E402
+
+from belief_accuracy import machine, slug  # noqa: E402
+from sb3_dfbt.evaluation.methods import NEEDS_BELIEF  # noqa: E402
+from sb3_dfbt.io import write_text_atomic  # noqa: E402
+
+#: (trained at, [(scored at, arrival)]): delays as paper_matrix writes them.
+SHIFTS = {
+    "U(1,32) independent": [(8, "ordered"), (32, "ordered"), ((1, 64), "independent")],
+    "32": [((1, 32), "independent")],
+}
+WINDOW = 32  # the trained window length of every agent above
+READS_THE_WINDOW = ("A-SAC", "BPQL", "ADRL")
+
+
+def agent_class(method: str):
+    from stable_baselines3 import SAC
+
+    from sb3_dfbt import ADRL, BPQL, DFBTSAC
+
+    return {"BPQL": BPQL, "ADRL": ADRL}.get(method, DFBTSAC if method.startswith("DFBT-SAC") else SAC)
+
+
+def shift_env(run, delay, arrival: str, budget: Budget):
+    """The env an agent of ``run`` is scored in at ``delay``: its trained window length where that holds the delay."""
+    from sb3_dfbt.evaluation.methods import method_env
+
+    high = delay if isinstance(delay, int) else delay[1]
+    if high > WINDOW and run.method in READS_THE_WINDOW:
+        return None  # the agent reads a 32-row window: a 64-step delay does not fit in what it can see
+    beliefs = {}
+    if run.method in NEEDS_BELIEF:
+        kind = NEEDS_BELIEF[run.method]
+        beliefs = {kind: str(belief_path(run.env_id, kind, 32 if high <= 32 else 128, budget))}
+    return method_env(run.env_id, run.method, delay, beliefs, arrival, horizon=max(WINDOW, high))
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--env", default="HalfCheetah-v5")
+    parser.add_argument("--episodes", type=int, default=10)
+    parser.add_argument("--steps", type=int, default=50_000, help="the matrix runs' length (their file names)")
+    parser.add_argument("--results", type=Path, default=RESULTS)
+    parser.add_argument("--agents", type=Path, default=AGENTS)
+    args = parser.parse_args()
+    import torch
+
+    from sb3_dfbt.evaluation import EVAL_SEED_OFFSET, evaluate_returns, normalized_return, random_returns
+
+    torch.set_num_threads(1)
+    budget = Budget(steps=args.steps, results=args.results, agents=args.agents)
+    runs = [r for r in phase_runs(1) if r.env_id == args.env]
+    results = saved_results(runs, budget)
+    sac = [np.mean(results[r]["returns"]) for r in runs if r.method == REFERENCE and r in results]
+    if not sac:
+        raise SystemExit(f"no delay-free SAC run of {args.env} saved yet under {budget.results}: run paper_matrix.py first")
+    r_sac, r_random = float(np.mean(sac)), float(np.mean(random_returns(args.env, args.episodes)))
+    rows = []
+    for trained, targets in SHIFTS.items():
+        for method in PHASE1_METHODS:
+            mine = [r for r in runs if r.method == method and r.setting == trained and r in results]
+            home = [normalized_return(float(np.mean(results[r]["returns"])), r_random, r_sac) for r in mine]
+            for delay, arrival in targets:
+                label = f"{delay}" if isinstance(delay, int) else f"U({delay[0]},{delay[1]}) {arrival}"
+                scores = []
+                for r in mine:
+                    env = shift_env(r, delay, arrival, budget)
+                    if env is None:
+                        break
+                    # Loaded without the env: a belief agent keeps the env's belief (h128 at U(1,64)), not its own.
+                    agent = agent_class(method).load(budget.agents / slug(r.env_id) / results[r]["agent"], device="cpu")
+                    ret = evaluate_returns(agent, env, args.episodes, EVAL_SEED_OFFSET)
+                    scores.append(normalized_return(float(np.mean(ret)), r_random, r_sac))
+                rows.append(dict(method=method, trained=trained, scored=label, runs=len(scores), home=home, scores=scores,
+                                 fits=shift_env(mine[0], delay, arrival, budget) is not None if mine else True))
+    fmt = lambda xs: f"{np.mean(xs):.2f} ± {np.std(xs):.2f}" if xs else "–"  # noqa: E731
+    lines = [
+        f"# Delay shift: {args.env}",
+        "",
+        f"- command: `python {' '.join([os.path.relpath(__file__)] + sys.argv[1:])}`",
+        f"- machine: {machine()}; date: {dt.datetime.now(dt.timezone.utc).strftime('%Y-%m-%d %H:%M UTC')}",
+        f"- the final agents of `paper_matrix.py` ({args.steps} steps), each scored on {args.episodes} deterministic episodes "
+        f"(seeds 10000+) at another delay; normalised by the matrix's R_sac = {r_sac:.1f} and R_random = {r_random:.1f}",
+        "- windows keep the trained length (32); n/a: the agent reads the window itself, and 64 steps do not fit in it",
+        "",
+        "| method | trained at | its score there | scored at | runs | normalised |",
+        "|---|---|---|---|---:|---|",
+    ]
+    lines += [f"| {r['method']} | {r['trained']} | {fmt(r['home'])} | {r['scored']} | {r['runs']} | "
+              + (fmt(r["scores"]) if r["fits"] else "n/a") + " |" for r in rows]
+    out = budget.results / f"delay_shift_{slug(args.env)}"
+    write_text_atomic(out.with_suffix(".md"), "\n".join(lines) + "\n")
+    write_text_atomic(out.with_suffix(".json"), json.dumps(dict(r_sac=r_sac, r_random=r_random, rows=rows), indent=1) + "\n")
+    print("\n".join(lines))
+
+
+if __name__ == "__main__":
+    main()
