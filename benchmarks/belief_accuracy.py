@@ -4,11 +4,16 @@
     python benchmarks/belief_accuracy.py --tasks Pendulum-v1 --minutes 0.5   # quick look
 
 For each task: one mixed dataset (random + SAC replay + trained-policy rollouts, collected
-here if missing), then every belief trained on it with the same wall-clock budget, seed and
-horizon (128), two at a time on one thread each. Then each is scored on the same held-out
-episodes: L1 error at horizons 1, 8, 32, 64, 128 (raw, normalised, per dimension group) and
+here if missing; on MuJoCo the SAC run is 200k steps, so the mix resembles D4RL random +
+medium), then every belief trained on it with the same wall-clock budget, seed and horizon
+(128), two at a time on one thread each, plus one DFBT trained for exactly as many updates as
+the MLP got. Whole episodes are held out as a test split before training: neither training
+nor checkpoint selection (on the validation split) sees them, and every belief is scored on
+them: L1 error at horizons 1, 8, 32, 64, 128 (raw, normalised, per dimension group) and
 batch-1 latency at delays 8, 32, 128 (one thread, median of 200 calls, measured after all
-training, with nothing else running). Writes ``results/belief_accuracy.md`` and, per task,
+training, with nothing else running). Each task ends with the paper's Fig. 2 claim, checked:
+does the recursive beliefs' error compound with the horizon, and is DFBT's L1 at h128 at most
+half the best recursive belief's? Writes ``results/belief_accuracy.md`` and, per task,
 ``results/belief_accuracy/<task>/belief_errors.{md,csv,png}``.
 """
 
@@ -38,8 +43,11 @@ BELIEFS: list[tuple[str, str, dict]] = [
 ]
 DATA_BUDGETS = {  # random, SAC-run (replay), policy-rollout steps
     "Pendulum-v1": (10_000, 10_000, 10_000),
-    "default": (20_000, 30_000, 20_000),
+    "default": (20_000, 200_000, 20_000),  # a 200k-step SAC run: its replay and policy resemble D4RL medium
 }
+VAL_FRACTION, TEST_FRACTION = 0.1, 0.1
+EQUAL_UPDATES = "DFBT (as many updates as the MLP)"
+RECURSIVE = ("RecursiveMLP (DATS-like)", "RecurrentBelief (D-Dreamer-like)", "AutoregressiveTransformer (D-SAC-like)")
 
 
 def slug(text: str) -> str:
@@ -47,7 +55,7 @@ def slug(text: str) -> str:
 
 
 def ensure_dataset(env_id: str, root: Path, seed: int) -> str:
-    from sb3_dfbt.cli import dataset_name
+    from sb3_dfbt.data import dataset_name
     from sb3_dfbt.data import collect_mixed, datasets_root, write_minari_dataset
 
     dataset_id = dataset_name(env_id, "mixed")
@@ -60,16 +68,17 @@ def ensure_dataset(env_id: str, root: Path, seed: int) -> str:
     return dataset_id
 
 
-def train_one(env_id: str, dataset_id: str, root: str, label: str, name: str, config: dict, minutes: float, seed: int, out: str):
-    """One training job (runs in a worker process, one thread)."""
+def train_one(env_id: str, dataset_id: str, root: str, label: str, name: str, config: dict, minutes: float | None, seed: int,
+              out: str, updates: int | None = None):
+    """One training job (runs in a worker process, one thread): ``minutes`` of training, or exactly ``updates``."""
     import torch
 
     torch.set_num_threads(1)
     from sb3_dfbt.belief import make_belief, train_belief
-    from sb3_dfbt.data import NormStats, WindowDataset, load_episodes, split_episodes
+    from sb3_dfbt.data import NormStats, WindowDataset, load_episodes, split_train_val_test
 
     episodes, _ = load_episodes(dataset_id, root=root)
-    train_eps, val_eps = split_episodes(episodes, 0.1, seed)
+    train_eps, val_eps, _test = split_train_val_test(episodes, VAL_FRACTION, TEST_FRACTION, seed)
     stats = NormStats.from_episodes(train_eps)
     torch.manual_seed(seed)
     model = make_belief(name, train_eps[0].observations.shape[1], train_eps[0].actions.shape[1], HORIZON, stats, **config)
@@ -77,14 +86,34 @@ def train_one(env_id: str, dataset_id: str, root: str, label: str, name: str, co
         model,
         WindowDataset(train_eps, HORIZON),
         WindowDataset(val_eps, HORIZON),
-        max_updates=None,
-        time_budget_s=60.0 * minutes,
+        max_updates=updates,
+        time_budget_s=None if minutes is None else 60.0 * minutes,
         seed=seed,
         checkpoint_path=out,
         progress=False,
-        metadata=dict(dataset=dataset_id, dataset_root=root, env_id=env_id, val_fraction=0.1, split_seed=seed, label=label),
+        metadata=dict(dataset=dataset_id, dataset_root=root, env_id=env_id, val_fraction=VAL_FRACTION, test_fraction=TEST_FRACTION,
+                      split_seed=seed, label=label),
     )
     return env_id, label, result.updates, result.train_seconds
+
+
+def claim_lines(rows: list[dict]) -> list[str]:
+    """The paper's Fig. 2 claim on these rows: recursive errors compound, and DFBT is at most half the best at h128."""
+    by = {r["belief"]: r for r in rows}
+    lines = ["The claim (the paper's Fig. 2), on the test episodes:"]
+    growth = {b: by[b]["L1@128"] / by[b]["L1@8"] for b in RECURSIVE if b in by and by[b].get("L1@8") and by[b].get("L1@128")}
+    if "DFBT" in by and by["DFBT"].get("L1@8") and by["DFBT"].get("L1@128"):
+        dfbt_growth = by["DFBT"]["L1@128"] / by["DFBT"]["L1@8"]
+        lines.append("- error growth from h8 to h128 (L1@128 / L1@8): " + ", ".join(f"{b} {g:.1f}×" for b, g in growth.items())
+                     + f", against DFBT {dfbt_growth:.1f}×: the recursive error "
+                     + ("compounds faster than DFBT's." if growth and min(growth.values()) > dfbt_growth else "does not compound faster than DFBT's."))
+    best = min((by[b]["L1@128"], b) for b in RECURSIVE if b in by and by[b].get("L1@128") is not None) if growth else None
+    for label in ("DFBT", EQUAL_UPDATES):
+        if best and label in by and by[label].get("L1@128") is not None:
+            ratio = by[label]["L1@128"] / best[0]
+            lines.append(f"- {label} at h128: L1 {by[label]['L1@128']:.3f}, {ratio:.2f}× the best recursive belief ({best[1]}, "
+                         f"{best[0]:.3f}): the claim (≤ 0.5×) " + ("holds." if ratio <= 0.5 else "does not hold at this budget."))
+    return lines
 
 
 def machine() -> str:
@@ -96,7 +125,7 @@ def machine() -> str:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--tasks", nargs="+", default=["Pendulum-v1", "HalfCheetah-v5", "Hopper-v5"])
-    parser.add_argument("--minutes", type=float, default=5.0, help="training budget per belief on MuJoCo tasks")
+    parser.add_argument("--minutes", type=float, default=15.0, help="training budget per belief on MuJoCo tasks")
     parser.add_argument("--pendulum-minutes", type=float, default=1.5, help="training budget per belief on Pendulum-v1")
     parser.add_argument("--jobs", type=int, default=2, help="beliefs trained at once (one thread each)")
     parser.add_argument("--windows", type=int, default=1024, help="held-out windows scored per task")
@@ -122,13 +151,23 @@ def main() -> None:
         for fut in tqdm(as_completed(futures), total=len(futures), desc="training beliefs"):
             env_id, label, n, seconds = fut.result()
             updates[(env_id, label)] = (n, seconds)
+        # DFBT again, for exactly the MLP's number of updates: the comparison at equal updates, not equal time.
+        equal = []
+        for env_id in args.tasks:
+            out = args.runs / slug(env_id) / f"{slug(EQUAL_UPDATES)}.pt"
+            equal.append((env_id, datasets[env_id], str(args.data_root), EQUAL_UPDATES, "dfbt", {}, None, args.seed, str(out),
+                          updates[(env_id, RECURSIVE[0])][0]))
+        for fut in tqdm(as_completed([pool.submit(train_one, *job) for job in equal]), total=len(equal), desc="DFBT at equal updates"):
+            env_id, label, n, seconds = fut.result()
+            updates[(env_id, label)] = (n, seconds)
+        jobs += equal
 
     sections = []
     for env_id in args.tasks:
         task_jobs = [j for j in jobs if j[0] == env_id]
         out_dir = RESULTS / "belief_accuracy" / slug(env_id)
         rows = evaluate_checkpoints(
-            [j[-1] for j in task_jobs],
+            [j[8] for j in task_jobs],
             labels=[j[3] for j in task_jobs],
             horizons=[1, 8, 32, 64, 128],
             n_windows=args.windows,
@@ -140,9 +179,10 @@ def main() -> None:
         minutes = task_jobs[0][6]
         sections.append(
             f"## {env_id}\n\nDataset `{datasets[env_id]}` (mixed: random + SAC replay + policy rollouts); "
-            f"{minutes:g} min of training per belief; updates each got: "
+            f"{minutes:g} min of training per belief (and {EQUAL_UPDATES}); updates each got: "
             + ", ".join(f"{r['belief']} {r['updates']}" for r in rows if r.get("updates") is not None)
-            + f".\n\n{table}\n![{env_id}](belief_accuracy/{slug(env_id)}/belief_errors.png)\n"
+            + f".\n\n{table}\n![{env_id}](belief_accuracy/{slug(env_id)}/belief_errors.png)\n\n"
+            + "\n".join(claim_lines(rows)) + "\n"
         )
 
     command = "python " + " ".join([os.path.relpath(__file__)] + sys.argv[1:])
@@ -153,6 +193,8 @@ def main() -> None:
         f"- machine: {machine()}",
         f"- date: {dt.datetime.now(dt.timezone.utc).strftime('%Y-%m-%d %H:%M UTC')}",
         f"- horizon {HORIZON} for every belief; same data, split, seed and wall-clock budget; {args.jobs} trained at once, one thread each",
+        f"- split by whole episodes: {TEST_FRACTION:.0%} test (scored here, never seen by training or checkpoint selection), "
+        f"{VAL_FRACTION:.0%} validation (checkpoint selection), the rest training",
         "- L1 at horizon h: mean absolute error of the forecast of s_{k+h} over held-out windows that reach that far in their episode",
         "",
     ]

@@ -388,6 +388,7 @@ def main() -> None:
     parser.add_argument("--workers", type=int, default=2, help="runs at once, one torch thread each")
     parser.add_argument("--stop-after", type=float, help="minutes: stop cleanly then, keeping every finished run")
     parser.add_argument("--methods", nargs="+", help="only these methods' runs (to split the matrix by hand)")
+    parser.add_argument("--settings", nargs="+", help="only these rows' runs, as the tables write them: 32, 'U(1,32) independent', ...")
     parser.add_argument("--list", action="store_true", help="print what is done and pending, run nothing")
     parser.add_argument("--tables", action="store_true", help="only rebuild the tables and plots from saved runs")
     parser.add_argument("--pretrain-threads", type=int, default=1)
@@ -405,7 +406,8 @@ def main() -> None:
         parser.error("--workers, --steps, --eval-every and --episodes must be >= 1, and --stop-after > 0")
     budget = Budget(args.steps, args.eval_every, args.episodes, args.results, args.agents)
     planned = [r for p in args.phase for r in phase_runs(p)]
-    selected = [r for r in planned if args.methods is None or r.method in args.methods]
+    selected = [r for r in planned if (args.methods is None or r.method in args.methods)
+                and (args.settings is None or r.setting in args.settings or r.method == REFERENCE)]
     pending = [r for r in selected if not r.result_path(budget).is_file()]
     print(f"{len(planned)} runs planned, {sum(r.result_path(budget).is_file() for r in planned)} done, "
           f"{len(pending)} pending in this selection")
