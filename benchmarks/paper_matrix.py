@@ -26,10 +26,14 @@ L1 per horizon.
 
 Every run is saved when it finishes (one JSON under ``results/paper_matrix/<env>/agents/``,
 written atomically, committed; the trained agent under ``runs/paper_matrix/``, not committed),
-so the matrix grows over several sessions and machines: a run that is killed is simply run again.
+so the matrix grows over several sessions and machines. A run in progress is also saved every
+``eval_every`` steps (agent, replay buffer as plain arrays, curve so far, under
+``runs/paper_matrix/<env>/segments/``): a run that is killed goes on from its last segment
+next time, in a fresh episode, instead of starting over.
 ``--workers N`` runs N at once, one torch thread each; ``--stop-after M`` starts no run that
 could not be started before M minutes and, at M minutes, stops the ones still running (their
-JSON is never written, so nothing half-done is kept) and exits 0 with every finished run saved.
+result JSON is never written; their last segment is kept and resumed next time) and exits 0
+with every finished run saved.
 With ``--storage URL --study NAME`` the matrix is an Optuna study with a ``GridSampler`` over
 its runs (one trial per run, its result JSON in the trial's user attributes), and this process
 is one worker: start any number, on any machines that reach the storage, one torch thread
@@ -175,8 +179,10 @@ def train_one(run: Run, budget: Budget, beliefs: dict[str, str]) -> str:
     started = time.time()
     agent = budget.agents / slug(run.env_id) / f"{run.name(budget)}.zip"
     agent.parent.mkdir(parents=True, exist_ok=True)
+    # Saved every eval_every steps: a run cut short (a session's end, a loan's limit, a kill) goes on from there next time.
     result = train_and_evaluate(run.env_id, run.method, run.delay, run.seed, budget.steps, beliefs=beliefs, arrival=run.arrival,
-                                eval_every=budget.eval_every, episodes=budget.episodes, sac_kwargs=SAC_KWARGS, save_path=str(agent))
+                                eval_every=budget.eval_every, episodes=budget.episodes, sac_kwargs=SAC_KWARGS, save_path=str(agent),
+                                resume_dir=agent.parent / "segments" / run.name(budget), segment=budget.eval_every)
     result.update(delay=delay_label(run.delay), setting=run.setting, eval_every=budget.eval_every, episodes=budget.episodes,
                   sac_kwargs=SAC_KWARGS, beliefs={k: Path(v).name for k, v in beliefs.items()}, agent=agent.name,
                   started_at=started, finished_at=time.time(), machine=machine())

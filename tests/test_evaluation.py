@@ -106,3 +106,27 @@ def test_the_paper_matrix_methods_build_their_agents(tmp_path):
     with pytest.raises(ValueError, match="pass beliefs=\\{'ar'"):
         method_env("Pendulum-v1", "SAC on AR belief", 4, {"dfbt": beliefs["dfbt"]})
     assert set(NEEDS_BELIEF.values()) == {"dfbt", "recursive", "rnn", "ar"}
+
+
+@pytest.mark.parametrize("method", ["BPQL", "A-SAC"])
+def test_a_run_in_saved_segments_resumes_after_a_kill(tmp_path, method):
+    from sb3_dfbt.evaluation.methods import train_and_evaluate
+
+    run = dict(eval_every=100, curve_episodes=1, episodes=1, sac_kwargs=dict(learning_starts=50, buffer_size=1000))
+    whole = train_and_evaluate("Pendulum-v1", method, (1, 4), 0, 300, **run)
+    in_segments = train_and_evaluate("Pendulum-v1", method, (1, 4), 0, 300, resume_dir=tmp_path / "a", segment=100, **run)
+    assert in_segments["returns"] == whole["returns"] and in_segments["curve"] == whole["curve"]  # segments change nothing
+    assert not (tmp_path / "a").exists()  # a finished run leaves no segments behind
+
+    def killed_at(n):
+        if seen.append(n) or sum(seen) >= 200:
+            raise KeyboardInterrupt
+
+    seen: list[int] = []
+    with pytest.raises(KeyboardInterrupt):
+        train_and_evaluate("Pendulum-v1", method, (1, 4), 0, 300, resume_dir=tmp_path / "b", segment=100, on_steps=killed_at, **run)
+    state = json.loads((tmp_path / "b" / "state.json").read_text())
+    assert state["steps_done"] == 100 and sorted(p.name for p in (tmp_path / "b").iterdir()) == ["agent-100.zip", "buffer-100.pkl", "state.json"]
+    resumed = train_and_evaluate("Pendulum-v1", method, (1, 4), 0, 300, resume_dir=tmp_path / "b", segment=100, **run)
+    assert resumed["resumed_from"] == 100 and [x for x, _ in resumed["curve"]] == [100, 200, 300]
+    assert resumed["curve"][0] == whole["curve"][0]  # the saved part of the curve is kept as it was

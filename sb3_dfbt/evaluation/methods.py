@@ -29,8 +29,12 @@ plain SAC.
 
 from __future__ import annotations
 
+import io
+import json
+import os
 import time
 from collections.abc import Callable, Mapping
+from pathlib import Path
 from typing import Any
 
 import gymnasium as gym
@@ -96,19 +100,52 @@ def method_env(env_id: str, method: str, delay, beliefs: Mapping[str, Any] | Non
 
 def method_model(method: str, env: gym.Env, seed: int, **sac_kwargs: Any):
     """A fresh agent for ``method``, with the same SAC settings for every method."""
+    cls = method_class(method)
+    return cls("MlpPolicy", env, seed=seed, **{**DFBT_SAC_KWARGS.get(method, {}), **sac_kwargs})
+
+
+def method_class(method: str) -> type:
+    """The SB3 class of ``method``'s agent (what loads its saved ``.zip``)."""
     from stable_baselines3 import SAC
 
     from sb3_dfbt import ADRL, BPQL, DFBTSAC
 
     if method not in METHODS:
         raise ValueError(f"unknown method {method!r}; choose from {METHODS}")
-    if method in DFBT_SAC_KWARGS:
-        return DFBTSAC("MlpPolicy", env, seed=seed, **{**DFBT_SAC_KWARGS[method], **sac_kwargs})
-    if method == "BPQL":
-        return BPQL("MlpPolicy", env, seed=seed, **sac_kwargs)
-    if method == "ADRL":
-        return ADRL("MlpPolicy", env, seed=seed, **sac_kwargs)
-    return SAC("MlpPolicy", env, seed=seed, **sac_kwargs)
+    return DFBTSAC if method in DFBT_SAC_KWARGS else {"BPQL": BPQL, "ADRL": ADRL}.get(method, SAC)
+
+
+def _save_buffer(model, path: Path) -> None:
+    """The replay buffer as plain arrays (never a pickle): our algorithms' own format, or SB3's ReplayBuffer rows."""
+    from sb3_dfbt.common.delay_free import DelayFreeCriticSAC
+    from sb3_dfbt.io import write_bytes_atomic
+
+    if isinstance(model, DelayFreeCriticSAC):
+        model.save_replay_buffer(path)
+        return
+    buf, size = model.replay_buffer, model.replay_buffer.size()
+    if buf.optimize_memory_usage or buf.n_envs != 1:
+        raise ValueError("segments support SB3 replay buffers with one env and optimize_memory_usage=False")
+    out = io.BytesIO()
+    np.savez(out, pos=np.array([buf.pos, int(buf.full)]), **{k: getattr(buf, k)[:size] for k in SB3_BUFFER_ARRAYS})
+    write_bytes_atomic(path, out.getvalue())
+
+
+def _load_buffer(model, path: Path) -> None:
+    from sb3_dfbt.common.delay_free import DelayFreeCriticSAC
+
+    if isinstance(model, DelayFreeCriticSAC):
+        model.load_replay_buffer(path)
+        return
+    buf = model.replay_buffer
+    with np.load(path, allow_pickle=False) as data:
+        for key in SB3_BUFFER_ARRAYS:
+            rows = data[key]
+            getattr(buf, key)[: len(rows)] = rows
+        buf.pos, buf.full = int(data["pos"][0]), bool(data["pos"][1])
+
+
+SB3_BUFFER_ARRAYS = ("observations", "next_observations", "actions", "rewards", "dones", "timeouts")
 
 
 def train_and_evaluate(
@@ -126,6 +163,8 @@ def train_and_evaluate(
     on_steps: Callable[[int], None] | None = None,
     sac_kwargs: Mapping[str, Any] | None = None,
     save_path: str | None = None,
+    resume_dir: str | os.PathLike | None = None,
+    segment: int | None = None,
 ) -> dict[str, Any]:
     """Train one agent with a learning curve, then score it on the evaluation seeds.
 
@@ -136,18 +175,35 @@ def train_and_evaluate(
     critic's buffer, ``model.n_transitions / model.num_timesteps``; ``None`` for plain SAC).
     ``on_steps(n)`` is called as training advances by ``n`` steps (for a progress bar);
     with ``save_path`` the trained agent is saved there (an SB3 ``.zip``).
+
+    With ``resume_dir``, the run is saved there every ``segment`` env steps (the agent, its
+    replay buffer as plain arrays, and the curve and time so far; ``state.json`` is written
+    last, so a kill at any point leaves the previous segment whole). A call that finds a saved
+    segment goes on from it, in a fresh episode: the interrupted episode's last steps are
+    lost, as in any SB3 resume. In one process, segments change nothing: ``learn()`` simply
+    goes on where it stopped.
     """
     from stable_baselines3.common.callbacks import BaseCallback
 
     from sb3_dfbt.evaluation import EVAL_SEED_OFFSET, evaluate_returns
+    from sb3_dfbt.io import write_text_atomic
 
-    model = method_model(method, method_env(env_id, method, delay, beliefs, arrival), seed, **dict(sac_kwargs or {}))
+    if segment is not None and (not isinstance(segment, int) or segment < 1):
+        raise ValueError(f"segment={segment!r} must be an int >= 1 (env steps between saved segments)")
+    folder = None if resume_dir is None else Path(resume_dir)
+    state = json.loads((folder / "state.json").read_text()) if folder is not None and (folder / "state.json").is_file() else None
+    env = method_env(env_id, method, delay, beliefs, arrival)
+    if state is None:
+        model = method_model(method, env, seed, **dict(sac_kwargs or {}))
+    else:
+        model = method_class(method).load(folder / state["agent"], env=env, device="cpu")
+        _load_buffer(model, folder / state["buffer"])
     # DFBT-SAC's evaluation env acts with the agent's own belief object, so fine-tuned weights are scored.
     own_belief = getattr(model, "belief", None)
     eval_beliefs = {**(beliefs or {}), "dfbt": own_belief} if own_belief is not None else beliefs
     eval_env = method_env(env_id, method, delay, eval_beliefs, arrival)
-    curve: list[tuple[int, float]] = []
-    seconds = [0.0]
+    curve: list[tuple[int, float]] = [tuple(c) for c in state["curve"]] if state else []
+    seconds = [state["seconds"] if state else 0.0]
     report_every = max(1, min(eval_every, 500))
 
     class Curve(BaseCallback):
@@ -165,15 +221,32 @@ def train_and_evaluate(
 
         def _on_training_end(self) -> None:
             seconds[0] += time.perf_counter() - self.start
-            if on_steps is not None and steps % report_every:
+            if on_steps is not None and self.num_timesteps >= steps and steps % report_every:
                 on_steps(steps % report_every)
 
-    model.learn(steps, callback=Curve())
+    while model.num_timesteps < steps:
+        chunk = min(segment or steps, steps - model.num_timesteps)
+        model.learn(chunk, callback=Curve(), reset_num_timesteps=False)
+        if folder is not None and model.num_timesteps < steps:
+            folder.mkdir(parents=True, exist_ok=True)
+            done = model.num_timesteps
+            model.save(folder / f".agent-{done}.zip")
+            os.replace(folder / f".agent-{done}.zip", folder / f"agent-{done}.zip")
+            _save_buffer(model, folder / f"buffer-{done}.pkl")
+            write_text_atomic(folder / "state.json", json.dumps(dict(
+                steps_done=done, agent=f"agent-{done}.zip", buffer=f"buffer-{done}.pkl", curve=curve, seconds=seconds[0])))
+            for old in folder.glob("*-*.*"):  # earlier segments, now superseded
+                if old.name not in (f"agent-{done}.zip", f"buffer-{done}.pkl"):
+                    old.unlink(missing_ok=True)
     if save_path is not None:
         model.save(save_path)
     returns = evaluate_returns(model, eval_env, episodes, EVAL_SEED_OFFSET)
     curve.append((steps, float(np.mean(returns))))
     n_transitions = getattr(model, "n_transitions", None)
     per_step = None if n_transitions is None or not model.num_timesteps else int(n_transitions) / model.num_timesteps
+    if folder is not None:
+        import shutil
+
+        shutil.rmtree(folder, ignore_errors=True)  # finished: the segments are not needed any more
     return dict(env_id=env_id, method=method, seed=seed, steps=steps, arrival=arrival, returns=returns, curve=curve,
-                seconds_per_step=seconds[0] / steps, transitions_per_step=per_step)
+                seconds_per_step=seconds[0] / steps, transitions_per_step=per_step, resumed_from=state["steps_done"] if state else None)
