@@ -34,6 +34,7 @@ next time, in a fresh episode, instead of starting over.
 could not be started before M minutes and, at M minutes, stops the ones still running (their
 result JSON is never written; their last segment is kept and resumed next time) and exits 0
 with every finished run saved.
+
 With ``--storage URL --study NAME`` the matrix is an Optuna study with a ``GridSampler`` over
 its runs (one trial per run, its result JSON in the trial's user attributes), and this process
 is one worker: start any number, on any machines that reach the storage, one torch thread
