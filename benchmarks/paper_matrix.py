@@ -35,6 +35,12 @@ could not be started before M minutes and, at M minutes, stops the ones still ru
 result JSON is never written; their last segment is kept and resumed next time) and exits 0
 with every finished run saved.
 
+On a loaned machine (many cores, minutes of time), bring the belief checkpoints and the
+dataset they were checked on (``results/paper_matrix/<env>/*.pt`` and
+``data/minari/sb3-dfbt/<task>-mixed-v0``: git ignores both), then run
+``--workers <cores> --stop-after <minutes>``: finished runs come back as JSONs, and the runs
+it stopped leave their last segment under ``runs/paper_matrix/`` to bring back too.
+
 With ``--storage URL --study NAME`` the matrix is an Optuna study with a ``GridSampler`` over
 its runs (one trial per run, its result JSON in the trial's user attributes), and this process
 is one worker: start any number, on any machines that reach the storage, one torch thread
