@@ -5,15 +5,20 @@ PY := $(VENV)/bin/python
 TORCH_CPU := torch==2.13.0
 STAMP := $(VENV)/.sb3-dfbt-installed
 
-.PHONY: test demo benchmark clean
+.PHONY: test lint demo benchmark clean
 
 $(STAMP): pyproject.toml
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	@$(PY) -c 'import sys; assert sys.version_info >= (3, 11), "sb3-dfbt needs Python >= 3.11; run make PYTHON=python3.11"'
 	# CPU torch only where the venv has none: a user's own (CUDA) build is kept.
 	@$(PY) -c 'import torch' 2>/dev/null || $(PY) -m pip install $(TORCH_CPU)
-	$(PY) -m pip install -e ".[test]"
+	$(PY) -m pip install -e ".[test,lint]"
 	@touch $@
+
+# ruff on the package: the lint rules are pinned in pyproject.toml, and so is ruff itself (the lint extra).
+lint: $(STAMP)
+	$(PY) -m ruff check sb3_dfbt
+	$(PY) -m ruff format --check sb3_dfbt
 
 # pytest exits 5 when it collects no tests: that is not a failure of the set-up.
 test: $(STAMP)

@@ -39,7 +39,10 @@ class _RegisteringLoader:
         except Exception as err:  # never break rl-zoo3 for algorithms that are not ours
             import warnings
 
-            warnings.warn(f"sb3-dfbt could not register with {module.__name__} ({err!r}); --algo dfbt_sac/bpql/adrl are unavailable", stacklevel=2)
+            warnings.warn(
+                f"sb3-dfbt could not register with {module.__name__} ({err!r}); --algo dfbt_sac/bpql/adrl are unavailable",
+                stacklevel=2,
+            )
 
     def __getattr__(self, name: str):
         return getattr(self._loader, name)

@@ -55,8 +55,7 @@ def slug(text: str) -> str:
 
 
 def ensure_dataset(env_id: str, root: Path, seed: int) -> str:
-    from sb3_dfbt.data import dataset_name
-    from sb3_dfbt.data import collect_mixed, datasets_root, write_minari_dataset
+    from sb3_dfbt.data import collect_mixed, dataset_name, datasets_root, write_minari_dataset
 
     dataset_id = dataset_name(env_id, "mixed")
     if (datasets_root(root) / dataset_id / "data" / "metadata.json").is_file():
@@ -68,8 +67,18 @@ def ensure_dataset(env_id: str, root: Path, seed: int) -> str:
     return dataset_id
 
 
-def train_one(env_id: str, dataset_id: str, root: str, label: str, name: str, config: dict, minutes: float | None, seed: int,
-              out: str, updates: int | None = None):
+def train_one(
+    env_id: str,
+    dataset_id: str,
+    root: str,
+    label: str,
+    name: str,
+    config: dict,
+    minutes: float | None,
+    seed: int,
+    out: str,
+    updates: int | None = None,
+):
     """One training job (runs in a worker process, one thread): ``minutes`` of training, or exactly ``updates``."""
     import torch
 
@@ -81,7 +90,9 @@ def train_one(env_id: str, dataset_id: str, root: str, label: str, name: str, co
     train_eps, val_eps, _test = split_train_val_test(episodes, VAL_FRACTION, TEST_FRACTION, seed)
     stats = NormStats.from_episodes(train_eps)
     torch.manual_seed(seed)
-    model = make_belief(name, train_eps[0].observations.shape[1], train_eps[0].actions.shape[1], HORIZON, stats, **config)
+    model = make_belief(
+        name, train_eps[0].observations.shape[1], train_eps[0].actions.shape[1], HORIZON, stats, **config
+    )
     result = train_belief(
         model,
         WindowDataset(train_eps, HORIZON),
@@ -91,8 +102,15 @@ def train_one(env_id: str, dataset_id: str, root: str, label: str, name: str, co
         seed=seed,
         checkpoint_path=out,
         progress=False,
-        metadata=dict(dataset=dataset_id, dataset_root=root, env_id=env_id, val_fraction=VAL_FRACTION, test_fraction=TEST_FRACTION,
-                      split_seed=seed, label=label),
+        metadata=dict(
+            dataset=dataset_id,
+            dataset_root=root,
+            env_id=env_id,
+            val_fraction=VAL_FRACTION,
+            test_fraction=TEST_FRACTION,
+            split_seed=seed,
+            label=label,
+        ),
     )
     return env_id, label, result.updates, result.train_seconds
 
@@ -101,18 +119,31 @@ def claim_lines(rows: list[dict]) -> list[str]:
     """The paper's Fig. 2 claim on these rows: recursive errors compound, and DFBT is at most half the best at h128."""
     by = {r["belief"]: r for r in rows}
     lines = ["The claim (the paper's Fig. 2), on the test episodes:"]
-    growth = {b: by[b]["L1@128"] / by[b]["L1@8"] for b in RECURSIVE if b in by and by[b].get("L1@8") and by[b].get("L1@128")}
+    growth = {
+        b: by[b]["L1@128"] / by[b]["L1@8"] for b in RECURSIVE if b in by and by[b].get("L1@8") and by[b].get("L1@128")
+    }
     if "DFBT" in by and by["DFBT"].get("L1@8") and by["DFBT"].get("L1@128"):
         dfbt_growth = by["DFBT"]["L1@128"] / by["DFBT"]["L1@8"]
-        lines.append("- error growth from h8 to h128 (L1@128 / L1@8): " + ", ".join(f"{b} {g:.1f}×" for b, g in growth.items())
-                     + f", against DFBT {dfbt_growth:.1f}×: the recursive error "
-                     + ("compounds faster than DFBT's." if growth and min(growth.values()) > dfbt_growth else "does not compound faster than DFBT's."))
-    best = min((by[b]["L1@128"], b) for b in RECURSIVE if b in by and by[b].get("L1@128") is not None) if growth else None
+        lines.append(
+            "- error growth from h8 to h128 (L1@128 / L1@8): "
+            + ", ".join(f"{b} {g:.1f}×" for b, g in growth.items())
+            + f", against DFBT {dfbt_growth:.1f}×: the recursive error "
+            + (
+                "compounds faster than DFBT's."
+                if growth and min(growth.values()) > dfbt_growth
+                else "does not compound faster than DFBT's."
+            )
+        )
+    best = (
+        min((by[b]["L1@128"], b) for b in RECURSIVE if b in by and by[b].get("L1@128") is not None) if growth else None
+    )
     for label in ("DFBT", EQUAL_UPDATES):
         if best and label in by and by[label].get("L1@128") is not None:
             ratio = by[label]["L1@128"] / best[0]
-            lines.append(f"- {label} at h128: L1 {by[label]['L1@128']:.3f}, {ratio:.2f}× the best recursive belief ({best[1]}, "
-                         f"{best[0]:.3f}): the claim (≤ 0.5×) " + ("holds." if ratio <= 0.5 else "does not hold at this budget."))
+            lines.append(
+                f"- {label} at h128: L1 {by[label]['L1@128']:.3f}, {ratio:.2f}× the best recursive belief ({best[1]}, "
+                f"{best[0]:.3f}): the claim (≤ 0.5×) " + ("holds." if ratio <= 0.5 else "does not hold at this budget.")
+            )
     return lines
 
 
@@ -144,7 +175,9 @@ def main() -> None:
         minutes = args.pendulum_minutes if env_id.startswith("Pendulum") else args.minutes
         for label, name, config in BELIEFS:
             out = args.runs / slug(env_id) / f"{slug(label)}.pt"
-            jobs.append((env_id, datasets[env_id], str(args.data_root), label, name, config, minutes, args.seed, str(out)))
+            jobs.append(
+                (env_id, datasets[env_id], str(args.data_root), label, name, config, minutes, args.seed, str(out))
+            )
     updates = {}
     with ProcessPoolExecutor(max_workers=args.jobs) as pool:
         futures = [pool.submit(train_one, *job) for job in jobs]
@@ -155,9 +188,25 @@ def main() -> None:
         equal = []
         for env_id in args.tasks:
             out = args.runs / slug(env_id) / f"{slug(EQUAL_UPDATES)}.pt"
-            equal.append((env_id, datasets[env_id], str(args.data_root), EQUAL_UPDATES, "dfbt", {}, None, args.seed, str(out),
-                          updates[(env_id, RECURSIVE[0])][0]))
-        for fut in tqdm(as_completed([pool.submit(train_one, *job) for job in equal]), total=len(equal), desc="DFBT at equal updates"):
+            equal.append(
+                (
+                    env_id,
+                    datasets[env_id],
+                    str(args.data_root),
+                    EQUAL_UPDATES,
+                    "dfbt",
+                    {},
+                    None,
+                    args.seed,
+                    str(out),
+                    updates[(env_id, RECURSIVE[0])][0],
+                )
+            )
+        for fut in tqdm(
+            as_completed([pool.submit(train_one, *job) for job in equal]),
+            total=len(equal),
+            desc="DFBT at equal updates",
+        ):
             env_id, label, n, seconds = fut.result()
             updates[(env_id, label)] = (n, seconds)
         jobs += equal
@@ -182,7 +231,8 @@ def main() -> None:
             f"{minutes:g} min of training per belief (and {EQUAL_UPDATES}); updates each got: "
             + ", ".join(f"{r['belief']} {r['updates']}" for r in rows if r.get("updates") is not None)
             + f".\n\n{table}\n![{env_id}](belief_accuracy/{slug(env_id)}/belief_errors.png)\n\n"
-            + "\n".join(claim_lines(rows)) + "\n"
+            + "\n".join(claim_lines(rows))
+            + "\n"
         )
 
     command = "python " + " ".join([os.path.relpath(__file__)] + sys.argv[1:])
@@ -191,7 +241,7 @@ def main() -> None:
         "",
         f"- command: `{command}`",
         f"- machine: {machine()}",
-        f"- date: {dt.datetime.now(dt.timezone.utc).strftime('%Y-%m-%d %H:%M UTC')}",
+        f"- date: {dt.datetime.now(dt.UTC).strftime('%Y-%m-%d %H:%M UTC')}",
         f"- horizon {HORIZON} for every belief; same data, split, seed and wall-clock budget; {args.jobs} trained at once, one thread each",
         f"- split by whole episodes: {TEST_FRACTION:.0%} test (scored here, never seen by training or checkpoint selection), "
         f"{VAL_FRACTION:.0%} validation (checkpoint selection), the rest training",

@@ -31,9 +31,9 @@ import numpy as np
 
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
+from belief_accuracy import machine, slug  # noqa: E402
 from paper_matrix import AGENTS, PHASE1_METHODS, REFERENCE, RESULTS, Budget, belief_path, phase_runs, saved_results  # noqa: E402
 
-from belief_accuracy import machine, slug  # noqa: E402
 from sb3_dfbt.evaluation.methods import NEEDS_BELIEF  # noqa: E402
 from sb3_dfbt.io import write_text_atomic  # noqa: E402
 
@@ -86,7 +86,9 @@ def main() -> None:
     results = saved_results(runs, budget)
     sac = [np.mean(results[r]["returns"]) for r in runs if r.method == REFERENCE and r in results]
     if not sac:
-        raise SystemExit(f"no delay-free SAC run of {args.env} saved yet under {budget.results}: run paper_matrix.py first")
+        raise SystemExit(
+            f"no delay-free SAC run of {args.env} saved yet under {budget.results}: run paper_matrix.py first"
+        )
     r_sac, r_random = float(np.mean(sac)), float(np.mean(random_returns(args.env, args.episodes)))
     rows = []
     for trained, targets in SHIFTS.items():
@@ -104,14 +106,23 @@ def main() -> None:
                     agent = agent_class(method).load(budget.agents / slug(r.env_id) / results[r]["agent"], device="cpu")
                     ret = evaluate_returns(agent, env, args.episodes, EVAL_SEED_OFFSET)
                     scores.append(normalized_return(float(np.mean(ret)), r_random, r_sac))
-                rows.append(dict(method=method, trained=trained, scored=label, runs=len(scores), home=home, scores=scores,
-                                 fits=shift_env(mine[0], delay, arrival, budget) is not None if mine else True))
+                rows.append(
+                    dict(
+                        method=method,
+                        trained=trained,
+                        scored=label,
+                        runs=len(scores),
+                        home=home,
+                        scores=scores,
+                        fits=shift_env(mine[0], delay, arrival, budget) is not None if mine else True,
+                    )
+                )
     fmt = lambda xs: f"{np.mean(xs):.2f} ± {np.std(xs):.2f}" if xs else "–"  # noqa: E731
     lines = [
         f"# Delay shift: {args.env}",
         "",
         f"- command: `python {' '.join([os.path.relpath(__file__)] + sys.argv[1:])}`",
-        f"- machine: {machine()}; date: {dt.datetime.now(dt.timezone.utc).strftime('%Y-%m-%d %H:%M UTC')}",
+        f"- machine: {machine()}; date: {dt.datetime.now(dt.UTC).strftime('%Y-%m-%d %H:%M UTC')}",
         f"- the final agents of `paper_matrix.py` ({args.steps} steps), each scored on {args.episodes} deterministic episodes "
         f"(seeds 10000+) at another delay; normalised by the matrix's R_sac = {r_sac:.1f} and R_random = {r_random:.1f}",
         "- windows keep the trained length (32); n/a: the agent reads the window itself, and 64 steps do not fit in it",
@@ -119,11 +130,17 @@ def main() -> None:
         "| method | trained at | its score there | scored at | runs | normalised |",
         "|---|---|---|---|---:|---|",
     ]
-    lines += [f"| {r['method']} | {r['trained']} | {fmt(r['home'])} | {r['scored']} | {r['runs']} | "
-              + (fmt(r["scores"]) if r["fits"] else "n/a") + " |" for r in rows]
+    lines += [
+        f"| {r['method']} | {r['trained']} | {fmt(r['home'])} | {r['scored']} | {r['runs']} | "
+        + (fmt(r["scores"]) if r["fits"] else "n/a")
+        + " |"
+        for r in rows
+    ]
     out = budget.results / f"delay_shift_{slug(args.env)}"
     write_text_atomic(out.with_suffix(".md"), "\n".join(lines) + "\n")
-    write_text_atomic(out.with_suffix(".json"), json.dumps(dict(r_sac=r_sac, r_random=r_random, rows=rows), indent=1) + "\n")
+    write_text_atomic(
+        out.with_suffix(".json"), json.dumps(dict(r_sac=r_sac, r_random=r_random, rows=rows), indent=1) + "\n"
+    )
     print("\n".join(lines))
 
 

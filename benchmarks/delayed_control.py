@@ -72,8 +72,12 @@ CHOICES = [m for m in ALL_METHODS if m != "SAC (no delay)"]
 #: Measured side by side: started together for each (delay, seed).
 PAIR = ("DFBT-SAC (forecast)", "A-SAC")
 DFBT_MODES = ("DFBT-SAC (forecast)", "DFBT-SAC (acted)")
-BELIEF_MODELS = {"dfbt": ("dfbt", "DFBT"), "recursive": ("mlp", "RecursiveMLP"), "rnn": ("rnn", "RecurrentBelief"),
-                 "ar": ("ar", "AutoregressiveTransformer")}
+BELIEF_MODELS = {
+    "dfbt": ("dfbt", "DFBT"),
+    "recursive": ("mlp", "RecursiveMLP"),
+    "rnn": ("rnn", "RecurrentBelief"),
+    "ar": ("ar", "AutoregressiveTransformer"),
+}
 TEST_FRACTION = 0.1
 VAL_FRACTION = 0.1
 
@@ -102,8 +106,18 @@ def parse_delay_spec(text: str):
     return delay, (arrival or None)
 
 
-def run_one(env_id: str, method: str, delay, arrival: str, seed: int, steps: int, eval_every: int, episodes: int,
-            beliefs: dict[str, str], cache: Path):
+def run_one(
+    env_id: str,
+    method: str,
+    delay,
+    arrival: str,
+    seed: int,
+    steps: int,
+    eval_every: int,
+    episodes: int,
+    beliefs: dict[str, str],
+    cache: Path,
+):
     """Train one agent with a learning curve; save and return its final evaluation (runs in a worker)."""
     import torch
 
@@ -111,33 +125,79 @@ def run_one(env_id: str, method: str, delay, arrival: str, seed: int, steps: int
 
     torch.set_num_threads(1)
     started = time.time()
-    result = train_and_evaluate(env_id, method, delay, seed, steps, beliefs=beliefs, arrival=arrival, eval_every=eval_every, episodes=episodes)
-    result.update(delay=delay_label(delay), setting=setting_label(delay, arrival), eval_every=eval_every, episodes=episodes,
-                  beliefs={k: Path(v).name for k, v in beliefs.items()} if method in NEEDS_BELIEF else {},
-                  started_at=started, finished_at=time.time())
+    result = train_and_evaluate(
+        env_id, method, delay, seed, steps, beliefs=beliefs, arrival=arrival, eval_every=eval_every, episodes=episodes
+    )
+    result.update(
+        delay=delay_label(delay),
+        setting=setting_label(delay, arrival),
+        eval_every=eval_every,
+        episodes=episodes,
+        beliefs={k: Path(v).name for k, v in beliefs.items()} if method in NEEDS_BELIEF else {},
+        started_at=started,
+        finished_at=time.time(),
+    )
     write_text_atomic(cache, json.dumps(result, indent=1))
     return result
 
 
-def pretrain(dataset_id: str, root: Path, kind: str, horizon: int, updates: int, threads: int, out: Path, seed: int) -> str:
+def pretrain(
+    dataset_id: str, root: Path, kind: str, horizon: int, updates: int, threads: int, out: Path, seed: int
+) -> str:
     """A belief checkpoint pretrained for ``updates`` updates (reused when present), with a JSON of how it was made."""
     from sb3_dfbt.cli import main as cli
 
     info = out.with_suffix(".json")
     if not out.is_file():
         model = BELIEF_MODELS[kind][0]
-        argv = ["pretrain", "--dataset", dataset_id, "--root", str(root), "--model", model, "--horizon", str(horizon),
-                "--updates", str(updates), "--val-fraction", str(VAL_FRACTION), "--test-fraction", str(TEST_FRACTION),
-                "--threads", str(threads), "--seed", str(seed), "--out", str(out)]
+        argv = [
+            "pretrain",
+            "--dataset",
+            dataset_id,
+            "--root",
+            str(root),
+            "--model",
+            model,
+            "--horizon",
+            str(horizon),
+            "--updates",
+            str(updates),
+            "--val-fraction",
+            str(VAL_FRACTION),
+            "--test-fraction",
+            str(TEST_FRACTION),
+            "--threads",
+            str(threads),
+            "--seed",
+            str(seed),
+            "--out",
+            str(out),
+        ]
         start = time.perf_counter()
         cli(argv)  # no --minutes: the update count alone ends training
         seconds = time.perf_counter() - start
-        write_text_atomic(info, json.dumps(dict(
-            checkpoint=out.name, model=model, dataset=dataset_id, horizon=horizon, updates=updates, seed=seed,
-            threads=threads, val_fraction=VAL_FRACTION, test_fraction=TEST_FRACTION,
-            wall_seconds=round(seconds, 1), command="sb3-dfbt " + " ".join(argv), machine=machine(),
-            date=dt.datetime.now(dt.timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
-        ), indent=1) + "\n")
+        write_text_atomic(
+            info,
+            json.dumps(
+                dict(
+                    checkpoint=out.name,
+                    model=model,
+                    dataset=dataset_id,
+                    horizon=horizon,
+                    updates=updates,
+                    seed=seed,
+                    threads=threads,
+                    val_fraction=VAL_FRACTION,
+                    test_fraction=TEST_FRACTION,
+                    wall_seconds=round(seconds, 1),
+                    command="sb3-dfbt " + " ".join(argv),
+                    machine=machine(),
+                    date=dt.datetime.now(dt.UTC).strftime("%Y-%m-%d %H:%M UTC"),
+                ),
+                indent=1,
+            )
+            + "\n",
+        )
     return str(out)
 
 
@@ -156,15 +216,30 @@ def check_belief(path: str, horizon: int) -> dict:
     if not held:
         raise SystemExit(f"{path}: its dataset split has no held-out episodes to check it on")
     try:
-        errors = check_beats_no_change(model, WindowDataset(held, horizon), range(1, horizon + 1), n_windows=10**9, name=path)
+        errors = check_beats_no_change(
+            model, WindowDataset(held, horizon), range(1, horizon + 1), n_windows=10**9, name=path
+        )
     except ValueError as err:
         raise SystemExit(f"belief check failed: {err}") from None
     info_path = Path(path).with_suffix(".json")
     info = json.loads(info_path.read_text()) if info_path.is_file() else {}
-    return dict(path=path, model=type(model).__name__, dataset=meta["dataset"], split=split, episodes=len(held),
-                steps=sum(len(e) for e in held), best_update=meta.get("updates"), info=info,
-                split_key=(meta["dataset"], meta.get("val_fraction", 0.1), meta.get("test_fraction", 0.0), meta.get("split_seed", 0)),
-                errors={h: errors[h] for h in sorted(errors)})
+    return dict(
+        path=path,
+        model=type(model).__name__,
+        dataset=meta["dataset"],
+        split=split,
+        episodes=len(held),
+        steps=sum(len(e) for e in held),
+        best_update=meta.get("updates"),
+        info=info,
+        split_key=(
+            meta["dataset"],
+            meta.get("val_fraction", 0.1),
+            meta.get("test_fraction", 0.0),
+            meta.get("split_seed", 0),
+        ),
+        errors={h: errors[h] for h in sorted(errors)},
+    )
 
 
 def shown_horizons(horizon: int) -> list[int]:
@@ -174,7 +249,7 @@ def shown_horizons(horizon: int) -> list[int]:
 def belief_section(checks: dict[str, dict], horizon: int) -> list[str]:
     hs = shown_horizons(horizon)
     lines = [
-        f"Beliefs: before any agent used them, each beat the \"state does not change\" guess on L1 at every horizon 1..{horizon} "
+        f'Beliefs: before any agent used them, each beat the "state does not change" guess on L1 at every horizon 1..{horizon} '
         "on held-out whole episodes (L1: mean absolute forecast error over state dims, raw units):",
         "",
         "| belief | checkpoint | pretraining | held-out episodes | " + " | ".join(f"L1@{h}" for h in hs) + " |",
@@ -183,17 +258,27 @@ def belief_section(checks: dict[str, dict], horizon: int) -> list[str]:
     guessed = set()
     for kind, c in checks.items():
         name = BELIEF_MODELS[kind][1] if kind in BELIEF_MODELS else kind
-        held = f"{c['episodes']} ({c['split']} split of `{c['dataset']}`" + (", also used to pick the checkpoint)" if c["split"] != "test" else ")")
+        held = f"{c['episodes']} ({c['split']} split of `{c['dataset']}`" + (
+            ", also used to pick the checkpoint)" if c["split"] != "test" else ")"
+        )
         if c["split_key"] not in guessed:
             guessed.add(c["split_key"])
-            lines.append(f"| state does not change | – | – | {held} | " + " | ".join(f"{c['errors'][h]['no_change']:.3f}" for h in hs) + " |")
+            lines.append(
+                f"| state does not change | – | – | {held} | "
+                + " | ".join(f"{c['errors'][h]['no_change']:.3f}" for h in hs)
+                + " |"
+            )
         info = c["info"]
         if info:
             threads = f"{info['threads']} thread" + ("s" if info["threads"] != 1 else "")
             how = f"{info['updates']} updates in {info['wall_seconds']:.0f} s ({threads}), best at update {c['best_update']}"
         else:
             how = "given" + (f", best at update {c['best_update']}" if c["best_update"] is not None else "")
-        lines.append(f"| {name} | `{Path(c['path']).name}` | {how} | {held} | " + " | ".join(f"{c['errors'][h]['model']:.3f}" for h in hs) + " |")
+        lines.append(
+            f"| {name} | `{Path(c['path']).name}` | {how} | {held} | "
+            + " | ".join(f"{c['errors'][h]['model']:.3f}" for h in hs)
+            + " |"
+        )
     return lines
 
 
@@ -209,23 +294,51 @@ def overlap(a: dict, b: dict) -> float | None:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--env", default="Pendulum-v1")
-    parser.add_argument("--delays", type=parse_delay_spec, nargs="+", default=[(8, None), (16, None), ((1, 16), None), ((1, 16), "independent")],
-                        help="constant (32), range (1:32, arrival from --arrival) or range with arrival (1:32/independent)")
-    parser.add_argument("--arrival", choices=["ordered", "independent"], default="ordered", help="arrival mode for ranges that name none")
+    parser.add_argument(
+        "--delays",
+        type=parse_delay_spec,
+        nargs="+",
+        default=[(8, None), (16, None), ((1, 16), None), ((1, 16), "independent")],
+        help="constant (32), range (1:32, arrival from --arrival) or range with arrival (1:32/independent)",
+    )
+    parser.add_argument(
+        "--arrival",
+        choices=["ordered", "independent"],
+        default="ordered",
+        help="arrival mode for ranges that name none",
+    )
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
-    parser.add_argument("--methods", nargs="+", choices=CHOICES, default=METHODS,
-                        help="train only these (to split a comparison over processes); the tables need all the default ones")
+    parser.add_argument(
+        "--methods",
+        nargs="+",
+        choices=CHOICES,
+        default=METHODS,
+        help="train only these (to split a comparison over processes); the tables need all the default ones",
+    )
     parser.add_argument("--steps", type=int, default=10_000, help="env steps per run")
     parser.add_argument("--eval-every", type=int, default=2_000)
     parser.add_argument("--episodes", type=int, default=10, help="final evaluation episodes")
-    parser.add_argument("--jobs", type=int, default=2, help="runs at once, one thread each (≥ 2 measures DFBT-SAC and A-SAC side by side)")
+    parser.add_argument(
+        "--jobs",
+        type=int,
+        default=2,
+        help="runs at once, one thread each (≥ 2 measures DFBT-SAC and A-SAC side by side)",
+    )
     parser.add_argument("--dfbt", type=Path, help="DFBT checkpoint (default: pretrain one)")
     parser.add_argument("--recursive", type=Path, help="RecursiveMLP checkpoint (default: pretrain one)")
-    parser.add_argument("--pretrain-updates", type=int, default=3_000, help="gradient updates per pretrained belief (no time budget)")
-    parser.add_argument("--pretrain-threads", type=int, default=2, help="torch threads for pretraining (recorded with its time)")
+    parser.add_argument(
+        "--pretrain-updates", type=int, default=3_000, help="gradient updates per pretrained belief (no time budget)"
+    )
+    parser.add_argument(
+        "--pretrain-threads", type=int, default=2, help="torch threads for pretraining (recorded with its time)"
+    )
     parser.add_argument("--data-root", type=Path, default=HERE / "data" / "minari")
-    parser.add_argument("--runs", type=Path, default=RESULTS / "delayed_control",
-                        help="saved runs and belief checkpoints (the default folder is committed, *.pt excepted)")
+    parser.add_argument(
+        "--runs",
+        type=Path,
+        default=RESULTS / "delayed_control",
+        help="saved runs and belief checkpoints (the default folder is committed, *.pt excepted)",
+    )
     parser.add_argument("--results", type=Path, default=RESULTS, help="where tables, plots and references go")
     args = parser.parse_args()
     results_dir = args.results
@@ -234,7 +347,9 @@ def main() -> None:
 
     from sb3_dfbt.evaluation import normalized_return, random_returns, save_references
 
-    settings = list(dict.fromkeys((d, a or (args.arrival if isinstance(d, tuple) else "ordered")) for d, a in args.delays))
+    settings = list(
+        dict.fromkeys((d, a or (args.arrival if isinstance(d, tuple) else "ordered")) for d, a in args.delays)
+    )
     labels = [setting_label(d, a) for d, a in settings]
     horizon = max(d if isinstance(d, int) else d[1] for d, _ in settings)
     runs = args.runs / slug(args.env)
@@ -242,26 +357,59 @@ def main() -> None:
     given = {"dfbt": args.dfbt, "recursive": args.recursive}
     dataset_id = ensure_dataset(args.env, args.data_root, 0) if any(given[k] is None for k in kinds) else None
     beliefs = {
-        k: str(given[k]) if given[k] else pretrain(dataset_id, args.data_root, k, horizon, args.pretrain_updates, args.pretrain_threads,
-                                                   runs / f"{BELIEF_MODELS[k][0]}-h{horizon}-u{args.pretrain_updates}.pt", 0)
+        k: str(given[k])
+        if given[k]
+        else pretrain(
+            dataset_id,
+            args.data_root,
+            k,
+            horizon,
+            args.pretrain_updates,
+            args.pretrain_threads,
+            runs / f"{BELIEF_MODELS[k][0]}-h{horizon}-u{args.pretrain_updates}.pt",
+            0,
+        )
         for k in kinds
     }
     checks = {k: check_belief(beliefs[k], horizon) for k in kinds}
-    for k, c in checks.items():
+    for c in checks.values():
         info = Path(c["path"]).with_suffix(".json")
         if c["info"]:  # keep the check's numbers next to the checkpoint, with how it was made
-            write_text_atomic(info, json.dumps({**c["info"], "held_out_check": {
-                "split": c["split"], "episodes": c["episodes"], "horizons": list(c["errors"]),
-                "l1": [c["errors"][h]["model"] for h in c["errors"]], "no_change_l1": [c["errors"][h]["no_change"] for h in c["errors"]],
-            }}, indent=1) + "\n")
+            write_text_atomic(
+                info,
+                json.dumps(
+                    {
+                        **c["info"],
+                        "held_out_check": {
+                            "split": c["split"],
+                            "episodes": c["episodes"],
+                            "horizons": list(c["errors"]),
+                            "l1": [c["errors"][h]["model"] for h in c["errors"]],
+                            "no_change_l1": [c["errors"][h]["no_change"] for h in c["errors"]],
+                        },
+                    },
+                    indent=1,
+                )
+                + "\n",
+            )
     print("\n".join(belief_section(checks, horizon)))
 
     # The queue: per (delay, seed), DFBT-SAC (forecast) and A-SAC as a pair, then the other methods; the delay-free
     # references last (a pair waits for two free workers, so nothing before the first pair may hold one).
     def job(method, delay, arrival, seed):
         cache = runs / "agents" / f"{slug(method)}_{slug(delay_label(delay))}_{arrival}_s{seed}_{args.steps}steps.json"
-        return (args.env, method, delay, arrival, seed, args.steps, args.eval_every, args.episodes,
-                {k: beliefs[k] for k in ([NEEDS_BELIEF[method]] if method in NEEDS_BELIEF else [])}, cache)
+        return (
+            args.env,
+            method,
+            delay,
+            arrival,
+            seed,
+            args.steps,
+            args.eval_every,
+            args.episodes,
+            {k: beliefs[k] for k in ([NEEDS_BELIEF[method]] if method in NEEDS_BELIEF else [])},
+            cache,
+        )
 
     groups = []
     for d, a in settings:
@@ -278,17 +426,23 @@ def main() -> None:
                 fresh.append(j)
                 continue
             r = json.loads(cache.read_text())
-            want = dict(eval_every=args.eval_every, episodes=args.episodes,
-                        beliefs={k: Path(v).name for k, v in j[-2].items()})
+            want = dict(
+                eval_every=args.eval_every, episodes=args.episodes, beliefs={k: Path(v).name for k, v in j[-2].items()}
+            )
             clash = {k: (r[k], v) for k, v in want.items() if k in r and r[k] != v}
             if clash:
-                raise SystemExit(f"{cache} was saved with other settings (saved, now): {clash}; "
-                                 "use another --runs folder, or delete the file to run it again")
+                raise SystemExit(
+                    f"{cache} was saved with other settings (saved, now): {clash}; "
+                    "use another --runs folder, or delete the file to run it again"
+                )
             results.append(r)
         if fresh:
             todo.extend([fresh] if args.jobs >= 2 and len(fresh) > 1 else [[j] for j in fresh])
     print(f"{len(results)} runs reused from {runs / 'agents'}, {sum(map(len, todo))} to train")
-    with ProcessPoolExecutor(max_workers=args.jobs) as pool, tqdm(total=sum(map(len, todo)), desc="training agents") as bar:
+    with (
+        ProcessPoolExecutor(max_workers=args.jobs) as pool,
+        tqdm(total=sum(map(len, todo)), desc="training agents") as bar,
+    ):
         running = set()
         while todo or running:
             # A pair starts only when two workers are free, so its two runs start (and mostly run) together.
@@ -299,7 +453,9 @@ def main() -> None:
                 results.append(fut.result())
                 bar.update(1)
     if not set(METHODS) <= set(args.methods):
-        print(f"runs saved in {runs / 'agents'}; run again with all of {METHODS} (the default --methods) to build the tables")
+        print(
+            f"runs saved in {runs / 'agents'}; run again with all of {METHODS} (the default --methods) to build the tables"
+        )
         return
     shown = METHODS + [m for m in args.methods if m not in METHODS]
 
@@ -319,8 +475,15 @@ def main() -> None:
         args.env,
         rand,
         [float(np.mean(r["returns"])) for r in sac],
-        dict(command=command, steps=args.steps, seeds=args.seeds, episodes=args.episodes, protocol="deterministic actions, seeds 10000+",
-             sac="SB3 SAC defaults", machine=machine()),
+        dict(
+            command=command,
+            steps=args.steps,
+            seeds=args.seeds,
+            episodes=args.episodes,
+            protocol="deterministic actions, seeds 10000+",
+            sac="SB3 SAC defaults",
+            machine=machine(),
+        ),
     )
 
     rows = []
@@ -329,15 +492,26 @@ def main() -> None:
             rs = runs_of(m, label)
             norm = [normalized_return(float(np.mean(r["returns"])), r_random, r_sac) for r in rs]
             tps = [r.get("transitions_per_step") for r in rs]
-            rows.append(dict(delay=label, method=m, seeds=len(rs), return_mean=float(np.mean([np.mean(r["returns"]) for r in rs])),
-                             norm_mean=float(np.mean(norm)), norm_std=float(np.std(norm)),
-                             ms_per_step=1e3 * float(np.mean([r["seconds_per_step"] for r in rs])),
-                             transitions_per_step=float(np.mean(tps)) if tps and all(t is not None for t in tps) else None))
+            rows.append(
+                dict(
+                    delay=label,
+                    method=m,
+                    seeds=len(rs),
+                    return_mean=float(np.mean([np.mean(r["returns"]) for r in rs])),
+                    norm_mean=float(np.mean(norm)),
+                    norm_std=float(np.std(norm)),
+                    ms_per_step=1e3 * float(np.mean([r["seconds_per_step"] for r in rs])),
+                    transitions_per_step=float(np.mean(tps)) if tps and all(t is not None for t in tps) else None,
+                )
+            )
     stem = results_dir / f"delayed_control_{slug(args.env)}"
     buf = io.StringIO()
     writer = csv.DictWriter(buf, fieldnames=list(rows[0]))
     writer.writeheader()
-    writer.writerows({**r, "transitions_per_step": "" if r["transitions_per_step"] is None else r["transitions_per_step"]} for r in rows)
+    writer.writerows(
+        {**r, "transitions_per_step": "" if r["transitions_per_step"] is None else r["transitions_per_step"]}
+        for r in rows
+    )
     write_text_atomic(stem.with_suffix(".csv"), buf.getvalue())
 
     lines = [
@@ -345,7 +519,7 @@ def main() -> None:
         "",
         f"- command: `{command}`",
         f"- machine: {machine()}",
-        f"- date: {dt.datetime.now(dt.timezone.utc).strftime('%Y-%m-%d %H:%M UTC')}",
+        f"- date: {dt.datetime.now(dt.UTC).strftime('%Y-%m-%d %H:%M UTC')}",
         f"- {args.steps} env steps per run, SB3 SAC defaults for every method, seeds {args.seeds}; runs at once: {args.jobs} (one thread each)",
         "- delays: Δ constant, or U(low,high) with ordered arrival (each state its own latency, the freshest arrived state is seen) "
         "or independent arrival (the paper's protocol: a fresh d_t each step); the two are different tasks",
@@ -359,20 +533,44 @@ def main() -> None:
         "| delay | method | normalised return (mean ± std over seeds) | return | ms/step | transitions/step |",
         "|---|---|---|---:|---:|---:|",
     ]
-    lines += [f"| {r['delay']} | {r['method']} | {r['norm_mean']:.2f} ± {r['norm_std']:.2f} | {r['return_mean']:.1f} | {r['ms_per_step']:.1f} | "
-              + ("–" if r["transitions_per_step"] is None else f"{r['transitions_per_step']:.2f}") + " |" for r in rows]
+    lines += [
+        f"| {r['delay']} | {r['method']} | {r['norm_mean']:.2f} ± {r['norm_std']:.2f} | {r['return_mean']:.1f} | {r['ms_per_step']:.1f} | "
+        + ("–" if r["transitions_per_step"] is None else f"{r['transitions_per_step']:.2f}")
+        + " |"
+        for r in rows
+    ]
     ms = {(r["delay"], r["method"]): r["ms_per_step"] for r in rows}
-    together = ("were started together, so they ran side by side" if args.jobs >= 2
-                else "ran one after the other (--jobs 1), so not side by side")
-    lines += ["", "Wall time per env step of DFBT-SAC against plain SAC on the same delayed env (A-SAC). For each (delay, seed), "
-              f"DFBT-SAC (forecast) and A-SAC {together}; DFBT-SAC (acted) ran in the same queue, beside other runs:", ""]
+    together = (
+        "were started together, so they ran side by side"
+        if args.jobs >= 2
+        else "ran one after the other (--jobs 1), so not side by side"
+    )
+    lines += [
+        "",
+        "Wall time per env step of DFBT-SAC against plain SAC on the same delayed env (A-SAC). For each (delay, seed), "
+        f"DFBT-SAC (forecast) and A-SAC {together}; DFBT-SAC (acted) ran in the same queue, beside other runs:",
+        "",
+    ]
     for label in labels:
-        shares = [overlap(a, b) for s in args.seeds
-                  for a in runs_of(PAIR[0], label) if a["seed"] == s for b in runs_of(PAIR[1], label) if b["seed"] == s]
+        shares = [
+            overlap(a, b)
+            for s in args.seeds
+            for a in runs_of(PAIR[0], label)
+            if a["seed"] == s
+            for b in runs_of(PAIR[1], label)
+            if b["seed"] == s
+        ]
         shares = [x for x in shares if x is not None]
         side = f"; the pair ran side by side for {100 * np.mean(shares):.0f}% of its wall time" if shares else ""
-        lines.append(f"- {label}: " + ", ".join(f"{m} {ms[(label, m)] / ms[(label, 'A-SAC')]:.2f}× ({ms[(label, m)]:.1f} vs "
-                                                 f"{ms[(label, 'A-SAC')]:.1f} ms)" for m in DFBT_MODES) + side)
+        lines.append(
+            f"- {label}: "
+            + ", ".join(
+                f"{m} {ms[(label, m)] / ms[(label, 'A-SAC')]:.2f}× ({ms[(label, m)]:.1f} vs "
+                f"{ms[(label, 'A-SAC')]:.1f} ms)"
+                for m in DFBT_MODES
+            )
+            + side
+        )
     write_text_atomic(stem.with_suffix(".md"), "\n".join(lines) + "\n")
 
     import matplotlib
@@ -383,7 +581,7 @@ def main() -> None:
     from sb3_dfbt.io import save_figure_atomic
 
     fig, axes = plt.subplots(1, len(labels), figsize=(5 * len(labels), 3.8), squeeze=False)
-    for ax, label in zip(axes[0], labels):
+    for ax, label in zip(axes[0], labels, strict=True):
         for m in shown + ["SAC (no delay)"]:
             rs = runs_of(m, label)
             xs = [x for x, _ in rs[0]["curve"]]

@@ -31,19 +31,54 @@ BASE = dict(d_model=64, n_layers=2)
 # (label, model, config, training options): each row changes one thing from the row it builds on.
 VARIANTS: list[tuple[str, str, dict, dict]] = [
     ("recursive MLP (reference)", "mlp", {}, {}),
-    ("plain DFBT tokens (kernel 1), lr 1e-3", "dfbt", {**BASE, "action_kernel": 1}, {"lr": 1e-3, "random_lengths": False}),
+    (
+        "plain DFBT tokens (kernel 1), lr 1e-3",
+        "dfbt",
+        {**BASE, "action_kernel": 1},
+        {"lr": 1e-3, "random_lengths": False},
+    ),
     ("+ causal action kernel 8", "dfbt", {**BASE, "action_kernel": 8}, {"lr": 1e-3, "random_lengths": False}),
     ("+ kernel 16", "dfbt", {**BASE, "action_kernel": 16}, {"lr": 1e-3, "random_lengths": False}),
-    ("kernel 16 + MLP state encoder", "dfbt", {**BASE, "action_kernel": 16, "state_hidden": 256}, {"lr": 1e-3, "random_lengths": False}),
+    (
+        "kernel 16 + MLP state encoder",
+        "dfbt",
+        {**BASE, "action_kernel": 16, "state_hidden": 256},
+        {"lr": 1e-3, "random_lengths": False},
+    ),
     ("kernel 16, lr 2e-3", "dfbt", {**BASE, "action_kernel": 16}, {"lr": 2e-3, "random_lengths": False}),
     ("kernel 16, random lengths", "dfbt", {**BASE, "action_kernel": 16}, {"lr": 1e-3, "random_lengths": "uniform"}),
-    ("kernel 16, lr 2e-3, random lengths", "dfbt", {**BASE, "action_kernel": 16}, {"lr": 2e-3, "random_lengths": "uniform"}),
-    ("kernel 16, lr 2e-3, random lengths ∝ L", "dfbt", {**BASE, "action_kernel": 16}, {"lr": 2e-3, "random_lengths": "proportional"}),
-    ("d_model 128, kernel 16, lr 2e-3, random lengths ∝ L", "dfbt", {"d_model": 128, "n_layers": 2, "action_kernel": 16}, {"lr": 2e-3, "random_lengths": "proportional"}),
+    (
+        "kernel 16, lr 2e-3, random lengths",
+        "dfbt",
+        {**BASE, "action_kernel": 16},
+        {"lr": 2e-3, "random_lengths": "uniform"},
+    ),
+    (
+        "kernel 16, lr 2e-3, random lengths ∝ L",
+        "dfbt",
+        {**BASE, "action_kernel": 16},
+        {"lr": 2e-3, "random_lengths": "proportional"},
+    ),
+    (
+        "d_model 128, kernel 16, lr 2e-3, random lengths ∝ L",
+        "dfbt",
+        {"d_model": 128, "n_layers": 2, "action_kernel": 16},
+        {"lr": 2e-3, "random_lengths": "proportional"},
+    ),
 ]
 
 
-def run_variant(dataset_id: str, root: str, label: str, name: str, config: dict, options: dict, minutes: float, seed: int, n_windows: int):
+def run_variant(
+    dataset_id: str,
+    root: str,
+    label: str,
+    name: str,
+    config: dict,
+    options: dict,
+    minutes: float,
+    seed: int,
+    n_windows: int,
+):
     import torch
 
     torch.set_num_threads(1)
@@ -57,8 +92,17 @@ def run_variant(dataset_id: str, root: str, label: str, name: str, config: dict,
     train, val = WindowDataset(train_eps, HORIZON), WindowDataset(val_eps, HORIZON)
     torch.manual_seed(seed)
     model = make_belief(name, train.obs_dim, train.act_dim, HORIZON, stats, **config)
-    result = train_belief(model, train, val, max_updates=None, time_budget_s=60 * minutes, seed=seed, progress=False, **options)
-    errors = horizon_errors(model, val, HORIZONS, n_windows=n_windows, norm_std=stats.obs_std, groups=dim_groups(meta["env_id"], train.obs_dim))
+    result = train_belief(
+        model, train, val, max_updates=None, time_budget_s=60 * minutes, seed=seed, progress=False, **options
+    )
+    errors = horizon_errors(
+        model,
+        val,
+        HORIZONS,
+        n_windows=n_windows,
+        norm_std=stats.obs_std,
+        groups=dim_groups(meta["env_id"], train.obs_dim),
+    )
     row = {"variant": label, "updates": result.updates}
     for h in HORIZONS:
         row[f"L1@{h}"] = errors[h]["l1"]
@@ -81,7 +125,18 @@ def main() -> None:
     dataset_id = ensure_dataset(args.env, args.data_root, args.seed)
     with ProcessPoolExecutor(max_workers=args.jobs) as pool:
         futures = [
-            pool.submit(run_variant, dataset_id, str(args.data_root), label, name, config, options, args.minutes, args.seed, args.windows)
+            pool.submit(
+                run_variant,
+                dataset_id,
+                str(args.data_root),
+                label,
+                name,
+                config,
+                options,
+                args.minutes,
+                args.seed,
+                args.windows,
+            )
             for label, name, config, options in VARIANTS
         ]
         rows = [f.result() for f in tqdm(futures, desc="variants")]
@@ -100,7 +155,7 @@ def main() -> None:
         "",
         f"- command: `{command}`",
         f"- machine: {machine()}",
-        f"- date: {dt.datetime.now(dt.timezone.utc).strftime('%Y-%m-%d %H:%M UTC')}",
+        f"- date: {dt.datetime.now(dt.UTC).strftime('%Y-%m-%d %H:%M UTC')}",
         f"- dataset `{dataset_id}`, horizon {HORIZON}, {args.minutes:g} min of training per variant, {args.jobs} at once, one thread each, seed {args.seed}",
         "- L1: mean absolute error over state dims (raw units); L1norm: each dim divided by the training data's std",
         "",
@@ -119,7 +174,13 @@ def main() -> None:
 
     fig, ax = plt.subplots(figsize=(7.5, 4.2))
     for r in rows:
-        ax.plot(HORIZONS, [r[f"L1@{h}"] for h in HORIZONS], marker="o", label=r["variant"], linestyle="--" if r["variant"].startswith("recursive") else "-")
+        ax.plot(
+            HORIZONS,
+            [r[f"L1@{h}"] for h in HORIZONS],
+            marker="o",
+            label=r["variant"],
+            linestyle="--" if r["variant"].startswith("recursive") else "-",
+        )
     ax.set_xscale("log", base=2)
     ax.set_xlabel("forecast horizon (steps)")
     ax.set_ylabel("L1 error (raw units)")

@@ -33,7 +33,9 @@ from sb3_dfbt.io import save_figure_atomic, write_text_atomic  # noqa: E402
 RESULTS = Path(__file__).resolve().parent / "results"
 
 
-def time_one(env_id: str, method: str, delay: tuple[int, int], arrival: str, steps: int, learning_starts: int, seed: int) -> dict:
+def time_one(
+    env_id: str, method: str, delay: tuple[int, int], arrival: str, steps: int, learning_starts: int, seed: int
+) -> dict:
     """Train one agent for ``steps`` env steps; return its seconds per step after ``learning_starts``."""
     import gymnasium as gym
     import torch
@@ -48,9 +50,16 @@ def time_one(env_id: str, method: str, delay: tuple[int, int], arrival: str, ste
     base = gym.make(env_id)
     obs_dim, act_dim = base.observation_space.shape[0], base.action_space.shape[0]
     if method == "A-SAC":
-        model = SAC("MlpPolicy", DelayedObservation(base, delay, arrival=arrival, flatten=True), learning_starts=learning_starts, seed=seed)
+        model = SAC(
+            "MlpPolicy",
+            DelayedObservation(base, delay, arrival=arrival, flatten=True),
+            learning_starts=learning_starts,
+            seed=seed,
+        )
     else:
-        env = BeliefObservation(DelayedObservation(base, delay, arrival=arrival), DFBT(obs_dim, act_dim, horizon=delay[1]), device="cpu")
+        env = BeliefObservation(
+            DelayedObservation(base, delay, arrival=arrival), DFBT(obs_dim, act_dim, horizon=delay[1]), device="cpu"
+        )
         actor_input = method.split("(")[1].rstrip(")")
         model = DFBTSAC("MlpPolicy", env, actor_input=actor_input, learning_starts=learning_starts, seed=seed)
 
@@ -66,7 +75,11 @@ def time_one(env_id: str, method: str, delay: tuple[int, int], arrival: str, ste
     model.learn(steps, callback=clock)
     seconds = (time.perf_counter() - clock.start) / (steps - learning_starts)
     per_step = getattr(model, "n_transitions", None)
-    return dict(method=method, seconds_per_step=seconds, transitions_per_step=None if per_step is None else per_step / model.num_timesteps)
+    return dict(
+        method=method,
+        seconds_per_step=seconds,
+        transitions_per_step=None if per_step is None else per_step / model.num_timesteps,
+    )
 
 
 def main() -> None:
@@ -87,11 +100,22 @@ def main() -> None:
         for r in tqdm(range(args.rounds * len(pairs)), desc="side-by-side runs"):
             arrival, mode = pairs[r % len(pairs)]
             method = f"DFBT-SAC ({mode})"
-            jobs = [pool.submit(time_one, args.env, m, delay, arrival, args.steps, args.learning_starts, r) for m in (method, "A-SAC")]
+            jobs = [
+                pool.submit(time_one, args.env, m, delay, arrival, args.steps, args.learning_starts, r)
+                for m in (method, "A-SAC")
+            ]
             dfbt, asac = (j.result() for j in jobs)
-            rows.append(dict(round=r // len(pairs), arrival=arrival, method=method, dfbt_ms=1e3 * dfbt["seconds_per_step"],
-                             asac_ms=1e3 * asac["seconds_per_step"], ratio=dfbt["seconds_per_step"] / asac["seconds_per_step"],
-                             transitions_per_step=dfbt["transitions_per_step"]))
+            rows.append(
+                dict(
+                    round=r // len(pairs),
+                    arrival=arrival,
+                    method=method,
+                    dfbt_ms=1e3 * dfbt["seconds_per_step"],
+                    asac_ms=1e3 * asac["seconds_per_step"],
+                    ratio=dfbt["seconds_per_step"] / asac["seconds_per_step"],
+                    transitions_per_step=dfbt["transitions_per_step"],
+                )
+            )
 
     stem = args.results / "dfbt_sac_step_time"
     buf = io.StringIO()
@@ -105,7 +129,7 @@ def main() -> None:
         "",
         f"- command: `{command}`",
         f"- machine: {machine()}",
-        f"- date: {dt.datetime.now(dt.timezone.utc).strftime('%Y-%m-%d %H:%M UTC')}",
+        f"- date: {dt.datetime.now(dt.UTC).strftime('%Y-%m-%d %H:%M UTC')}",
         f"- {args.steps} env steps per run, timed after {args.learning_starts} (one gradient step per env step, SB3 SAC defaults), "
         f"{args.rounds} rounds; each DFBT-SAC run runs at the same time as an A-SAC run (2 processes, one thread each)",
         "- belief: untrained DFBT, default config, horizon 32, on the CPU",

@@ -86,10 +86,24 @@ SAC_KWARGS = {"learning_starts": 5_000}
 PRETRAIN_UPDATES = 20_000
 #: Our method -> the paper's column.
 PAPER_COLUMN = {
-    "A-SAC": "A-SAC", "BPQL": "BPQL", "ADRL": "ADRL", "SAC on recursive belief": "DATS", "SAC on GRU belief": "D-Dreamer",
-    "SAC on AR belief": "D-SAC", "DFBT-SAC(1)": "DFBT-SAC(1)", "DFBT-SAC (forecast)": "DFBT-SAC",
+    "A-SAC": "A-SAC",
+    "BPQL": "BPQL",
+    "ADRL": "ADRL",
+    "SAC on recursive belief": "DATS",
+    "SAC on GRU belief": "D-Dreamer",
+    "SAC on AR belief": "D-SAC",
+    "DFBT-SAC(1)": "DFBT-SAC(1)",
+    "DFBT-SAC (forecast)": "DFBT-SAC",
 }
-PHASE1_METHODS = ("DFBT-SAC (forecast)", "DFBT-SAC(1)", "SAC on DFBT belief", "SAC on recursive belief", "BPQL", "ADRL", "A-SAC")
+PHASE1_METHODS = (
+    "DFBT-SAC (forecast)",
+    "DFBT-SAC(1)",
+    "SAC on DFBT belief",
+    "SAC on recursive belief",
+    "BPQL",
+    "ADRL",
+    "A-SAC",
+)
 REFERENCE = "SAC (no delay)"
 
 
@@ -159,11 +173,15 @@ def beliefs_for(run: Run, budget: Budget) -> dict[str, str]:
     return {kind: str(belief_path(run.env_id, kind, 32 if run.horizon <= 32 else 128, budget))}
 
 
-def prepare_beliefs(runs: list[Run], budget: Budget, data_root: Path, threads: int, train: bool = True) -> dict[Path, dict]:
+def prepare_beliefs(
+    runs: list[Run], budget: Budget, data_root: Path, threads: int, train: bool = True
+) -> dict[Path, dict]:
     """Pretrain (or reuse) and check every belief the runs need (``train=False``: only those that exist)."""
     checks = {}
     for env_id in dict.fromkeys(r.env_id for r in runs):
-        needed = sorted({(kind, Path(path)) for r in runs if r.env_id == env_id for kind, path in beliefs_for(r, budget).items()})
+        needed = sorted(
+            {(kind, Path(path)) for r in runs if r.env_id == env_id for kind, path in beliefs_for(r, budget).items()}
+        )
         needed = [(kind, path) for kind, path in needed if train or path.is_file()]
         if not needed:
             continue
@@ -187,12 +205,33 @@ def train_one(run: Run, budget: Budget, beliefs: dict[str, str]) -> str:
     agent = budget.agents / slug(run.env_id) / f"{run.name(budget)}.zip"
     agent.parent.mkdir(parents=True, exist_ok=True)
     # Saved every eval_every steps: a run cut short (a session's end, a loan's limit, a kill) goes on from there next time.
-    result = train_and_evaluate(run.env_id, run.method, run.delay, run.seed, budget.steps, beliefs=beliefs, arrival=run.arrival,
-                                eval_every=budget.eval_every, episodes=budget.episodes, sac_kwargs=SAC_KWARGS, save_path=str(agent),
-                                resume_dir=agent.parent / "segments" / run.name(budget), segment=budget.eval_every)
-    result.update(delay=delay_label(run.delay), setting=run.setting, eval_every=budget.eval_every, episodes=budget.episodes,
-                  sac_kwargs=SAC_KWARGS, beliefs={k: Path(v).name for k, v in beliefs.items()}, agent=agent.name,
-                  started_at=started, finished_at=time.time(), machine=machine())
+    result = train_and_evaluate(
+        run.env_id,
+        run.method,
+        run.delay,
+        run.seed,
+        budget.steps,
+        beliefs=beliefs,
+        arrival=run.arrival,
+        eval_every=budget.eval_every,
+        episodes=budget.episodes,
+        sac_kwargs=SAC_KWARGS,
+        save_path=str(agent),
+        resume_dir=agent.parent / "segments" / run.name(budget),
+        segment=budget.eval_every,
+    )
+    result.update(
+        delay=delay_label(run.delay),
+        setting=run.setting,
+        eval_every=budget.eval_every,
+        episodes=budget.episodes,
+        sac_kwargs=SAC_KWARGS,
+        beliefs={k: Path(v).name for k, v in beliefs.items()},
+        agent=agent.name,
+        started_at=started,
+        finished_at=time.time(),
+        machine=machine(),
+    )
     write_text_atomic(run.result_path(budget), json.dumps(result, indent=1) + "\n")
     return run.name(budget)
 
@@ -204,7 +243,9 @@ def run_pending(pending: list[Run], budget: Budget, workers: int, stop_after_min
     deadline = None if stop_after_min is None else time.monotonic() + 60.0 * stop_after_min
     ctx = mp.get_context("spawn")  # fresh interpreters: torch threads do not survive a fork
     pool = ctx.Pool(workers, maxtasksperchild=1)
-    signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))  # `kill` stops the workers too (via finally), not only this process
+    signal.signal(
+        signal.SIGTERM, lambda *_: sys.exit(143)
+    )  # `kill` stops the workers too (via finally), not only this process
     finished, failed = 0, 0
     try:
         handles = [(run, pool.apply_async(train_one, (run, budget, beliefs_for(run, budget)))) for run in pending]
@@ -218,15 +259,19 @@ def run_pending(pending: list[Run], budget: Budget, workers: int, stop_after_min
                 try:
                     handle.get()
                     finished += 1
-                except Exception as exc:  # one failed run must not stop the others; it is reported and runs again next time
+                except (
+                    Exception
+                ) as exc:  # one failed run must not stop the others; it is reported and runs again next time
                     failed += 1
                     print(f"FAILED: {run} ({type(exc).__name__}: {exc})", flush=True)
                 bar.update(1)
     except TimeoutError:
         pool.terminate()  # unfinished runs leave no JSON: they will simply run again
         finished = sum(1 for r in pending if r.result_path(budget).is_file())
-        print(f"stopped at the {stop_after_min:g}-minute limit: {finished} runs finished and saved, "
-              f"{len(pending) - finished} left for next time")
+        print(
+            f"stopped at the {stop_after_min:g}-minute limit: {finished} runs finished and saved, "
+            f"{len(pending) - finished} left for next time"
+        )
         return finished, len(pending) - finished
     finally:
         pool.terminate()
@@ -243,14 +288,20 @@ def open_study(url: str, name: str, cells: list[str], heartbeat: float):
         storage = optuna.storages.JournalStorage(optuna.storages.journal.JournalFileBackend(url))
     else:
         storage = optuna.storages.RDBStorage(
-            url, heartbeat_interval=max(1, int(heartbeat)), grace_period=max(2, int(2 * heartbeat)),
+            url,
+            heartbeat_interval=max(1, int(heartbeat)),
+            grace_period=max(2, int(2 * heartbeat)),
             failed_trial_callback=optuna.storages.RetryFailedTrialCallback(max_retry=3),
         )
     sampler = optuna.samplers.GridSampler({"cell": cells}, seed=0)
-    return optuna.create_study(study_name=name, storage=storage, sampler=sampler, load_if_exists=True, direction="maximize")
+    return optuna.create_study(
+        study_name=name, storage=storage, sampler=sampler, load_if_exists=True, direction="maximize"
+    )
 
 
-def study_worker(runs: list[Run], budget: Budget, url: str, name: str, heartbeat: float, stop_after_min: float | None) -> int:
+def study_worker(
+    runs: list[Run], budget: Budget, url: str, name: str, heartbeat: float, stop_after_min: float | None
+) -> int:
     """Work on the study's cells until none is left; returns how many runs this worker did."""
     import optuna
     import torch
@@ -268,14 +319,18 @@ def study_worker(runs: list[Run], budget: Budget, url: str, name: str, heartbeat
 
     def objective(trial) -> float:
         cell = trial.suggest_categorical("cell", sorted(cells))
-        others = [t for t in study.get_trials(deepcopy=False) if t.number != trial.number and t.params.get("cell") == cell]
+        others = [
+            t for t in study.get_trials(deepcopy=False) if t.number != trial.number and t.params.get("cell") == cell
+        ]
         if any(t.state in (state.COMPLETE, state.RUNNING) for t in others):
             # The grid is used up and this is a repeat: leave it to the trial that has it, and stop.
             study.stop()
             raise optuna.TrialPruned(f"{cell} is done or running in another trial")
         run = cells[cell]
         trial.set_user_attr("worker", worker)
-        if not run.result_path(budget).is_file():  # a run saved before (another worker's disk, an earlier session) counts
+        if not run.result_path(
+            budget
+        ).is_file():  # a run saved before (another worker's disk, an earlier session) counts
             train_one(run, budget, beliefs_for(run, budget))
         result = json.loads(run.result_path(budget).read_text())
         trial.set_user_attr("result", result)
@@ -293,8 +348,11 @@ def study_results(planned: list[Run], budget: Budget, url: str, name: str, heart
 
     cells = {r.name(budget): r for r in planned}
     study = open_study(url, name, sorted(cells), heartbeat)
-    return {cells[t.params["cell"]]: t.user_attrs["result"] for t in study.get_trials(deepcopy=False)
-            if t.state == optuna.trial.TrialState.COMPLETE and t.params.get("cell") in cells and "result" in t.user_attrs}
+    return {
+        cells[t.params["cell"]]: t.user_attrs["result"]
+        for t in study.get_trials(deepcopy=False)
+        if t.state == optuna.trial.TrialState.COMPLETE and t.params.get("cell") in cells and "result" in t.user_attrs
+    }
 
 
 # -- tables ------------------------------------------------------------------------------------------
@@ -320,7 +378,9 @@ def saved_results(planned: list[Run], budget: Budget) -> dict[Run, dict]:
     return {r: json.loads(r.result_path(budget).read_text()) for r in planned if r.result_path(budget).is_file()}
 
 
-def build_tables(planned: list[Run], budget: Budget, results: dict[Run, dict], checks: dict[Path, dict], command: str) -> None:
+def build_tables(
+    planned: list[Run], budget: Budget, results: dict[Run, dict], checks: dict[Path, dict], command: str
+) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -342,22 +402,31 @@ def build_tables(planned: list[Run], budget: Budget, results: dict[Run, dict], c
             "",
             f"- command: `{command}`",
             f"- machine: {machine()}; one torch thread per run",
-            f"- date: {dt.datetime.now(dt.timezone.utc).strftime('%Y-%m-%d %H:%M UTC')}",
+            f"- date: {dt.datetime.now(dt.UTC).strftime('%Y-%m-%d %H:%M UTC')}",
             f"- {budget.steps} env steps per run, seeds {list(SEEDS)}, the same SB3 SAC settings for every method "
             f"(SB3 defaults with learning_starts={SAC_KWARGS['learning_starts']}); final score: {budget.episodes} deterministic episodes "
             f"on seeds 10000+; learning curves every {budget.eval_every} steps (3 episodes, other seeds)",
             "- U(1,K) independent: a fresh d_t each step (the paper's protocol); U(1,K) ordered: each state its own latency "
             "(a different task, with rows of its own)",
             f"- normalised = (R − R_random) / (R_sac − R_random); R_random = {r_random:.1f} (uniform actions), R_sac = "
-            + (f"{r_sac:.1f} (delay-free SAC, {len(sac)} of {len(SEEDS)} seeds, same budget)" if sac else "not run yet (raw returns only)"),
+            + (
+                f"{r_sac:.1f} (delay-free SAC, {len(sac)} of {len(SEEDS)} seeds, same budget)"
+                if sac
+                else "not run yet (raw returns only)"
+            ),
             f"- runs: {len(done)} of {len(mine)} planned; a cell shows how many of its {len(SEEDS)} seeds are done",
             "- paper: the DFBT paper's normalised return for the same cell (1M steps, 5 seeds, D4RL data): a ceiling for this budget",
             "",
         ]
         env_checks = {p: c for p, c in checks.items() if slug(env_id) in str(p)}
         for horizon in sorted({int(p.stem.split("-h")[1].split("-")[0]) for p in env_checks}):
-            lines += belief_section({c["kind"]: c for p, c in env_checks.items() if f"-h{horizon}-" in p.name}, horizon) + [""]
-        lines += ["| delay | method | runs | normalised (mean ± std) | return (mean ± std) | paper |", "|---|---|---:|---|---:|---|"]
+            lines += belief_section(
+                {c["kind"]: c for p, c in env_checks.items() if f"-h{horizon}-" in p.name}, horizon
+            ) + [""]
+        lines += [
+            "| delay | method | runs | normalised (mean ± std) | return (mean ± std) | paper |",
+            "|---|---|---:|---|---:|---|",
+        ]
         for setting in settings:
             for method in methods:
                 cell = [r for r in mine if r.setting == setting and r.method == method]
@@ -367,17 +436,25 @@ def build_tables(planned: list[Run], budget: Budget, results: dict[Run, dict], c
                 norm = [normalized_return(x, r_random, r_sac) for x in rets] if r_sac is not None else []
                 shown_norm = f"{np.mean(norm):.2f} ± {np.std(norm):.2f}" if norm else "–"
                 shown_ret = f"{np.mean(rets):.1f} ± {np.std(rets):.1f}" if rets else "–"
-                lines.append(f"| {setting} | {method} | {len(rets)}/{len(cell)} | {shown_norm} | {shown_ret} | "
-                             f"{paper_value(env_id, method, setting)} |")
+                lines.append(
+                    f"| {setting} | {method} | {len(rets)}/{len(cell)} | {shown_norm} | {shown_ret} | "
+                    f"{paper_value(env_id, method, setting)} |"
+                )
         if sac:
-            lines.append(f"| none | {REFERENCE} | {len(sac)}/{len(SEEDS)} | 1.00 | {np.mean(sac):.1f} ± {np.std(sac):.1f} | 1.00 |")
+            lines.append(
+                f"| none | {REFERENCE} | {len(sac)}/{len(SEEDS)} | 1.00 | {np.mean(sac):.1f} ± {np.std(sac):.1f} | 1.00 |"
+            )
         stem = budget.results / f"{slug(env_id)}"
         write_text_atomic(stem.with_suffix(".md"), "\n".join(lines) + "\n")
 
         fig, axes = plt.subplots(1, max(1, len(settings)), figsize=(5 * max(1, len(settings)), 3.8), squeeze=False)
-        for ax, setting in zip(axes[0], settings):
+        for ax, setting in zip(axes[0], settings, strict=True):
             for method in methods + [REFERENCE]:
-                rs = [done[r] for r in mine if r in done and r.method == method and (r.setting == setting or method == REFERENCE)]
+                rs = [
+                    done[r]
+                    for r in mine
+                    if r in done and r.method == method and (r.setting == setting or method == REFERENCE)
+                ]
                 if not rs:
                     continue
                 xs = [x for x, _ in rs[0]["curve"]]
@@ -401,29 +478,48 @@ def main() -> None:
     parser.add_argument("--workers", type=int, default=2, help="runs at once, one torch thread each")
     parser.add_argument("--stop-after", type=float, help="minutes: stop cleanly then, keeping every finished run")
     parser.add_argument("--methods", nargs="+", help="only these methods' runs (to split the matrix by hand)")
-    parser.add_argument("--settings", nargs="+", help="only these rows' runs, as the tables write them: 32, 'U(1,32) independent', ...")
+    parser.add_argument(
+        "--settings", nargs="+", help="only these rows' runs, as the tables write them: 32, 'U(1,32) independent', ..."
+    )
     parser.add_argument("--list", action="store_true", help="print what is done and pending, run nothing")
     parser.add_argument("--tables", action="store_true", help="only rebuild the tables and plots from saved runs")
     parser.add_argument("--pretrain-threads", type=int, default=1)
     parser.add_argument("--data-root", type=Path, default=HERE / "data" / "minari")
-    parser.add_argument("--steps", type=int, default=STEPS, help="env steps per run (other values: a quick look, saved apart by name)")
+    parser.add_argument(
+        "--steps", type=int, default=STEPS, help="env steps per run (other values: a quick look, saved apart by name)"
+    )
     parser.add_argument("--eval-every", type=int, default=EVAL_EVERY)
     parser.add_argument("--episodes", type=int, default=EPISODES)
     parser.add_argument("--results", type=Path, default=RESULTS, help="where run JSONs, beliefs and tables go")
     parser.add_argument("--agents", type=Path, default=AGENTS, help="where trained agents go")
-    parser.add_argument("--storage", help="Optuna storage URL (postgresql://..., sqlite:///..., or a journal *.log): be one worker of a study")
+    parser.add_argument(
+        "--storage",
+        help="Optuna storage URL (postgresql://..., sqlite:///..., or a journal *.log): be one worker of a study",
+    )
     parser.add_argument("--study", default="sb3-dfbt-paper-matrix", help="the study's name (with --storage)")
-    parser.add_argument("--heartbeat", type=float, default=60.0, help="seconds between a worker's signs of life (with --storage)")
+    parser.add_argument(
+        "--heartbeat", type=float, default=60.0, help="seconds between a worker's signs of life (with --storage)"
+    )
     args = parser.parse_args()
-    if args.workers < 1 or (args.stop_after is not None and args.stop_after <= 0) or min(args.steps, args.eval_every, args.episodes) < 1:
+    if (
+        args.workers < 1
+        or (args.stop_after is not None and args.stop_after <= 0)
+        or min(args.steps, args.eval_every, args.episodes) < 1
+    ):
         parser.error("--workers, --steps, --eval-every and --episodes must be >= 1, and --stop-after > 0")
     budget = Budget(args.steps, args.eval_every, args.episodes, args.results, args.agents)
     planned = [r for p in args.phase for r in phase_runs(p)]
-    selected = [r for r in planned if (args.methods is None or r.method in args.methods)
-                and (args.settings is None or r.setting in args.settings or r.method == REFERENCE)]
+    selected = [
+        r
+        for r in planned
+        if (args.methods is None or r.method in args.methods)
+        and (args.settings is None or r.setting in args.settings or r.method == REFERENCE)
+    ]
     pending = [r for r in selected if not r.result_path(budget).is_file()]
-    print(f"{len(planned)} runs planned, {sum(r.result_path(budget).is_file() for r in planned)} done, "
-          f"{len(pending)} pending in this selection")
+    print(
+        f"{len(planned)} runs planned, {sum(r.result_path(budget).is_file() for r in planned)} done, "
+        f"{len(pending)} pending in this selection"
+    )
     if args.list:
         for r in pending:
             print(f"  pending: {r.env_id} {r.setting} {r.method} seed {r.seed}")
@@ -436,7 +532,9 @@ def main() -> None:
         if train:
             study_worker(selected, budget, args.storage, args.study, args.heartbeat, args.stop_after)
         # The study's grid is this selection: its table is the selection's.
-        build_tables(selected, budget, study_results(selected, budget, args.storage, args.study, args.heartbeat), checks, command)
+        build_tables(
+            selected, budget, study_results(selected, budget, args.storage, args.study, args.heartbeat), checks, command
+        )
         return
     if train and pending:
         run_pending(pending, budget, args.workers, args.stop_after)

@@ -78,8 +78,8 @@ def main() -> None:
     bare = rates["bare env"]
     rows = []
     for name, values in rates.items():
-        ratios = [v / b for v, b in zip(values, bare)]
-        per_step_us = [1e6 / v - 1e6 / b for v, b in zip(values, bare)]
+        ratios = [v / b for v, b in zip(values, bare, strict=True)]
+        per_step_us = [1e6 / v - 1e6 / b for v, b in zip(values, bare, strict=True)]
         rows.append(
             dict(
                 config=name,
@@ -97,7 +97,7 @@ def main() -> None:
         "",
         f"- command: `{command}`",
         f"- machine: {machine(f'gymnasium {gym.__version__}')}",
-        f"- date: {dt.datetime.now(dt.timezone.utc).strftime('%Y-%m-%d %H:%M UTC')}",
+        f"- date: {dt.datetime.now(dt.UTC).strftime('%Y-%m-%d %H:%M UTC')}",
         f"- {args.rounds} interleaved rounds of {args.steps} steps with the same uniform-random actions; medians over rounds",
         "",
         "| configuration | steps/s | ratio to bare env | overhead (µs/step) |",

@@ -16,7 +16,12 @@ try:
 except PackageNotFoundError:  # running from a source tree that is not installed
     __version__ = "0.0.0"
 
-_LAZY = {"DFBTSAC": "sb3_dfbt.dfbt_sac", "BPQL": "sb3_dfbt.bpql", "ADRL": "sb3_dfbt.adrl", "VecBeliefObservation": "sb3_dfbt.wrappers.vec_belief"}
+_LAZY = {
+    "DFBTSAC": "sb3_dfbt.dfbt_sac",
+    "BPQL": "sb3_dfbt.bpql",
+    "ADRL": "sb3_dfbt.adrl",
+    "VecBeliefObservation": "sb3_dfbt.wrappers.vec_belief",
+}
 
 
 def __getattr__(name: str):
@@ -27,4 +32,13 @@ def __getattr__(name: str):
     raise AttributeError(f"module 'sb3_dfbt' has no attribute {name!r}")
 
 
-__all__ = ["ADRL", "BPQL", "BeliefObservation", "DFBTSAC", "VecBeliefObservation", "DelayedObservation", "flatten_delayed_observation", "__version__"]
+__all__ = [
+    "ADRL",
+    "BPQL",
+    "BeliefObservation",
+    "DFBTSAC",
+    "VecBeliefObservation",
+    "DelayedObservation",
+    "flatten_delayed_observation",
+    "__version__",
+]

@@ -16,7 +16,7 @@ USER_ERRORS = (FileNotFoundError, FileExistsError, IsADirectoryError, NotADirect
 
 
 def _number(kind: type, low: float, *, strict: bool = False, high: float | None = None, what: str = ""):
-    """An argparse ``type``: ``kind`` (int or float) ``>= low`` (``> low`` if ``strict``), ``< high``; else a usage error."""
+    """An argparse ``type``: ``kind`` (int or float) ``>= low`` (``> low`` if ``strict``) and ``< high``."""
     bound = f"> {low}" if strict else f">= {low}"
     bound += "" if high is None else f" and < {high}"
 
@@ -24,7 +24,9 @@ def _number(kind: type, low: float, *, strict: bool = False, high: float | None 
         try:
             value = kind(text)
         except ValueError:
-            raise argparse.ArgumentTypeError(f"{text!r} is not {'an int' if kind is int else 'a number'}{what}") from None
+            raise argparse.ArgumentTypeError(
+                f"{text!r} is not {'an int' if kind is int else 'a number'}{what}"
+            ) from None
         if not math.isfinite(value) or value < low or (strict and value == low) or (high is not None and value >= high):
             raise argparse.ArgumentTypeError(f"{text!r} must be {bound}{what}")
         return value
@@ -83,8 +85,12 @@ def _collect_ids(args: argparse.Namespace) -> dict[str, str]:
 def _check_collect(parser: argparse.ArgumentParser, args: argparse.Namespace) -> None:
     from sb3_dfbt.data import check_dataset_absent
 
-    need = {"random": ["random_steps"], "replay": ["sac_steps"], "policy": ["sac_steps", "policy_steps"],
-            "mixed": ["random_steps", "sac_steps", "policy_steps"]}[args.kind]
+    need = {
+        "random": ["random_steps"],
+        "replay": ["sac_steps"],
+        "policy": ["sac_steps", "policy_steps"],
+        "mixed": ["random_steps", "sac_steps", "policy_steps"],
+    }[args.kind]
     for name in need:
         if getattr(args, name) < 1:
             parser.error(f"--{name.replace('_', '-')} must be >= 1 for --kind {args.kind}")
@@ -120,7 +126,12 @@ def _collect(args: argparse.Namespace) -> int:
     for kind, episodes in parts.items():
         dataset_id = ids[kind]
         path = write_minari_dataset(
-            dataset_id, episodes, args.env, root=args.root, algorithm_name=f"sb3-dfbt collect {kind}", overwrite=args.overwrite
+            dataset_id,
+            episodes,
+            args.env,
+            root=args.root,
+            algorithm_name=f"sb3-dfbt collect {kind}",
+            overwrite=args.overwrite,
         )
         print(f"{dataset_id}: {len(episodes)} episodes, {sum(len(e) for e in episodes)} steps -> {path}")
     return 0
@@ -140,7 +151,9 @@ def _check_pretrain(parser: argparse.ArgumentParser, args: argparse.Namespace) -
     if args.updates is None and args.minutes is None:
         args.updates = DEFAULT_UPDATES  # a budget the user gives is the budget: --minutes alone runs for the minutes
     if args.val_fraction + args.test_fraction >= 1.0:
-        parser.error(f"--val-fraction {args.val_fraction} + --test-fraction {args.test_fraction} leave no training episodes")
+        parser.error(
+            f"--val-fraction {args.val_fraction} + --test-fraction {args.test_fraction} leave no training episodes"
+        )
     if args.horizon > MAX_DIM:
         parser.error(f"--horizon {args.horizon} is larger than {MAX_DIM}")
     if args.out.is_dir() or str(args.out).endswith(os.sep):
@@ -205,7 +218,10 @@ def _check_eval_belief(parser: argparse.ArgumentParser, args: argparse.Namespace
     longest = max(horizons.values())
     too_long = [h for h in args.horizons if h > longest]
     if too_long:
-        parser.error(f"--horizons {too_long} exceed every checkpoint's horizon (the longest is {longest}); give horizons up to {longest}")
+        parser.error(
+            f"--horizons {too_long} exceed every checkpoint's horizon (the longest is {longest}); give "
+            f"horizons up to {longest}"
+        )
 
 
 def _eval_belief(args: argparse.Namespace) -> int:
@@ -233,7 +249,9 @@ def parse_delay_arg(text: str):
         if value != 0:
             parse_delay(value)
     except (TypeError, ValueError) as err:
-        raise argparse.ArgumentTypeError(f"{text!r}: give a delay like 8, a range like 1,8 (or 1:8), or 0 for none ({err})") from None
+        raise argparse.ArgumentTypeError(
+            f"{text!r}: give a delay like 8, a range like 1,8 (or 1:8), or 0 for none ({err})"
+        ) from None
     return value
 
 
@@ -283,11 +301,18 @@ def _evaluate(args: argparse.Namespace) -> int:
     with_env = args.algo == "bpql" or (args.algo == "dfbt_sac" and args.belief is None)
     model = algo_cls.load(args.model, env=env if with_env else None)
     returns = evaluate_returns(model, env, args.episodes, args.seed)
-    line = f"{args.model}: return {np.mean(returns):.1f} ± {np.std(returns):.1f} over {args.episodes} episodes (seeds {args.seed}+)"
+    line = (
+        f"{args.model}: return {np.mean(returns):.1f} ± {np.std(returns):.1f} over {args.episodes} "
+        f"episodes (seeds {args.seed}+)"
+    )
     if args.references:
         ref = load_references(args.references, args.env)
-        line += f"; normalised {normalized_return(float(np.mean(returns)), ref['random_return'], ref['sac_return']):.3f}"
-        line += f" (R_random {ref['random_return']:.1f}, R_sac {ref['sac_return']:.1f}, measured {ref['measured']['date']})"
+        line += (
+            f"; normalised {normalized_return(float(np.mean(returns)), ref['random_return'], ref['sac_return']):.3f}"
+        )
+        line += (
+            f" (R_random {ref['random_return']:.1f}, R_sac {ref['sac_return']:.1f}, measured {ref['measured']['date']})"
+        )
     print(line)
     return 0
 
@@ -298,9 +323,25 @@ def _demo(args: argparse.Namespace) -> int:
     _set_threads(args.threads)
     budget = DemoBudget(agent_steps=args.steps, pretrain_seconds=args.pretrain_seconds, episodes=args.episodes)
     if args.quick:
-        budget = DemoBudget(random_steps=1_000, sac_data_steps=1_000, policy_steps=600, pretrain_seconds=5, agent_steps=600,
-                            eval_every=300, episodes=2, sac_kwargs=dict(learning_starts=200))
-    run_demo(env_id=args.env, delay=args.delay, out=args.out, seed=args.seed, jobs=args.jobs, budget=budget, progress=not args.no_progress)
+        budget = DemoBudget(
+            random_steps=1_000,
+            sac_data_steps=1_000,
+            policy_steps=600,
+            pretrain_seconds=5,
+            agent_steps=600,
+            eval_every=300,
+            episodes=2,
+            sac_kwargs=dict(learning_starts=200),
+        )
+    run_demo(
+        env_id=args.env,
+        delay=args.delay,
+        out=args.out,
+        seed=args.seed,
+        jobs=args.jobs,
+        budget=budget,
+        progress=not args.no_progress,
+    )
     return 0
 
 
@@ -314,13 +355,18 @@ def build_parser() -> argparse.ArgumentParser:
         "--kind",
         choices=["random", "replay", "policy", "mixed"],
         default="mixed",
-        help="random actions, a SAC run's replay buffer, trained-policy rollouts, or all three (also written separately)",
+        help="random actions, a SAC run's replay buffer, trained-policy rollouts, or all three (also written "
+        "separately)",
     )
     collect.add_argument("--random-steps", type=nonnegative_int, default=20_000)
-    collect.add_argument("--sac-steps", type=nonnegative_int, default=40_000, help="length of the SAC run behind replay/policy data")
+    collect.add_argument(
+        "--sac-steps", type=nonnegative_int, default=40_000, help="length of the SAC run behind replay/policy data"
+    )
     collect.add_argument("--policy-steps", type=nonnegative_int, default=20_000)
     collect.add_argument("--seed", type=int, default=0)
-    collect.add_argument("--root", type=Path, help="datasets folder (default: $MINARI_DATASETS_PATH or ~/.minari/datasets)")
+    collect.add_argument(
+        "--root", type=Path, help="datasets folder (default: $MINARI_DATASETS_PATH or ~/.minari/datasets)"
+    )
     collect.add_argument("--name", type=dataset_id_arg, help="dataset id for --kind (default sb3-dfbt/<env>-<kind>-v0)")
     collect.add_argument("--overwrite", action="store_true", help="replace a dataset of the same id")
     collect.add_argument("--threads", type=positive_int, default=1, help=THREADS_HELP)
@@ -334,31 +380,49 @@ def build_parser() -> argparse.ArgumentParser:
     pre.add_argument("--horizon", type=positive_int, required=True, help="largest delay the belief must serve")
     pre.add_argument("--out", type=Path, required=True, help="checkpoint file to write")
     pre.add_argument(
-        "--updates", type=positive_int,
-        help=f"gradient updates (default {DEFAULT_UPDATES} when --minutes is not given; with --minutes: whichever ends first)",
+        "--updates",
+        type=positive_int,
+        help=f"gradient updates (default {DEFAULT_UPDATES} when --minutes is not given; with --minutes: "
+        "whichever ends first)",
     )
     pre.add_argument("--minutes", type=positive_float, help="wall-clock training budget")
     pre.add_argument("--batch-size", type=positive_int, default=64)
-    pre.add_argument("--lr", type=positive_float, help="peak learning rate (default: the model's own, 2e-3 for transformers, 1e-3 else)")
-    pre.add_argument("--val-fraction", type=fraction, default=0.1, help="share of episodes held out for checkpoint selection")
     pre.add_argument(
-        "--test-fraction", type=fraction, default=0.0,
+        "--lr",
+        type=positive_float,
+        help="peak learning rate (default: the model's own, 2e-3 for transformers, 1e-3 else)",
+    )
+    pre.add_argument(
+        "--val-fraction", type=fraction, default=0.1, help="share of episodes held out for checkpoint selection"
+    )
+    pre.add_argument(
+        "--test-fraction",
+        type=fraction,
+        default=0.0,
         help="share of episodes held out before training and selection (eval-belief then scores on them)",
     )
     pre.add_argument("--seed", type=int, default=0)
-    pre.add_argument("--config", nargs="*", default=[], metavar="KEY=VALUE", help="model config, e.g. d_model=64 use_rewards=false")
-    pre.add_argument("--paper-size", action="store_true", help="DFBT at the paper's size (256 wide, 10 layers, dropout 0.1)")
+    pre.add_argument(
+        "--config", nargs="*", default=[], metavar="KEY=VALUE", help="model config, e.g. d_model=64 use_rewards=false"
+    )
+    pre.add_argument(
+        "--paper-size", action="store_true", help="DFBT at the paper's size (256 wide, 10 layers, dropout 0.1)"
+    )
     pre.add_argument("--threads", type=positive_int, default=1, help=THREADS_HELP)
     pre.add_argument("--log-dir", type=Path, help="TensorBoard folder")
     pre.set_defaults(func=_pretrain, check=_check_pretrain)
 
     ev = sub.add_parser("eval-belief", help="L1 forecast error per horizon on held-out episodes: table and plot")
     ev.add_argument("checkpoints", nargs="+", type=Path)
-    ev.add_argument("--dataset", help="Minari dataset id or folder (default: the one the first checkpoint was trained on)")
+    ev.add_argument(
+        "--dataset", help="Minari dataset id or folder (default: the one the first checkpoint was trained on)"
+    )
     ev.add_argument("--root", type=Path)
     ev.add_argument("--horizons", type=positive_int, nargs="+", default=[1, 8, 32, 64, 128])
     ev.add_argument("--windows", type=positive_int, default=2048, help="held-out windows to score")
-    ev.add_argument("--latency", type=positive_int, nargs="*", default=[8, 32, 128], help="delays for the batch-1 latency column")
+    ev.add_argument(
+        "--latency", type=positive_int, nargs="*", default=[8, 32, 128], help="delays for the batch-1 latency column"
+    )
     ev.add_argument("--out", type=Path, default=Path("belief_eval"), help="folder for the table, CSV and plot")
     ev.set_defaults(func=_eval_belief, check=_check_eval_belief)
 
@@ -371,12 +435,16 @@ def build_parser() -> argparse.ArgumentParser:
     ev2.add_argument("--belief", help="belief checkpoint (DFBT-SAC, or SAC on a belief)")
     ev2.add_argument("--flatten", action="store_true", help="the flattened augmented state (A-SAC)")
     ev2.add_argument("--episodes", type=positive_int, default=10)
-    ev2.add_argument("--seed", type=nonnegative_int, default=10_000, help="first evaluation seed (keep clear of training seeds)")
+    ev2.add_argument(
+        "--seed", type=nonnegative_int, default=10_000, help="first evaluation seed (keep clear of training seeds)"
+    )
     ev2.add_argument("--references", type=Path, help="references JSON (R_random, R_sac) for the normalised return")
     ev2.set_defaults(func=_evaluate, check=_check_evaluate)
 
     demo = sub.add_parser(
-        "demo", help="the whole pipeline on delayed Pendulum-v1: collect, pretrain DFBT, train DFBT-SAC, BPQL, A-SAC and SAC, compare"
+        "demo",
+        help="the whole pipeline on delayed Pendulum-v1: collect, pretrain DFBT, train DFBT-SAC, BPQL, A-SAC "
+        "and SAC, compare",
     )
     demo.add_argument("--env", default="Pendulum-v1", help="Gymnasium env id (Box spaces)")
     demo.add_argument("--delay", type=positive_int, default=16, help="constant delay Δ")
@@ -384,9 +452,13 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--pretrain-seconds", type=positive_float, default=60.0, help="DFBT pretraining budget")
     demo.add_argument("--episodes", type=positive_int, default=10, help="final evaluation episodes per agent")
     demo.add_argument("--jobs", type=positive_int, default=2, help="agents trained at once (one thread each)")
-    demo.add_argument("--out", type=Path, default=Path("demo_results"), help="folder for data, belief, agents, table and plots")
+    demo.add_argument(
+        "--out", type=Path, default=Path("demo_results"), help="folder for data, belief, agents, table and plots"
+    )
     demo.add_argument("--seed", type=int, default=0)
-    demo.add_argument("--quick", action="store_true", help="a 1-minute smoke run with tiny budgets (the numbers mean nothing)")
+    demo.add_argument(
+        "--quick", action="store_true", help="a 1-minute smoke run with tiny budgets (the numbers mean nothing)"
+    )
     demo.add_argument("--threads", type=positive_int, default=1, help=THREADS_HELP + " (the demo's own process)")
     demo.add_argument("--no-progress", action="store_true")
     demo.set_defaults(func=_demo)

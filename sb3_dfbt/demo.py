@@ -102,7 +102,14 @@ def run_demo(
 
     from sb3_dfbt.belief import make_belief, train_belief
     from sb3_dfbt.belief.evaluate import horizon_errors
-    from sb3_dfbt.data import NormStats, WindowDataset, collect_mixed, dataset_name, split_episodes, write_minari_dataset
+    from sb3_dfbt.data import (
+        NormStats,
+        WindowDataset,
+        collect_mixed,
+        dataset_name,
+        split_episodes,
+        write_minari_dataset,
+    )
     from sb3_dfbt.evaluation import normalized_return, random_returns
 
     budget = budget or DemoBudget()
@@ -119,37 +126,69 @@ def run_demo(
     t0 = time.perf_counter()
     threads = torch.get_num_threads()
     torch.set_num_threads(1)  # SAC's small networks gain nothing from more, and lose much when a core is busy
-    mixed = collect_mixed(env_id, budget.random_steps, budget.sac_data_steps, budget.policy_steps, seed=seed, progress=progress)
+    mixed = collect_mixed(
+        env_id, budget.random_steps, budget.sac_data_steps, budget.policy_steps, seed=seed, progress=progress
+    )
     torch.set_num_threads(threads)
     dataset_id = dataset_name(env_id, "mixed")
-    write_minari_dataset(dataset_id, mixed.mixed, env_id, root=out / "datasets", algorithm_name="sb3-dfbt demo", overwrite=True)
+    write_minari_dataset(
+        dataset_id, mixed.mixed, env_id, root=out / "datasets", algorithm_name="sb3-dfbt demo", overwrite=True
+    )
     episodes = mixed.mixed
     stage_seconds["collect"] = time.perf_counter() - t0
-    console.print(f"{dataset_id}: {len(episodes)} episodes, {sum(len(e) for e in episodes)} steps -> {out / 'datasets'}")
+    console.print(
+        f"{dataset_id}: {len(episodes)} episodes, {sum(len(e) for e in episodes)} steps -> {out / 'datasets'}"
+    )
 
     console.rule(f"[2/4] pretrain DFBT, horizon {delay}")
     t0 = time.perf_counter()
     torch.manual_seed(seed)
     train_eps, val_eps = split_episodes(episodes, 0.1, seed)
-    belief = make_belief("dfbt", episodes[0].observations.shape[1], episodes[0].actions.shape[1], delay, NormStats.from_episodes(train_eps))
+    belief = make_belief(
+        "dfbt",
+        episodes[0].observations.shape[1],
+        episodes[0].actions.shape[1],
+        delay,
+        NormStats.from_episodes(train_eps),
+    )
     checkpoint = out / f"dfbt-h{delay}.pt"
     val = WindowDataset(val_eps, delay)
-    train_belief(belief, WindowDataset(train_eps, delay), val, max_updates=None, time_budget_s=budget.pretrain_seconds, seed=seed,
-                 checkpoint_path=checkpoint, progress=progress, metadata=dict(dataset=dataset_id, env_id=env_id))
+    train_belief(
+        belief,
+        WindowDataset(train_eps, delay),
+        val,
+        max_updates=None,
+        time_budget_s=budget.pretrain_seconds,
+        seed=seed,
+        checkpoint_path=checkpoint,
+        progress=progress,
+        metadata=dict(dataset=dataset_id, env_id=env_id),
+    )
     horizons = sorted({1, max(1, delay // 2), delay})
     errors = horizon_errors(belief, val, horizons, n_windows=1024, seed=seed)
     guess = horizon_errors(None, val, horizons, n_windows=1024, seed=seed)
     stage_seconds["pretrain"] = time.perf_counter() - t0
-    console.print("forecast L1 by horizon (DFBT vs 'the state does not change'): "
-                  + ", ".join(f"h{h}: {errors[h]['l1']:.3f} vs {guess[h]['l1']:.3f}" for h in horizons))
+    console.print(
+        "forecast L1 by horizon (DFBT vs 'the state does not change'): "
+        + ", ".join(f"h{h}: {errors[h]['l1']:.3f} vs {guess[h]['l1']:.3f}" for h in horizons)
+    )
 
     console.rule(f"[3/4] train {', '.join(DEMO_METHODS)}: Δ = {delay}, {budget.agent_steps} steps each")
     t0 = time.perf_counter()
     (out / "agents").mkdir(exist_ok=True)
     job_list = [
-        dict(env_id=env_id, method=m, delay=delay, seed=seed, steps=budget.agent_steps, beliefs={"dfbt": str(checkpoint)},
-             eval_every=budget.eval_every, episodes=budget.episodes, sac_kwargs=budget.sac_kwargs,
-             save_path=str(out / "agents" / m.replace(" ", "_").replace("(", "").replace(")", "")))
+        dict(
+            env_id=env_id,
+            method=m,
+            delay=delay,
+            seed=seed,
+            steps=budget.agent_steps,
+            beliefs={"dfbt": str(checkpoint)},
+            eval_every=budget.eval_every,
+            episodes=budget.episodes,
+            sac_kwargs=budget.sac_kwargs,
+            save_path=str(out / "agents" / m.replace(" ", "_").replace("(", "").replace(")", "")),
+        )
         for m in DEMO_METHODS
     ]
     results = _train_all(job_list, jobs, progress)
@@ -158,18 +197,36 @@ def run_demo(
     console.rule("[4/4] evaluate")
     r_random = float(np.mean(random_returns(env_id, budget.episodes)))
     r_sac = float(np.mean(results["SAC (no delay)"]["returns"]))
-    rows = [DemoRow(m, results[m]["returns"], normalized_return(float(np.mean(results[m]["returns"])), r_random, r_sac),
-                    results[m]["seconds_per_step"], results[m]["curve"]) for m in DEMO_METHODS]
+    rows = [
+        DemoRow(
+            m,
+            results[m]["returns"],
+            normalized_return(float(np.mean(results[m]["returns"])), r_random, r_sac),
+            results[m]["seconds_per_step"],
+            results[m]["curve"],
+        )
+        for m in DEMO_METHODS
+    ]
     total = time.perf_counter() - started
 
-    table = Table(title=f"{env_id}, Δ = {delay}: {budget.agent_steps} steps per agent, {budget.episodes} evaluation episodes (seeds 10000+)")
+    table = Table(
+        title=f"{env_id}, Δ = {delay}: {budget.agent_steps} steps per agent, {budget.episodes} evaluation "
+        "episodes (seeds 10000+)"
+    )
     for column in ("method", "return", "normalised", "ms / step"):
         table.add_column(column, justify="left" if column == "method" else "right")
     for r in rows:
-        table.add_row(r.method, f"{r.mean:.1f} ± {np.std(r.returns):.1f}", f"{r.normalized:.2f}", f"{1e3 * r.seconds_per_step:.1f}")
+        table.add_row(
+            r.method,
+            f"{r.mean:.1f} ± {np.std(r.returns):.1f}",
+            f"{r.normalized:.2f}",
+            f"{1e3 * r.seconds_per_step:.1f}",
+        )
     console.print(table)
-    console.print(f"normalised = (R − R_random) / (R_sac − R_random), R_random = {r_random:.1f} (uniform actions), "
-                  f"R_sac = {r_sac:.1f} (delay-free SAC, same budget and seed)")
+    console.print(
+        f"normalised = (R − R_random) / (R_sac − R_random), R_random = {r_random:.1f} (uniform actions), "
+        f"R_sac = {r_sac:.1f} (delay-free SAC, same budget and seed)"
+    )
     timing = ", ".join(f"{k} {v:.0f} s" for k, v in stage_seconds.items())
     console.print(f"wall time {total:.0f} s ({timing}); results in {out}/")
 
@@ -197,8 +254,20 @@ def _train_all(job_list: list[dict[str, Any]], jobs: int, progress: bool) -> dic
         return {method: f.result() for f, method in futures.items()}
 
 
-def _write_results(out: Path, env_id: str, delay: int, budget: DemoBudget, rows: list[DemoRow], r_random: float, r_sac: float,
-                   horizons: list[int], errors: dict, guess: dict, total: float, stage_seconds: dict[str, float]) -> None:
+def _write_results(
+    out: Path,
+    env_id: str,
+    delay: int,
+    budget: DemoBudget,
+    rows: list[DemoRow],
+    r_random: float,
+    r_sac: float,
+    horizons: list[int],
+    errors: dict,
+    guess: dict,
+    total: float,
+    stage_seconds: dict[str, float],
+) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -210,30 +279,45 @@ def _write_results(out: Path, env_id: str, delay: int, budget: DemoBudget, rows:
     writer = csv.writer(buf)
     writer.writerow(["method", "return_mean", "return_std", "normalized", "ms_per_step"])
     for r in rows:
-        writer.writerow([r.method, f"{r.mean:.2f}", f"{np.std(r.returns):.2f}", f"{r.normalized:.4f}", f"{1e3 * r.seconds_per_step:.2f}"])
+        writer.writerow(
+            [
+                r.method,
+                f"{r.mean:.2f}",
+                f"{np.std(r.returns):.2f}",
+                f"{r.normalized:.4f}",
+                f"{1e3 * r.seconds_per_step:.2f}",
+            ]
+        )
     write_text_atomic(out / "demo.csv", buf.getvalue())
     lines = [
         f"# sb3-dfbt demo: {env_id}, Δ = {delay}",
         "",
         f"- command: `{' '.join([Path(sys.argv[0]).name, *sys.argv[1:]])}`",
-        f"- date: {dt.datetime.now(dt.timezone.utc).strftime('%Y-%m-%d %H:%M UTC')}; machine: {machine_description()}",
-        f"- data: {budget.random_steps} random + {budget.sac_data_steps} SAC-replay + {budget.policy_steps} policy steps; "
+        f"- date: {dt.datetime.now(dt.UTC).strftime('%Y-%m-%d %H:%M UTC')}; machine: {machine_description()}",
+        f"- data: {budget.random_steps} random + {budget.sac_data_steps} SAC-replay + {budget.policy_steps} "
+        "policy steps; "
         f"DFBT pretrained {budget.pretrain_seconds:.0f} s",
-        f"- agents: {budget.agent_steps} env steps each, SB3 SAC defaults, {budget.episodes} deterministic evaluation episodes",
+        f"- agents: {budget.agent_steps} env steps each, SB3 SAC defaults, {budget.episodes} deterministic "
+        "evaluation episodes",
         f"- R_random = {r_random:.1f}, R_sac = {r_sac:.1f}; wall time {total:.0f} s "
         f"({', '.join(f'{k} {v:.0f} s' for k, v in stage_seconds.items())})",
         "",
         "| method | return | normalised | ms/step |",
         "|---|---:|---:|---:|",
-        *[f"| {r.method} | {r.mean:.1f} ± {np.std(r.returns):.1f} | {r.normalized:.2f} | {1e3 * r.seconds_per_step:.1f} |" for r in rows],
+        *[
+            f"| {r.method} | {r.mean:.1f} ± {np.std(r.returns):.1f} | {r.normalized:.2f} | "
+            f"{1e3 * r.seconds_per_step:.1f} |"
+            for r in rows
+        ],
         "",
-        "DFBT forecast L1 by horizon: " + ", ".join(f"h{h} {errors[h]['l1']:.3f} (no-change guess {guess[h]['l1']:.3f})" for h in horizons),
+        "DFBT forecast L1 by horizon: "
+        + ", ".join(f"h{h} {errors[h]['l1']:.3f} (no-change guess {guess[h]['l1']:.3f})" for h in horizons),
     ]
     write_text_atomic(out / "demo.md", "\n".join(lines) + "\n")
 
     fig, axes = plt.subplots(1, 3, figsize=(15, 3.8))
     for r in rows:
-        xs, ys = zip(*r.curve)
+        xs, ys = zip(*r.curve, strict=True)
         axes[0].plot(xs, ys, label=r.method, linestyle="--" if r.method == "SAC (no delay)" else "-")
     axes[0].set(title=f"learning curves, {env_id} Δ = {delay}", xlabel="env steps", ylabel="return")
     axes[0].legend(fontsize=8)
@@ -242,7 +326,9 @@ def _write_results(out: Path, env_id: str, delay: int, budget: DemoBudget, rows:
     axes[1].set(title="normalised return", ylabel="(R − R_random) / (R_sac − R_random)")
     axes[1].tick_params(axis="x", labelrotation=20)
     axes[2].plot(horizons, [errors[h]["l1"] for h in horizons], marker="o", label="DFBT")
-    axes[2].plot(horizons, [guess[h]["l1"] for h in horizons], marker="o", linestyle="--", label="state does not change")
+    axes[2].plot(
+        horizons, [guess[h]["l1"] for h in horizons], marker="o", linestyle="--", label="state does not change"
+    )
     axes[2].set(title="belief forecast error (held-out episodes)", xlabel="horizon", ylabel="L1")
     axes[2].legend(fontsize=8)
     for ax in axes:

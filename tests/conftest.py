@@ -15,6 +15,8 @@ def postgres_url():
     from postgres_server import postgres_server, server_binaries
 
     if server_binaries() is None:
-        pytest.skip("no PostgreSQL server binaries (initdb, pg_ctl) on this machine; `.ci/run` installs the postgresql package")
+        pytest.skip(
+            "no PostgreSQL server binaries (initdb, pg_ctl) on this machine; `.ci/run` installs the postgresql package"
+        )
     with postgres_server() as url:
         yield url

@@ -26,7 +26,7 @@ def test_adrl_runs_and_trains_both_actors(delay, arrival):
     assert model.critic.q_networks[0][0].in_features == 3 + 1  # the auxiliary (delay-free) state + action
     assert model.aux_actor.latent_pi[0].in_features == 3  # π_aux reads the state
     assert model.actor.latent_pi[0].in_features == model.observation_space.shape[0]  # π reads the augmented state
-    assert any(not th.equal(a, b) for a, b in zip(aux_before, model.aux_actor.parameters()))
+    assert any(not th.equal(a, b) for a, b in zip(aux_before, model.aux_actor.parameters(), strict=True))
     assert model.log_ent_coef_aux is not None and model.log_ent_coef_aux.item() != 0.0  # α_aux is tuned
 
 
@@ -67,7 +67,10 @@ def test_adrl_target_matches_a_hand_computation():
         q1_aux = model.critic_target(data.next_observations, a_aux)[0]
         q2_agent = model.critic_target(data.next_observations, a_agent)[1]
     for i in range(3):
-        v = min(float(q1_aux[i]) - float(alpha_aux) * float(logp_aux[i]), float(q2_agent[i]) - float(alpha) * float(logp_agent[i]))
+        v = min(
+            float(q1_aux[i]) - float(alpha_aux) * float(logp_aux[i]),
+            float(q2_agent[i]) - float(alpha) * float(logp_agent[i]),
+        )
         hand = float(data.rewards[i]) + (1 - float(data.dones[i])) * float(data.discounts[i]) * v
         assert float(target[i]) == pytest.approx(hand, rel=1e-5, abs=1e-6)
     assert float(target[1]) == pytest.approx(2.0)  # a terminal transition ignores the bootstrap
@@ -76,8 +79,13 @@ def test_adrl_target_matches_a_hand_computation():
 @pytest.mark.parametrize("delay, arrival", [(5, "ordered"), ((1, 8), "independent")])
 def test_adrl_rows_are_exact_three_step_sums_on_delivered_states(delay, arrival):
     gamma, N = 0.9, 3
-    model = ADRL("MlpPolicy", DelayedObservation(CounterEnv(length=60), delay, arrival=arrival), gamma=gamma,
-                 learning_starts=10_000, seed=0)
+    model = ADRL(
+        "MlpPolicy",
+        DelayedObservation(CounterEnv(length=60), delay, arrival=arrival),
+        gamma=gamma,
+        learning_starts=10_000,
+        seed=0,
+    )
     model.learn(120)
     buf = model.replay_buffer
     size = buf.size()
@@ -86,8 +94,11 @@ def test_adrl_rows_are_exact_three_step_sums_on_delivered_states(delay, arrival)
     assert size == 120 and sorted(k) == sorted(list(range(60)) * 2)
     assert np.all((n >= 1) & (n <= N)) and (n == N).mean() > 0.5
     np.testing.assert_allclose(buf.discounts[:size, 0], gamma**n, rtol=1e-6)
-    np.testing.assert_allclose(buf.rewards[:size, 0], [sum(gamma**i * reward_for(kk + i) for i in range(nn)) for kk, nn in zip(k, n)],
-                               rtol=1e-5)
+    np.testing.assert_allclose(
+        buf.rewards[:size, 0],
+        [sum(gamma**i * reward_for(kk + i) for i in range(nn)) for kk, nn in zip(k, n, strict=True)],
+        rtol=1e-5,
+    )
     np.testing.assert_array_equal(buf.dones[:size, 0] == 1, k + n == 60)
 
 
@@ -102,7 +113,7 @@ def test_adrl_save_load_round_trip(tmp_path):
     loaded = ADRL.load(tmp_path / "adrl.zip", env=env)
     assert loaded.n_steps == 3 and loaded.aux_delay == 0
     np.testing.assert_allclose(loaded.predict(obs, deterministic=True)[0], before)
-    for a, b in zip(model.aux_actor.parameters(), loaded.aux_actor.parameters()):
+    for a, b in zip(model.aux_actor.parameters(), loaded.aux_actor.parameters(), strict=True):
         th.testing.assert_close(a, b)
     assert model.log_ent_coef_aux.item() != 0.0  # tuned away from its start, then saved and restored
     assert loaded.log_ent_coef_aux.item() == pytest.approx(model.log_ent_coef_aux.item())

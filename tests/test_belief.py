@@ -116,7 +116,9 @@ def test_rewards_are_used_by_dfbt_only_when_asked():
     for cls in (RecursiveMLP, RecurrentBelief, AutoregressiveTransformer):
         model = build(cls)
         with torch.no_grad():
-            torch.testing.assert_close(model.forecast(obs, actions, rewards + 1, mask), model.forecast(obs, actions, rewards, mask))
+            torch.testing.assert_close(
+                model.forecast(obs, actions, rewards + 1, mask), model.forecast(obs, actions, rewards, mask)
+            )
 
 
 def test_paper_size_is_one_config_away():
@@ -136,7 +138,9 @@ def test_save_load_round_trip(cls, tmp_path):
     torch.testing.assert_close(loaded.obs_std, model.obs_std)
     obs, actions, rewards, mask = window()
     with torch.no_grad():
-        torch.testing.assert_close(loaded.forecast(obs, actions, rewards, mask), model.forecast(obs, actions, rewards, mask))
+        torch.testing.assert_close(
+            loaded.forecast(obs, actions, rewards, mask), model.forecast(obs, actions, rewards, mask)
+        )
     assert [p.name for p in tmp_path.iterdir()] == ["belief.pt"], "temporary file left behind"
 
 
@@ -197,11 +201,27 @@ def pendulum_windows():
 @pytest.mark.parametrize("name", ["dfbt", "mlp", "rnn", "ar"])
 def test_short_training_beats_the_no_change_guess(name, pendulum_windows, tmp_path):
     train, val, stats = pendulum_windows
-    small = {"dfbt": SMALL[DFBT], "mlp": SMALL[RecursiveMLP], "rnn": SMALL[RecurrentBelief], "ar": SMALL[AutoregressiveTransformer]}
+    small = {
+        "dfbt": SMALL[DFBT],
+        "mlp": SMALL[RecursiveMLP],
+        "rnn": SMALL[RecurrentBelief],
+        "ar": SMALL[AutoregressiveTransformer],
+    }
     model = make_belief(name, 3, 1, 8, stats, **small[name])
     path = tmp_path / f"{name}.pt"
     updates = 400 if name == "rnn" else 150  # the latent model needs longer to start forecasting
-    result = train_belief(model, train, val, max_updates=updates, batch_size=32, val_windows=128, progress=False, checkpoint_path=path, log_dir=tmp_path / "tb", evaluations=3)
+    result = train_belief(
+        model,
+        train,
+        val,
+        max_updates=updates,
+        batch_size=32,
+        val_windows=128,
+        progress=False,
+        checkpoint_path=path,
+        log_dir=tmp_path / "tb",
+        evaluations=3,
+    )
     assert result.updates == updates and len(result.history) == 3
     assert result.best_val_mse < 0.75 * result.no_change_val_mse
     reloaded = load_belief(path)
@@ -215,14 +235,20 @@ def test_training_is_reproducible(pendulum_windows):
     for _ in range(2):
         torch.manual_seed(0)  # the initial weights; train_belief seeds the rest
         model = make_belief("dfbt", 3, 1, 8, stats, **SMALL[DFBT])
-        losses.append(train_belief(model, train, val, max_updates=20, batch_size=16, val_windows=64, progress=False, evaluations=1).best_val_mse)
+        losses.append(
+            train_belief(
+                model, train, val, max_updates=20, batch_size=16, val_windows=64, progress=False, evaluations=1
+            ).best_val_mse
+        )
     assert losses[0] == losses[1]
 
 
 def test_gaussian_head_trains(pendulum_windows):
     train, val, stats = pendulum_windows
     model = make_belief("dfbt", 3, 1, 8, stats, head="gaussian", **SMALL[DFBT])
-    result = train_belief(model, train, val, max_updates=100, batch_size=32, val_windows=128, progress=False, evaluations=2)
+    result = train_belief(
+        model, train, val, max_updates=100, batch_size=32, val_windows=128, progress=False, evaluations=2
+    )
     assert np.isfinite(result.best_val_mse) and result.best_val_mse < result.no_change_val_mse
 
 

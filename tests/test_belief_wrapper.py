@@ -51,7 +51,9 @@ def test_dfbt_forecast_is_used_unchanged():
         d = int(x["delay"][0])
         with torch.no_grad():
             t = {k: torch.as_tensor(v[None]) for k, v in x.items()}
-            expected = belief.forecast(t["observation"], t["actions"][:, :d], t["rewards"][:, :d], t["mask"][:, :d])[0, -1]
+            expected = belief.forecast(t["observation"], t["actions"][:, :d], t["rewards"][:, :d], t["mask"][:, :d])[
+                0, -1
+            ]
         np.testing.assert_allclose(obs, expected.numpy().astype(obs.dtype), rtol=1e-5, atol=1e-6)
         assert obs.dtype == env.observation_space.dtype
 

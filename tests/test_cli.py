@@ -28,8 +28,16 @@ def test_demo_runs_the_whole_pipeline_and_writes_table_and_plots(tmp_path, capsy
     from sb3_dfbt.data import load_episodes
     from sb3_dfbt.evaluation import normalized_return, random_returns
 
-    budget = DemoBudget(random_steps=400, sac_data_steps=400, policy_steps=400, pretrain_seconds=2, agent_steps=300, eval_every=150,
-                        episodes=1, sac_kwargs=dict(learning_starts=100))
+    budget = DemoBudget(
+        random_steps=400,
+        sac_data_steps=400,
+        policy_steps=400,
+        pretrain_seconds=2,
+        agent_steps=300,
+        eval_every=150,
+        episodes=1,
+        sac_kwargs=dict(learning_starts=100),
+    )
     rows = run_demo(delay=4, out=tmp_path, seed=1, jobs=2, budget=budget, progress=False)
     assert [r.method for r in rows] == list(DEMO_METHODS)
     r_random = float(np.mean(random_returns("Pendulum-v1", 1)))
@@ -40,30 +48,83 @@ def test_demo_runs_the_whole_pipeline_and_writes_table_and_plots(tmp_path, capsy
     assert rows[-1].normalized == pytest.approx(1.0)
     printed = capsys.readouterr().out
     assert "[4/4] evaluate" in printed and "DFBT-SAC" in printed and "normalised" in printed
-    assert {p.name for p in tmp_path.iterdir()} >= {"demo.md", "demo.csv", "demo.png", "dfbt-h4.pt", "datasets", "agents"}
+    assert {p.name for p in tmp_path.iterdir()} >= {
+        "demo.md",
+        "demo.csv",
+        "demo.png",
+        "dfbt-h4.pt",
+        "datasets",
+        "agents",
+    }
     assert load_belief(tmp_path / "dfbt-h4.pt").horizon == 4
     episodes, meta = load_episodes("sb3-dfbt/pendulum-mixed-v0", root=tmp_path / "datasets")
     assert sum(len(e) for e in episodes) == 1200 and meta["env_id"] == "Pendulum-v1"
     table = (tmp_path / "demo.md").read_text()
     assert all(f"| {m} |" in table for m in DEMO_METHODS)
-    assert sorted(p.name for p in (tmp_path / "agents").iterdir()) == ["A-SAC.zip", "BPQL.zip", "DFBT-SAC.zip", "SAC_no_delay.zip", "SAC_on_DFBT_belief.zip"]
+    assert sorted(p.name for p in (tmp_path / "agents").iterdir()) == [
+        "A-SAC.zip",
+        "BPQL.zip",
+        "DFBT-SAC.zip",
+        "SAC_no_delay.zip",
+        "SAC_on_DFBT_belief.zip",
+    ]
 
 
 def test_collect_pretrain_eval_belief_from_the_command_line(tmp_path, capsys):
     root = tmp_path / "datasets"
-    assert main(["collect", "--env", "Pendulum-v1", "--kind", "random", "--random-steps", "1200", "--root", str(root), "--no-progress"]) == 0
+    assert (
+        main(
+            [
+                "collect",
+                "--env",
+                "Pendulum-v1",
+                "--kind",
+                "random",
+                "--random-steps",
+                "1200",
+                "--root",
+                str(root),
+                "--no-progress",
+            ]
+        )
+        == 0
+    )
     assert "sb3-dfbt/pendulum-random-v0: 6 episodes, 1200 steps" in capsys.readouterr().out
     checkpoints = []
     for model, config in (("dfbt", ["d_model=32", "n_layers=1", "n_heads=2"]), ("mlp", ["hidden=32"])):
         ckpt = tmp_path / f"{model}.pt"
         args = ["pretrain", "--dataset", "sb3-dfbt/pendulum-random-v0", "--root", str(root), "--model", model]
-        args += ["--horizon", "16", "--updates", "60", "--batch-size", "16", "--val-fraction", "0.34", "--test-fraction", "0.15"]
+        args += [
+            "--horizon",
+            "16",
+            "--updates",
+            "60",
+            "--batch-size",
+            "16",
+            "--val-fraction",
+            "0.34",
+            "--test-fraction",
+            "0.15",
+        ]
         args += ["--out", str(ckpt)]
         assert main(args + ["--config", *config]) == 0
         assert "best validation forecast MSE" in capsys.readouterr().out
         checkpoints.append(str(ckpt))
     out = tmp_path / "eval"
-    args = ["eval-belief", *checkpoints, "--horizons", "1", "8", "16", "--windows", "64", "--latency", "8", "--out", str(out)]
+    args = [
+        "eval-belief",
+        *checkpoints,
+        "--horizons",
+        "1",
+        "8",
+        "16",
+        "--windows",
+        "64",
+        "--latency",
+        "8",
+        "--out",
+        str(out),
+    ]
     assert main(args) == 0
     table = capsys.readouterr().out
     assert "state does not change" in table and "| dfbt |" in table and "| mlp |" in table
@@ -71,7 +132,9 @@ def test_collect_pretrain_eval_belief_from_the_command_line(tmp_path, capsys):
     assert {p.name for p in out.iterdir()} == {"belief_errors.md", "belief_errors.csv", "belief_errors.png"}
     # A horizon beyond every checkpoint's own is refused before any work, not clipped or reported empty.
     with pytest.raises(SystemExit) as exc:
-        main(["eval-belief", checkpoints[0], "--horizons", "1", "32", "--windows", "32", "--latency", "--out", str(out)])
+        main(
+            ["eval-belief", checkpoints[0], "--horizons", "1", "32", "--windows", "32", "--latency", "--out", str(out)]
+        )
     assert exc.value.code == 2 and "exceed every checkpoint's horizon (the longest is 16)" in capsys.readouterr().err
 
 
@@ -80,7 +143,12 @@ def test_delay_arguments_parse_or_say_what_to_give():
 
     from sb3_dfbt.cli import parse_delay_arg
 
-    assert parse_delay_arg("8") == 8 and parse_delay_arg("1,8") == (1, 8) and parse_delay_arg("1:32") == (1, 32) and parse_delay_arg("0") == 0
+    assert (
+        parse_delay_arg("8") == 8
+        and parse_delay_arg("1,8") == (1, 8)
+        and parse_delay_arg("1:32") == (1, 32)
+        and parse_delay_arg("0") == 0
+    )
     for bad in ("8,1", "-3", "a", "1,2,3"):
         with pytest.raises(argparse.ArgumentTypeError, match="give a delay like 8"):
             parse_delay_arg(bad)

@@ -91,9 +91,13 @@ def test_test_split_is_held_out_before_validation():
     train, val, test = split_train_val_test(episodes, 0.25, 0.2, seed=3)
     assert test and val and len(train) + len(val) + len(test) == 20
     assert set(ids(test)).isdisjoint(ids(train) + ids(val)) and set(ids(train)).isdisjoint(ids(val))
-    assert ids(test) == ids(split_train_val_test(episodes, 0.1, 0.2, seed=3)[2])  # the test set does not depend on validation
+    assert ids(test) == ids(
+        split_train_val_test(episodes, 0.1, 0.2, seed=3)[2]
+    )  # the test set does not depend on validation
     no_test = split_train_val_test(episodes, 0.25, 0.0, seed=3)
-    assert no_test[2] == [] and [ids(x) for x in no_test[:2]] == [ids(x) for x in split_episodes(episodes, 0.25, seed=3)]
+    assert no_test[2] == [] and [ids(x) for x in no_test[:2]] == [
+        ids(x) for x in split_episodes(episodes, 0.25, seed=3)
+    ]
 
 
 def test_episode_shapes_are_checked():
@@ -135,7 +139,7 @@ def test_minari_round_trip(tmp_path):
     for source in ("test/pendulum-random-v0", path, path / "data"):
         loaded, meta = load_episodes(source, root=tmp_path)
         assert meta["env_id"] == "Pendulum-v1" and len(loaded) == len(episodes)
-        for a, b in zip(episodes, loaded):
+        for a, b in zip(episodes, loaded, strict=True):
             np.testing.assert_allclose(a.observations, b.observations)
             np.testing.assert_allclose(a.actions, b.actions)
             np.testing.assert_allclose(a.rewards, b.rewards)

@@ -23,7 +23,7 @@ def run_episode(env: DelayedObservation, seed: int | None = 0, max_steps: int = 
         indices, rows = info["arrived_indices"], info["arrived_observations"]
         assert indices.dtype.kind == "i" and len(indices) == len(rows)
         assert list(indices) == sorted(indices)
-        for k, row in zip(indices, rows):
+        for k, row in zip(indices, rows, strict=True):
             assert row[0] == k  # the delivered state is s_k itself
             assert 0 <= k <= t and k not in delivered_at, f"state {k} delivered twice or from the future"
             delivered_at[int(k)] = t
@@ -97,7 +97,7 @@ def test_independent_mode_can_go_back():
     run_episode(env, seed=0)
     env.reset(seed=0)
     indices = [env.step(action_for(t))[4]["observed_index"] for t in range(200)]
-    assert any(b < a for a, b in zip(indices, indices[1:])), "independent delays should sometimes regress"
+    assert any(b < a for a, b in zip(indices, indices[1:], strict=True)), "independent delays should sometimes regress"
 
 
 def test_zero_low_delay_can_show_the_present():

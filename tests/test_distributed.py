@@ -14,13 +14,40 @@ import optuna
 
 SCRIPT = Path(__file__).resolve().parents[1] / "benchmarks" / "paper_matrix.py"
 #: A tiny matrix: phase 1's belief-free runs (R_sac and A-SAC at three delays, three seeds), 200 steps each.
-TINY = ["--phase", "1", "--methods", "SAC (no delay)", "A-SAC", "--steps", "200", "--eval-every", "200", "--episodes", "1"]
+TINY = [
+    "--phase",
+    "1",
+    "--methods",
+    "SAC (no delay)",
+    "A-SAC",
+    "--steps",
+    "200",
+    "--eval-every",
+    "200",
+    "--episodes",
+    "1",
+]
 
 
 def worker(tmp_path: Path, url: str, study: str) -> subprocess.Popen:
-    args = [sys.executable, str(SCRIPT), *TINY, "--results", str(tmp_path / "results"), "--agents", str(tmp_path / "agents"),
-            "--storage", url, "--study", study, "--heartbeat", "1"]
-    return subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env={**os.environ, "OMP_NUM_THREADS": "1"})
+    args = [
+        sys.executable,
+        str(SCRIPT),
+        *TINY,
+        "--results",
+        str(tmp_path / "results"),
+        "--agents",
+        str(tmp_path / "agents"),
+        "--storage",
+        url,
+        "--study",
+        study,
+        "--heartbeat",
+        "1",
+    ]
+    return subprocess.Popen(
+        args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env={**os.environ, "OMP_NUM_THREADS": "1"}
+    )
 
 
 def test_workers_share_the_matrix_and_a_dead_workers_run_is_picked_up(tmp_path, postgres_url):
@@ -42,7 +69,7 @@ def test_workers_share_the_matrix_and_a_dead_workers_run_is_picked_up(tmp_path, 
     # Two workers then finish the matrix together.
     workers = [worker(tmp_path, postgres_url, study_name) for _ in range(2)]
     outputs = [w.communicate(timeout=600) for w in workers]
-    for w, (out, err) in zip(workers, outputs):
+    for w, (out, err) in zip(workers, outputs, strict=True):
         assert w.returncode == 0, f"{out[-2000:]}\n{err[-3000:]}"
     study = optuna.load_study(study_name=study_name, storage=postgres_url)
     trials = study.get_trials(deepcopy=False)

@@ -48,7 +48,18 @@ def test_evaluate_command(tmp_path, capsys):
     model = BPQL("MlpPolicy", DelayedObservation(gym.make("Pendulum-v1"), 4), learning_starts=20, seed=0).learn(40)
     model.save(tmp_path / "bpql.zip")
     save_references(tmp_path / "refs.json", "Pendulum-v1", [-1200.0], [-150.0], {})
-    args = ["evaluate", str(tmp_path / "bpql.zip"), "--algo", "bpql", "--env", "Pendulum-v1", "--delay", "4", "--episodes", "1"]
+    args = [
+        "evaluate",
+        str(tmp_path / "bpql.zip"),
+        "--algo",
+        "bpql",
+        "--env",
+        "Pendulum-v1",
+        "--delay",
+        "4",
+        "--episodes",
+        "1",
+    ]
     assert main(args + ["--references", str(tmp_path / "refs.json")]) == 0
     out = capsys.readouterr().out
     assert "over 1 episodes (seeds 10000+)" in out and "normalised" in out
@@ -59,15 +70,19 @@ def test_evaluate_command(tmp_path, capsys):
 def test_compared_methods_build_their_agents(tmp_path):
     from stable_baselines3 import SAC
 
-    from sb3_dfbt import BeliefObservation, DFBTSAC
+    from sb3_dfbt import DFBTSAC, BeliefObservation
     from sb3_dfbt.belief import make_belief
     from sb3_dfbt.evaluation.methods import METHODS, method_env, method_model, train_and_evaluate
 
     path = tmp_path / "dfbt.pt"
     make_belief("dfbt", 3, 1, 4, d_model=16, n_layers=1, n_heads=2).save(path)
     beliefs = {"dfbt": str(path), "recursive": str(path)}
-    for method, n_steps, actor_input in [("DFBT-SAC", 8, None), ("DFBT-SAC (forecast)", 8, "forecast"),
-                                         ("DFBT-SAC (acted)", 8, "acted"), ("DFBT-SAC(1)", 1, None)]:
+    for method, n_steps, actor_input in [
+        ("DFBT-SAC", 8, None),
+        ("DFBT-SAC (forecast)", 8, "forecast"),
+        ("DFBT-SAC (acted)", 8, "acted"),
+        ("DFBT-SAC(1)", 1, None),
+    ]:
         model = method_model(method, method_env("Pendulum-v1", method, 4, beliefs), seed=0)
         assert isinstance(model, DFBTSAC) and model.n_steps == n_steps
         assert actor_input is None or model.actor_input == actor_input
@@ -79,7 +94,9 @@ def test_compared_methods_build_their_agents(tmp_path):
     assert "SAC on DFBT belief" in METHODS
     run = dict(eval_every=30, curve_episodes=1, episodes=1, sac_kwargs=dict(learning_starts=20))
     bpql = train_and_evaluate("Pendulum-v1", "BPQL", 4, 0, 60, **run)
-    assert 0.5 < bpql["transitions_per_step"] <= 1.0  # one per delivered state; the open episode's last ones are pending
+    assert (
+        0.5 < bpql["transitions_per_step"] <= 1.0
+    )  # one per delivered state; the open episode's last ones are pending
     assert train_and_evaluate("Pendulum-v1", "A-SAC", 4, 0, 60, **run)["transitions_per_step"] is None
 
 
@@ -91,13 +108,18 @@ def test_the_paper_matrix_methods_build_their_agents(tmp_path):
     from sb3_dfbt.evaluation.methods import NEEDS_BELIEF, method_env, method_model
 
     beliefs = {}
-    for kind, name, config in [("dfbt", "dfbt", dict(d_model=16, n_layers=1, n_heads=2)), ("rnn", "rnn", dict(deter=8, stoch=2, hidden=8)),
-                               ("ar", "ar", dict(d_model=16, n_layers=1, n_heads=2))]:
+    for kind, name, config in [
+        ("dfbt", "dfbt", dict(d_model=16, n_layers=1, n_heads=2)),
+        ("rnn", "rnn", dict(deter=8, stoch=2, hidden=8)),
+        ("ar", "ar", dict(d_model=16, n_layers=1, n_heads=2)),
+    ]:
         beliefs[kind] = str(tmp_path / f"{name}.pt")
         make_belief(name, 3, 1, 4, **config).save(beliefs[kind])
     adrl = method_model("ADRL", method_env("Pendulum-v1", "ADRL", (1, 4), arrival="independent"), seed=0)
     assert isinstance(adrl, ADRL) and adrl.n_steps == 3
-    tuned = method_model("DFBT-SAC (fine-tuned)", method_env("Pendulum-v1", "DFBT-SAC (fine-tuned)", 4, beliefs), seed=0)
+    tuned = method_model(
+        "DFBT-SAC (fine-tuned)", method_env("Pendulum-v1", "DFBT-SAC (fine-tuned)", 4, beliefs), seed=0
+    )
     assert isinstance(tuned, DFBTSAC) and tuned.belief_finetune and tuned.n_steps == 8
     for method in ("SAC on GRU belief", "SAC on AR belief"):
         env = method_env("Pendulum-v1", method, 4, beliefs)
@@ -114,8 +136,12 @@ def test_a_run_in_saved_segments_resumes_after_a_kill(tmp_path, method):
 
     run = dict(eval_every=100, curve_episodes=1, episodes=1, sac_kwargs=dict(learning_starts=50, buffer_size=1000))
     whole = train_and_evaluate("Pendulum-v1", method, (1, 4), 0, 300, **run)
-    in_segments = train_and_evaluate("Pendulum-v1", method, (1, 4), 0, 300, resume_dir=tmp_path / "a", segment=100, **run)
-    assert in_segments["returns"] == whole["returns"] and in_segments["curve"] == whole["curve"]  # segments change nothing
+    in_segments = train_and_evaluate(
+        "Pendulum-v1", method, (1, 4), 0, 300, resume_dir=tmp_path / "a", segment=100, **run
+    )
+    assert (
+        in_segments["returns"] == whole["returns"] and in_segments["curve"] == whole["curve"]
+    )  # segments change nothing
     assert not (tmp_path / "a").exists()  # a finished run leaves no segments behind
 
     def killed_at(n):
@@ -124,9 +150,15 @@ def test_a_run_in_saved_segments_resumes_after_a_kill(tmp_path, method):
 
     seen: list[int] = []
     with pytest.raises(KeyboardInterrupt):
-        train_and_evaluate("Pendulum-v1", method, (1, 4), 0, 300, resume_dir=tmp_path / "b", segment=100, on_steps=killed_at, **run)
+        train_and_evaluate(
+            "Pendulum-v1", method, (1, 4), 0, 300, resume_dir=tmp_path / "b", segment=100, on_steps=killed_at, **run
+        )
     state = json.loads((tmp_path / "b" / "state.json").read_text())
-    assert state["steps_done"] == 100 and sorted(p.name for p in (tmp_path / "b").iterdir()) == ["agent-100.zip", "buffer-100.pkl", "state.json"]
+    assert state["steps_done"] == 100 and sorted(p.name for p in (tmp_path / "b").iterdir()) == [
+        "agent-100.zip",
+        "buffer-100.pkl",
+        "state.json",
+    ]
     resumed = train_and_evaluate("Pendulum-v1", method, (1, 4), 0, 300, resume_dir=tmp_path / "b", segment=100, **run)
     assert resumed["resumed_from"] == 100 and [x for x, _ in resumed["curve"]] == [100, 200, 300]
     assert resumed["curve"][0] == whole["curve"][0]  # the saved part of the curve is kept as it was

@@ -20,8 +20,13 @@ def no_work(monkeypatch):
     def work(*args, **kwargs):
         raise AssertionError("the command started its work before refusing a bad argument")
 
-    for module, name in [(sb3_dfbt.data, "collect_mixed"), (sb3_dfbt.data, "collect_random"), (sb3_dfbt.data, "load_episodes"),
-                         (sb3_dfbt.belief, "train_belief"), (sb3_dfbt.demo, "run_demo")]:
+    for module, name in [
+        (sb3_dfbt.data, "collect_mixed"),
+        (sb3_dfbt.data, "collect_random"),
+        (sb3_dfbt.data, "load_episodes"),
+        (sb3_dfbt.belief, "train_belief"),
+        (sb3_dfbt.demo, "run_demo"),
+    ]:
         monkeypatch.setattr(module, name, work)
 
 
@@ -76,7 +81,11 @@ def test_pretrain_minutes_alone_runs_for_the_minutes(tmp_path, monkeypatch):
     write_minari_dataset("sb3-dfbt/pendulum-mixed-v0", eps, "Pendulum-v1", root=tmp_path)
     seen = {}
     threads = []
-    monkeypatch.setattr(sb3_dfbt.belief, "train_belief", lambda model, *a, **kw: seen.update(kw) or sb3_dfbt.belief.TrainResult(0, 0.0, None, 0, None))
+    monkeypatch.setattr(
+        sb3_dfbt.belief,
+        "train_belief",
+        lambda model, *a, **kw: seen.update(kw) or sb3_dfbt.belief.TrainResult(0, 0.0, None, 0, None),
+    )
     import torch
 
     monkeypatch.setattr(torch, "set_num_threads", threads.append)
@@ -129,7 +138,9 @@ def test_bad_demo_arguments(args, message, capsys, no_work):
 
 
 def test_bad_evaluate_arguments(tmp_path, capsys):
-    assert "no saved model at nope.zip" in refused(["evaluate", "nope.zip", "--algo", "sac", "--env", "Pendulum-v1"], capsys)
+    assert "no saved model at nope.zip" in refused(
+        ["evaluate", "nope.zip", "--algo", "sac", "--env", "Pendulum-v1"], capsys
+    )
     (tmp_path / "agent.zip").write_bytes(b"")
     base = ["evaluate", str(tmp_path / "agent.zip"), "--algo", "sac", "--env", "Pendulum-v1"]
     assert "argument --episodes: '0' must be >= 1" in refused(base + ["--episodes", "0"], capsys)
@@ -138,7 +149,9 @@ def test_bad_evaluate_arguments(tmp_path, capsys):
 
 def test_bad_eval_belief_arguments(h8, capsys, no_work):
     assert "argument --windows: '0' must be >= 1" in refused(["eval-belief", h8, "--windows", "0"], capsys)
-    assert "--horizons [64] exceed every checkpoint's horizon (the longest is 8)" in refused(["eval-belief", h8, "--horizons", "64"], capsys)
+    assert "--horizons [64] exceed every checkpoint's horizon (the longest is 8)" in refused(
+        ["eval-belief", h8, "--horizons", "64"], capsys
+    )
     assert "argument --horizons: '0' must be >= 1" in refused(["eval-belief", h8, "--horizons", "0"], capsys)
     assert "no belief checkpoint at missing.pt" in refused(["eval-belief", "missing.pt"], capsys)
 

@@ -36,15 +36,19 @@ os.replace = _replace
 def run_killed(code: str, kill_at: int | str, cwd: Path) -> int:
     """Run ``code`` in a child that dies (no clean-up) at its ``kill_at``-th ``os.replace`` (or the first call
     ``os.replace(a, b)`` for which the expression ``kill_at`` holds); return the child's exit code."""
-    script = KILL.format(kill_when=f"_calls[0] == {kill_at}" if isinstance(kill_at, int) else kill_at) + textwrap.dedent(code)
+    script = KILL.format(
+        kill_when=f"_calls[0] == {kill_at}" if isinstance(kill_at, int) else kill_at
+    ) + textwrap.dedent(code)
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(Path(__file__).parent), *sys.path])}
     return subprocess.run([sys.executable, "-c", script], cwd=cwd, env=env, capture_output=True, text=True).returncode
 
 
 def episodes(n=6, length=30, seed=0, obs_dim=3, act_dim=1):
     rng = np.random.default_rng(seed)
-    return [Episode(rng.normal(size=(length + 1, obs_dim)), rng.uniform(-1, 1, (length, act_dim)), rng.normal(size=length))
-            for _ in range(n)]
+    return [
+        Episode(rng.normal(size=(length + 1, obs_dim)), rng.uniform(-1, 1, (length, act_dim)), rng.normal(size=length))
+        for _ in range(n)
+    ]
 
 
 def leftovers(folder: Path) -> list[str]:
@@ -78,7 +82,10 @@ def forge(path: Path, tmp_path: Path, **changes) -> Path:
     [
         ({"config.d_model": 2**30}, r"d_model=1073741824 must be in \[1, 8192\]"),  # would allocate terabytes
         ({"config.n_layers": 10**9}, r"n_layers=1000000000 must be in \[1, 64\]"),  # would loop for ever
-        ({"config.d_model": 4096}, r"wrong shapes \['position: \(8, 16\) vs \(8, 4096\)"),  # in range, but not these weights
+        (
+            {"config.d_model": 4096},
+            r"wrong shapes \['position: \(8, 16\) vs \(8, 4096\)",
+        ),  # in range, but not these weights
         ({"config.d_model": "16"}, "d_model='16' must be an int"),  # a string number
         ({"config.dropout": float("nan")}, "dropout=nan must be finite"),
         ({"config.use_rewards": 1}, "use_rewards=1 must be true or false"),
@@ -123,7 +130,13 @@ def test_non_finite_weights_and_zero_std_are_refused(checkpoint, tmp_path):
 def test_a_saved_agent_with_a_forged_belief_spec_allocates_nothing():
     from sb3_dfbt.dfbt_sac.dfbt_sac import _build_belief
 
-    spec = {"model": "DFBT", "obs_dim": 3, "act_dim": 1, "horizon": 8, "config": {"d_model": 8192, "n_layers": 64, "n_heads": 4}}
+    spec = {
+        "model": "DFBT",
+        "obs_dim": 3,
+        "act_dim": 1,
+        "horizon": 8,
+        "config": {"d_model": 8192, "n_layers": 64, "n_heads": 4},
+    }
     with pytest.raises(ValueError, match="more than the 500,000,000 allowed"):
         _build_belief(spec)
     with pytest.raises(ValueError, match="must be a dict with model"):
@@ -132,7 +145,9 @@ def test_a_saved_agent_with_a_forged_belief_spec_allocates_nothing():
         _build_belief({**spec, "config": {"d_model": "8"}})
 
 
-@pytest.mark.parametrize("cls, config", [(DFBT, {"d_model": 8.0}), (RecursiveMLP, {"hidden": True}), (RecurrentBelief, {"kl_scale": "1"})])
+@pytest.mark.parametrize(
+    "cls, config", [(DFBT, {"d_model": 8.0}), (RecursiveMLP, {"hidden": True}), (RecurrentBelief, {"kl_scale": "1"})]
+)
 def test_config_types_are_checked_when_building_too(cls, config):
     with pytest.raises(ValueError, match="config"):
         cls(3, 1, 8, **config)
@@ -150,7 +165,9 @@ def test_set_normalization_refuses_non_finite_statistics():
 
 
 # -- datasets ---------------------------------------------------------------------------------------
-@pytest.mark.parametrize("bad", ["../evil-v0", "/abs/evil-v0", "a/../../b-v0", "a//b-v0", "a\\b-v0", "", ".hidden-v0", "a/./b"])
+@pytest.mark.parametrize(
+    "bad", ["../evil-v0", "/abs/evil-v0", "a/../../b-v0", "a//b-v0", "a\\b-v0", "", ".hidden-v0", "a/./b"]
+)
 def test_dataset_ids_that_leave_the_root_are_refused_before_touching_disk(tmp_path, bad):
     root = tmp_path / "root"
     with pytest.raises(ValueError, match="is not a Minari id"):
@@ -199,7 +216,9 @@ def test_a_killed_overwrite_never_loses_the_dataset(tmp_path, kill_at):
     np.testing.assert_array_equal(eps[0].observations, episodes(seed=0)[0].observations)
     assert leftovers(root) == []
     write_minari_dataset("tt/data-v0", episodes(seed=1), "Pendulum-v1", root=root, overwrite=True)
-    np.testing.assert_array_equal(load_episodes("tt/data-v0", root=root)[0][0].observations, episodes(seed=1)[0].observations)
+    np.testing.assert_array_equal(
+        load_episodes("tt/data-v0", root=root)[0][0].observations, episodes(seed=1)[0].observations
+    )
 
 
 # -- checkpoints and pretraining ----------------------------------------------------------------------
@@ -230,12 +249,26 @@ def test_a_killed_or_failed_pretrain_run_keeps_the_previous_checkpoint(tmp_path,
     model = DFBT(3, 1, 8, d_model=16, n_layers=1, n_heads=2)
     model.set_normalization(NormStats.from_episodes(eps))
     with pytest.raises(FloatingPointError, match="training loss became (nan|inf)"):
-        train_belief(model, WindowDataset(eps[:4], 8), WindowDataset(eps[4:], 8), max_updates=40, lr=1e30,
-                     progress=False, checkpoint_path=tmp_path / "out.pt")
+        train_belief(
+            model,
+            WindowDataset(eps[:4], 8),
+            WindowDataset(eps[4:], 8),
+            max_updates=40,
+            lr=1e30,
+            progress=False,
+            checkpoint_path=tmp_path / "out.pt",
+        )
     assert (tmp_path / "out.pt").read_bytes() == before
     # The next run that finishes removes the dead run's leftovers and replaces the checkpoint.
-    assert subprocess.run([sys.executable, "-c", PRETRAIN], cwd=tmp_path, capture_output=True,
-                          env={**os.environ, "PYTHONPATH": os.pathsep.join([str(Path(__file__).parent), *sys.path])}).returncode == 0
+    assert (
+        subprocess.run(
+            [sys.executable, "-c", PRETRAIN],
+            cwd=tmp_path,
+            capture_output=True,
+            env={**os.environ, "PYTHONPATH": os.pathsep.join([str(Path(__file__).parent), *sys.path])},
+        ).returncode
+        == 0
+    )
     assert load_belief(tmp_path / "out.pt").checkpoint_metadata["run"] == "new"
     assert leftovers(tmp_path) == []
 

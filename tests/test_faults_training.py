@@ -40,8 +40,15 @@ def test_keyboard_interrupt_in_a_callback_then_resume_keeps_every_row_exact():
 
 def test_keyboard_interrupt_during_a_gradient_step_then_resume_keeps_every_row_exact():
     gamma, N = 0.9, 8
-    model = DFBTSAC("MlpPolicy", _counter_env((1, 8), "independent"), n_steps=N, gamma=gamma, learning_starts=20,
-                    batch_size=8, seed=0)
+    model = DFBTSAC(
+        "MlpPolicy",
+        _counter_env((1, 8), "independent"),
+        n_steps=N,
+        gamma=gamma,
+        learning_starts=20,
+        batch_size=8,
+        seed=0,
+    )
     real_train, calls = model.train, [0]
 
     def train(*args, **kwargs):
@@ -60,7 +67,9 @@ def test_keyboard_interrupt_during_a_gradient_step_then_resume_keeps_every_row_e
 
 
 def test_bpql_resumes_exactly_after_a_stop():
-    model = BPQL("MlpPolicy", DelayedObservation(CounterEnv(length=50), (1, 16)), gamma=0.9, learning_starts=10_000, seed=0)
+    model = BPQL(
+        "MlpPolicy", DelayedObservation(CounterEnv(length=50), (1, 16)), gamma=0.9, learning_starts=10_000, seed=0
+    )
     with pytest.raises(KeyboardInterrupt):
         model.learn(150, callback=_Interrupt(77))
     model.learn(150 - model.num_timesteps, reset_num_timesteps=False)
@@ -95,7 +104,9 @@ def test_replay_buffers_are_plain_arrays_checked_against_the_agents_spaces(tmp_p
     bpql = BPQL("MlpPolicy", DelayedObservation(gym.make("Pendulum-v1"), 4), learning_starts=10, seed=0).learn(30)
     bpql.save_replay_buffer(tmp_path / "bpql.pkl")
     dfbt = DFBTSAC("MlpPolicy", belief_env(4), learning_starts=10, seed=0)
-    with pytest.raises(ValueError, match=r"next_actor_inputs rows have shape \(\d+,\), this agent's buffer needs \(3,\)"):
+    with pytest.raises(
+        ValueError, match=r"next_actor_inputs rows have shape \(\d+,\), this agent's buffer needs \(3,\)"
+    ):
         dfbt.load_replay_buffer(tmp_path / "bpql.pkl")
     assert dfbt.replay_buffer.size() == 0  # nothing half-loaded
     # A pickle that would run code is never unpickled: the file must be plain arrays.
@@ -172,7 +183,9 @@ def test_a_non_finite_env_output_is_refused_at_its_step_not_deep_inside_torch(wh
     from sb3_dfbt import BeliefObservation
     from sb3_dfbt.belief import DFBT
 
-    env = BeliefObservation(DelayedObservation(_BrokenEnv(at=25, what=what), 4), DFBT(2, 1, 4, d_model=16, n_layers=1, n_heads=2))
+    env = BeliefObservation(
+        DelayedObservation(_BrokenEnv(at=25, what=what), 4), DFBT(2, 1, 4, d_model=16, n_layers=1, n_heads=2)
+    )
     model = DFBTSAC("MlpPolicy", env, learning_starts=10, batch_size=8, seed=0)
     with pytest.raises(ValueError, match=f"returned a non-finite {what}.* at step 25"):
         model.learn(40)
@@ -184,11 +197,43 @@ def test_pretrain_from_the_command_line_is_reproducible(tmp_path):
     from sb3_dfbt.cli import main
 
     root = tmp_path / "data"
-    main(["collect", "--env", "Pendulum-v1", "--kind", "random", "--random-steps", "600", "--root", str(root), "--no-progress"])
+    main(
+        [
+            "collect",
+            "--env",
+            "Pendulum-v1",
+            "--kind",
+            "random",
+            "--random-steps",
+            "600",
+            "--root",
+            str(root),
+            "--no-progress",
+        ]
+    )
     states = []
     for run in ("a", "b"):
-        main(["pretrain", "--dataset", "sb3-dfbt/pendulum-random-v0", "--root", str(root), "--horizon", "8", "--updates", "20",
-              "--config", "d_model=16", "n_layers=1", "n_heads=2", "--seed", "3", "--out", str(tmp_path / f"{run}.pt")])
+        main(
+            [
+                "pretrain",
+                "--dataset",
+                "sb3-dfbt/pendulum-random-v0",
+                "--root",
+                str(root),
+                "--horizon",
+                "8",
+                "--updates",
+                "20",
+                "--config",
+                "d_model=16",
+                "n_layers=1",
+                "n_heads=2",
+                "--seed",
+                "3",
+                "--out",
+                str(tmp_path / f"{run}.pt"),
+            ]
+        )
         states.append(load_belief(tmp_path / f"{run}.pt").state_dict())
     assert all(th.equal(states[0][k], states[1][k]) for k in states[0])
 
@@ -200,7 +245,7 @@ def test_collect_is_reproducible():
     for kind in ("random", "replay", "policy"):
         a, b = getattr(runs[0], kind), getattr(runs[1], kind)
         assert len(a) == len(b)
-        for x, y in zip(a, b):
+        for x, y in zip(a, b, strict=True):
             np.testing.assert_array_equal(x.observations, y.observations)
             np.testing.assert_array_equal(x.actions, y.actions)
 
@@ -208,8 +253,19 @@ def test_collect_is_reproducible():
 def test_the_demos_agents_are_reproducible():
     from sb3_dfbt.evaluation.methods import train_and_evaluate
 
-    runs = [train_and_evaluate("Pendulum-v1", "BPQL", (1, 4), seed=2, steps=250, eval_every=250, episodes=1,
-                               sac_kwargs=dict(learning_starts=100)) for _ in range(2)]
+    runs = [
+        train_and_evaluate(
+            "Pendulum-v1",
+            "BPQL",
+            (1, 4),
+            seed=2,
+            steps=250,
+            eval_every=250,
+            episodes=1,
+            sac_kwargs=dict(learning_starts=100),
+        )
+        for _ in range(2)
+    ]
     assert runs[0]["returns"] == runs[1]["returns"]
 
 

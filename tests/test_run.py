@@ -20,7 +20,9 @@ BELIEF = dict(d_model=16, n_layers=1, n_heads=2)
 
 
 def belief_env(delay=4, arrival="ordered", horizon=8, env_id="Pendulum-v1"):
-    return BeliefObservation(DelayedObservation(gym.make(env_id), delay, arrival=arrival), DFBT(3, 1, horizon, **BELIEF))
+    return BeliefObservation(
+        DelayedObservation(gym.make(env_id), delay, arrival=arrival), DFBT(3, 1, horizon, **BELIEF)
+    )
 
 
 @pytest.mark.parametrize("n_steps", [1, 8])
@@ -64,7 +66,7 @@ def _check_rows(buf, gamma, N, length, H):
     n = (buf.next_observations[:size, 0] - buf.observations[:size, 0]).astype(int)
     assert np.all((n >= 1) & (n <= min(N, H)))
     np.testing.assert_allclose(buf.discounts[:size, 0], gamma**n, rtol=1e-6)
-    expected = [sum(gamma**i * reward_for(kk + i) for i in range(nn)) for kk, nn in zip(k, n)]
+    expected = [sum(gamma**i * reward_for(kk + i) for i in range(nn)) for kk, nn in zip(k, n, strict=True)]
     np.testing.assert_allclose(buf.rewards[:size, 0], expected, rtol=1e-5)
     np.testing.assert_array_equal(buf.next_actor_inputs[:size, 0], k + n)  # forecast n of an exact belief / ŝ_{k+n}
     np.testing.assert_array_equal(buf.dones[:size, 0] == 1, k + n == length)  # termination only at the end
@@ -72,7 +74,9 @@ def _check_rows(buf, gamma, N, length, H):
 
 
 @pytest.mark.parametrize("actor_input", ["forecast", "acted"])
-@pytest.mark.parametrize("delay, arrival", [(6, "ordered"), ((1, 8), "ordered"), ((1, 8), "independent"), ((1, 32), "ordered")])
+@pytest.mark.parametrize(
+    "delay, arrival", [(6, "ordered"), ((1, 8), "ordered"), ((1, 8), "independent"), ((1, 32), "ordered")]
+)
 def test_buffer_rows_match_the_multi_step_equation(delay, arrival, actor_input):
     """Every index of every episode gives exactly one row, with the right s_j, rewards, γ^n, s_{j+n} and u_{j+n}."""
     gamma, N = 0.9, 8
@@ -97,7 +101,9 @@ def test_buffer_rows_through_an_auto_resetting_vec_env_with_two_envs(actor_input
 def test_bpql_gives_one_row_per_index_under_stochastic_delays():
     from sb3_dfbt import BPQL
 
-    model = BPQL("MlpPolicy", DelayedObservation(CounterEnv(length=50), (1, 16)), gamma=0.9, learning_starts=10_000, seed=0)
+    model = BPQL(
+        "MlpPolicy", DelayedObservation(CounterEnv(length=50), (1, 16)), gamma=0.9, learning_starts=10_000, seed=0
+    )
     model.learn(150)
     buf = model.replay_buffer
     k = buf.observations[: buf.size(), 0].astype(int)
@@ -123,7 +129,7 @@ def _params(module):
 
 
 def _changed(before, module):
-    return any(not th.equal(a, b) for a, b in zip(before, module.parameters()))
+    return any(not th.equal(a, b) for a, b in zip(before, module.parameters(), strict=True))
 
 
 def test_terminal_states_never_train_the_actor_or_the_entropy_coefficient():
@@ -185,7 +191,13 @@ def test_critic_target_matches_a_hand_computation():
 def test_bpql_runs_on_the_dict_env(delay, arrival):
     from sb3_dfbt import BPQL
 
-    model = BPQL("MlpPolicy", DelayedObservation(gym.make("Pendulum-v1"), delay, arrival=arrival), learning_starts=50, batch_size=32, seed=0)
+    model = BPQL(
+        "MlpPolicy",
+        DelayedObservation(gym.make("Pendulum-v1"), delay, arrival=arrival),
+        learning_starts=50,
+        batch_size=32,
+        seed=0,
+    )
     model.learn(150)
     assert model.replay_buffer.size() > 0
     assert model.critic.q_networks[0][0].in_features == 3 + 1  # observed state + action: delay-free
@@ -207,7 +219,9 @@ def test_bpql_rows_pair_observed_states_with_the_agents_next_input():
     from sb3_dfbt import BPQL
 
     delay, gamma = 5, 0.9
-    model = BPQL("MlpPolicy", DelayedObservation(CounterEnv(length=60), delay), gamma=gamma, learning_starts=10_000, seed=0)
+    model = BPQL(
+        "MlpPolicy", DelayedObservation(CounterEnv(length=60), delay), gamma=gamma, learning_starts=10_000, seed=0
+    )
     model.learn(120)
     buf = model.replay_buffer
     size = buf.size()
@@ -229,8 +243,19 @@ def test_online_belief_finetuning_trains_the_envs_belief(tmp_path):
     th.manual_seed(0)
     shared = DFBT(3, 1, 8, **BELIEF)
     initial = {k: v.clone() for k, v in shared.state_dict().items()}
-    venv = DummyVecEnv([lambda: BeliefObservation(DelayedObservation(gym.make("Pendulum-v1", max_episode_steps=50), 4), shared)])
-    model = DFBTSAC("MlpPolicy", venv, learning_starts=20, batch_size=16, belief_finetune=True, finetune_every=50, finetune_updates=5, seed=0)
+    venv = DummyVecEnv(
+        [lambda: BeliefObservation(DelayedObservation(gym.make("Pendulum-v1", max_episode_steps=50), 4), shared)]
+    )
+    model = DFBTSAC(
+        "MlpPolicy",
+        venv,
+        learning_starts=20,
+        batch_size=16,
+        belief_finetune=True,
+        finetune_every=50,
+        finetune_updates=5,
+        seed=0,
+    )
     model.learn(200)
     assert model._finetuner.updates > 0 and len(model._finetuner.episodes) == 4
     ep = model._finetuner.episodes[0]
@@ -262,7 +287,9 @@ def test_extra_forecasts_are_one_batched_belief_call_per_step():
     assert model.n_transitions == 240
     assert len(batches) < 240 / 2, "at most one extra call per VecEnv step, and none when nothing needs one"
     assert max(batches) > 2, "one call serves several states (and both envs)"
-    assert len(calls) == 240 + len(batches)  # each env's own call per step (none at reset: d_0 = 0), plus the batched ones
+    assert len(calls) == 240 + len(
+        batches
+    )  # each env's own call per step (none at reset: d_0 = 0), plus the batched ones
 
 
 class _StopAt(BaseCallback):
@@ -286,8 +313,14 @@ def test_resuming_after_a_stop_keeps_every_row_exact(stop):
     from stable_baselines3.common.callbacks import StopTrainingOnMaxEpisodes
 
     gamma, N = 0.9, 8
-    model = DFBTSAC("MlpPolicy", _counter_env((1, 8), "ordered"), n_steps=N, gamma=gamma, learning_starts=10_000, seed=0)
-    callback = {"false": _StopAt(37), "raise": _StopAt(37, raise_error=True), "max_episodes": StopTrainingOnMaxEpisodes(1)}[stop]
+    model = DFBTSAC(
+        "MlpPolicy", _counter_env((1, 8), "ordered"), n_steps=N, gamma=gamma, learning_starts=10_000, seed=0
+    )
+    callback = {
+        "false": _StopAt(37),
+        "raise": _StopAt(37, raise_error=True),
+        "max_episodes": StopTrainingOnMaxEpisodes(1),
+    }[stop]
     try:
         model.learn(180, callback=callback)
     except RuntimeError:

@@ -48,7 +48,23 @@ def test_dfbt_sac_remembers_its_belief_checkpoint(tmp_path, capsys):
     DFBTSAC("MlpPolicy", env, learning_starts=10, seed=0).learn(20).save(tmp_path / "agent.zip")
     assert DFBTSAC.load(tmp_path / "agent.zip").belief_checkpoint == str(tmp_path / "belief.pt")
     # `evaluate` rebuilds the env with that belief when --belief is not given.
-    assert main(["evaluate", str(tmp_path / "agent.zip"), "--algo", "dfbt_sac", "--env", "Pendulum-v1", "--delay", "4", "--episodes", "1"]) == 0
+    assert (
+        main(
+            [
+                "evaluate",
+                str(tmp_path / "agent.zip"),
+                "--algo",
+                "dfbt_sac",
+                "--env",
+                "Pendulum-v1",
+                "--delay",
+                "4",
+                "--episodes",
+                "1",
+            ]
+        )
+        == 0
+    )
     assert "over 1 episodes" in capsys.readouterr().out
 
 
@@ -83,8 +99,16 @@ def test_a_finetuned_belief_travels_with_the_agent(tmp_path):
         DelayedObservation(gym.make("Pendulum-v1", max_episode_steps=50), (1, 8)), str(tmp_path / "pretrained.pt")
     )
     venv = DummyVecEnv([make])
-    model = DFBTSAC("MlpPolicy", venv, learning_starts=20, batch_size=16, belief_finetune=True, finetune_every=50,
-                    finetune_updates=5, seed=0)
+    model = DFBTSAC(
+        "MlpPolicy",
+        venv,
+        learning_starts=20,
+        batch_size=16,
+        belief_finetune=True,
+        finetune_every=50,
+        finetune_updates=5,
+        seed=0,
+    )
     model.learn(150)
     tuned = {k: v.clone() for k, v in venv.get_attr("belief")[0].state_dict().items()}
     pretrained = make().belief.state_dict()
@@ -103,10 +127,27 @@ def test_a_finetuned_belief_travels_with_the_agent(tmp_path):
     with th.no_grad():
         t = {k: th.as_tensor(v) for k, v in x.items()}
         ours = fresh.belief.forecast(t["observation"], t["actions"], t["rewards"], t["mask"])
-        expected = DFBTSAC.load(tmp_path / "agent.zip").belief.forecast(t["observation"], t["actions"], t["rewards"], t["mask"])
+        expected = DFBTSAC.load(tmp_path / "agent.zip").belief.forecast(
+            t["observation"], t["actions"], t["rewards"], t["mask"]
+        )
     th.testing.assert_close(ours, expected)  # the loaded agent's forecasts are the tuned belief's
     assert same_as_tuned(DFBTSAC.load(tmp_path / "agent.zip").belief)  # no env: rebuilt from the file
 
     # `evaluate` without --belief acts with the agent's own (tuned) belief.
-    assert main(["evaluate", str(tmp_path / "agent.zip"), "--algo", "dfbt_sac", "--env", "Pendulum-v1", "--delay", "1,8",
-                 "--episodes", "1"]) == 0
+    assert (
+        main(
+            [
+                "evaluate",
+                str(tmp_path / "agent.zip"),
+                "--algo",
+                "dfbt_sac",
+                "--env",
+                "Pendulum-v1",
+                "--delay",
+                "1,8",
+                "--episodes",
+                "1",
+            ]
+        )
+        == 0
+    )

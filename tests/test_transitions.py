@@ -57,7 +57,9 @@ def run(delay, arrival="ordered", n_steps=4, length=40, seed=0, mode="forecast",
         actor_in = acted_input(t) if mode == "acted" else obs
         for tr in builder.step(action_for(t - 1), reward, info, actor_in, terminated, truncated, forecaster=forecaster):
             k, n = tr.index, tr.n
-            assert delivered_at[k] <= t and delivered_at[k + n] <= t, f"transition {k}->{k + n} used a state not delivered by t={t}"
+            assert delivered_at[k] <= t and delivered_at[k + n] <= t, (
+                f"transition {k}->{k + n} used a state not delivered by t={t}"
+            )
             latency = delivered_at[k] - k
             assert n == (1 if latency == 0 else min(n_steps, latency, H)), f"index {k}, latency {latency}: n={n}"
             assert tr.observation[0] == k and tr.next_observation[0] == k + n
@@ -76,7 +78,8 @@ def run(delay, arrival="ordered", n_steps=4, length=40, seed=0, mode="forecast",
 
 @pytest.mark.parametrize("mode", ["forecast", "acted"])
 @pytest.mark.parametrize(
-    "delay, arrival", [(3, "ordered"), ((1, 8), "ordered"), ((1, 8), "independent"), ((1, 32), "ordered"), ((0, 6), "ordered")]
+    "delay, arrival",
+    [(3, "ordered"), ((1, 8), "ordered"), ((1, 8), "independent"), ((1, 32), "ordered"), ((0, 6), "ordered")],
 )
 def test_every_index_gives_exactly_one_transition(delay, arrival, mode):
     emitted, T, delivered_at, _ = run(delay, arrival, n_steps=8, length=120, seed=3, mode=mode)

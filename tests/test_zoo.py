@@ -60,8 +60,10 @@ def test_hook_can_be_switched_off():
 
 
 def test_register_by_hand_where_the_hook_is_off():
-    code = ("import sb3_dfbt.zoo; sb3_dfbt.zoo.register(); sb3_dfbt.zoo.register(); from rl_zoo3.utils import ALGOS; "
-            "from rl_zoo3.exp_manager import ExperimentManager as M; print('dfbt_sac' in ALGOS, M.objective._sb3_dfbt, hasattr(M.__init__.__wrapped__, '__wrapped__'))")
+    code = (
+        "import sb3_dfbt.zoo; sb3_dfbt.zoo.register(); sb3_dfbt.zoo.register(); from rl_zoo3.utils import ALGOS; "
+        "from rl_zoo3.exp_manager import ExperimentManager as M; print('dfbt_sac' in ALGOS, M.objective._sb3_dfbt, hasattr(M.__init__.__wrapped__, '__wrapped__'))"
+    )
     out = python(code, env={**os.environ, "SB3_DFBT_ZOO": "0"})
     assert out.returncode == 0 and out.stdout.split() == ["True", "True", "False"], out.stderr
 
@@ -80,7 +82,9 @@ def test_a_failing_registration_warns_instead_of_breaking_rl_zoo3(tmp_path):
     pkg.mkdir()
     (pkg / "__init__.py").write_text("")
     (pkg / "utils.py").write_text("VALUE = 1\n")
-    out = python("import warnings; warnings.simplefilter('always'); import rl_zoo3.utils as u; print(u.VALUE)", cwd=tmp_path)
+    out = python(
+        "import warnings; warnings.simplefilter('always'); import rl_zoo3.utils as u; print(u.VALUE)", cwd=tmp_path
+    )
     assert out.returncode == 0 and out.stdout.strip() == "1", out.stderr
     assert "sb3-dfbt could not register" in out.stderr
 
@@ -139,11 +143,16 @@ def test_configs_cover_the_papers_settings(algo):
 
 def test_missing_belief_checkpoint_prints_the_pretrain_commands(tmp_path):
     # No --conf-file: sb3-dfbt's own dfbt_sac.yml is the default for its algorithms.
-    result = zoo(["rl_zoo3.train", "--algo", "dfbt_sac", "--env", "Pendulum-Delay8-v1", "-n", "10"], tmp_path, check=False)
+    result = zoo(
+        ["rl_zoo3.train", "--algo", "dfbt_sac", "--env", "Pendulum-Delay8-v1", "-n", "10"], tmp_path, check=False
+    )
     assert result.returncode != 0
     assert f"Loading hyperparameters from: {HYPERPARAMS / 'dfbt_sac.yml'}" in result.stdout
     assert "sb3-dfbt collect --env Pendulum-v1 --kind mixed" in result.stderr
-    assert "sb3-dfbt pretrain --dataset sb3-dfbt/pendulum-mixed-v0 --model dfbt --horizon 8 --out beliefs/Pendulum-v1-dfbt-h8.pt" in result.stderr
+    assert (
+        "sb3-dfbt pretrain --dataset sb3-dfbt/pendulum-mixed-v0 --model dfbt --horizon 8 --out beliefs/Pendulum-v1-dfbt-h8.pt"
+        in result.stderr
+    )
 
 
 # --- Optuna -----------------------------------------------------------------------------------
@@ -195,7 +204,9 @@ def test_zoo_train_and_enjoy_dfbt_sac(zoo_dir):
     zoo(["rl_zoo3.train", "--algo", "dfbt_sac", "--env", "Pendulum-Delay8-v1", "--conf-file", conf, *TINY], zoo_dir)
     run = zoo_dir / "logs" / "dfbt_sac" / "Pendulum-Delay8-v1_1"
     assert (run / "Pendulum-Delay8-v1.zip").is_file()
-    assert "sb3_dfbt.BeliefObservation" in (run / "Pendulum-Delay8-v1" / "config.yml").read_text()  # what enjoy rebuilds
+    assert (
+        "sb3_dfbt.BeliefObservation" in (run / "Pendulum-Delay8-v1" / "config.yml").read_text()
+    )  # what enjoy rebuilds
 
     from sb3_dfbt import DFBTSAC
 
@@ -203,15 +214,44 @@ def test_zoo_train_and_enjoy_dfbt_sac(zoo_dir):
     assert model.n_steps == 8 and model.num_timesteps == 300
     assert np.isfinite(model.replay_buffer.rewards[: model.replay_buffer.size()]).all()
 
-    result = zoo(["rl_zoo3.enjoy", "--algo", "dfbt_sac", "--env", "Pendulum-Delay8-v1", "-f", "logs/", "--no-render", "-n", "250"], zoo_dir)
+    result = zoo(
+        [
+            "rl_zoo3.enjoy",
+            "--algo",
+            "dfbt_sac",
+            "--env",
+            "Pendulum-Delay8-v1",
+            "-f",
+            "logs/",
+            "--no-render",
+            "-n",
+            "250",
+        ],
+        zoo_dir,
+    )
     assert "Episode Reward" in result.stdout
 
 
 @pytest.mark.parametrize("algo", ["bpql", "adrl", "sac"])
 def test_zoo_train_baselines(zoo_dir, algo):
-    zoo(["rl_zoo3.train", "--algo", algo, "--env", "Pendulum-Delay8-v1", "--conf-file", str(HYPERPARAMS / f"{algo}.yml"), *TINY], zoo_dir)
+    zoo(
+        [
+            "rl_zoo3.train",
+            "--algo",
+            algo,
+            "--env",
+            "Pendulum-Delay8-v1",
+            "--conf-file",
+            str(HYPERPARAMS / f"{algo}.yml"),
+            *TINY,
+        ],
+        zoo_dir,
+    )
     assert (zoo_dir / "logs" / algo / "Pendulum-Delay8-v1_1" / "Pendulum-Delay8-v1.zip").is_file()
-    result = zoo(["rl_zoo3.enjoy", "--algo", algo, "--env", "Pendulum-Delay8-v1", "-f", "logs/", "--no-render", "-n", "250"], zoo_dir)
+    result = zoo(
+        ["rl_zoo3.enjoy", "--algo", algo, "--env", "Pendulum-Delay8-v1", "-f", "logs/", "--no-render", "-n", "250"],
+        zoo_dir,
+    )
     assert "Episode Reward" in result.stdout
 
 
@@ -219,13 +259,44 @@ def test_zoo_optimize_shares_a_study_through_a_storage_file(zoo_dir):
     import optuna
 
     storage = zoo_dir / "dfbt_sac_study.log"
-    args = ["rl_zoo3.train", "--algo", "dfbt_sac", "--env", "Pendulum-Delay8-v1", "--conf-file", str(HYPERPARAMS / "dfbt_sac.yml"),
-            "-n", "300", "--hyperparams", "learning_starts:100", "-optimize", "--n-trials", "1", "--n-jobs", "1", "--n-startup-trials", "1",
-            "--n-evaluations", "1", "--eval-episodes", "1", "--pruner", "none", "--storage", str(storage), "--study-name", "dfbt-pendulum", "--no-optim-plots"]
+    args = [
+        "rl_zoo3.train",
+        "--algo",
+        "dfbt_sac",
+        "--env",
+        "Pendulum-Delay8-v1",
+        "--conf-file",
+        str(HYPERPARAMS / "dfbt_sac.yml"),
+        "-n",
+        "300",
+        "--hyperparams",
+        "learning_starts:100",
+        "-optimize",
+        "--n-trials",
+        "1",
+        "--n-jobs",
+        "1",
+        "--n-startup-trials",
+        "1",
+        "--n-evaluations",
+        "1",
+        "--eval-episodes",
+        "1",
+        "--pruner",
+        "none",
+        "--storage",
+        str(storage),
+        "--study-name",
+        "dfbt-pendulum",
+        "--no-optim-plots",
+    ]
     # Two processes, one trial each, one study: what several machines sharing the file do.
     zoo(args, zoo_dir)
     zoo(args, zoo_dir)
-    study = optuna.load_study(study_name="dfbt-pendulum", storage=optuna.storages.JournalStorage(optuna.storages.journal.JournalFileBackend(str(storage))))
+    study = optuna.load_study(
+        study_name="dfbt-pendulum",
+        storage=optuna.storages.JournalStorage(optuna.storages.journal.JournalFileBackend(str(storage))),
+    )
     done = [t for t in study.trials if t.state == optuna.trial.TrialState.COMPLETE]
     assert len(done) == 2, [t.state for t in study.trials]
     assert all(1 <= t.params["n_steps"] <= 8 and t.user_attrs["sb3_dfbt_max_n_steps"] == 8 for t in done)
@@ -247,15 +318,51 @@ def test_two_zoo_workers_share_one_study_on_postgresql(zoo_dir, postgres_url):
     """``-optimize --storage postgresql://...`` from two processes at once: every trial lands in one study."""
     import optuna
 
-    base = ["-m", "rl_zoo3.train", "--algo", "dfbt_sac", "--env", "Pendulum-Delay8-v1", "--conf-file", str(HYPERPARAMS / "dfbt_sac.yml"),
-            "-n", "300", "--hyperparams", "learning_starts:100", "-optimize", "--n-trials", "1", "--n-jobs", "1",
-            "--n-startup-trials", "1", "--n-evaluations", "1", "--eval-episodes", "1", "--pruner", "none",
-            "--storage", postgres_url, "--study-name", "dfbt-pendulum-pg", "--no-optim-plots"]
+    base = [
+        "-m",
+        "rl_zoo3.train",
+        "--algo",
+        "dfbt_sac",
+        "--env",
+        "Pendulum-Delay8-v1",
+        "--conf-file",
+        str(HYPERPARAMS / "dfbt_sac.yml"),
+        "-n",
+        "300",
+        "--hyperparams",
+        "learning_starts:100",
+        "-optimize",
+        "--n-trials",
+        "1",
+        "--n-jobs",
+        "1",
+        "--n-startup-trials",
+        "1",
+        "--n-evaluations",
+        "1",
+        "--eval-episodes",
+        "1",
+        "--pruner",
+        "none",
+        "--storage",
+        postgres_url,
+        "--study-name",
+        "dfbt-pendulum-pg",
+        "--no-optim-plots",
+    ]
     # Each worker gets its own log folder: two zoo processes in one folder pick the same experiment id.
-    workers = [subprocess.Popen([sys.executable, *base, "--log-folder", f"logs-worker{i}", "--seed", str(i)], cwd=zoo_dir,
-                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) for i in range(2)]
+    workers = [
+        subprocess.Popen(
+            [sys.executable, *base, "--log-folder", f"logs-worker{i}", "--seed", str(i)],
+            cwd=zoo_dir,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+        for i in range(2)
+    ]
     outputs = [w.communicate(timeout=600) for w in workers]
-    for w, (out, err) in zip(workers, outputs):
+    for w, (out, err) in zip(workers, outputs, strict=True):
         assert w.returncode == 0, f"{out[-2000:]}\n{err[-3000:]}"
     study = optuna.load_study(study_name="dfbt-pendulum-pg", storage=postgres_url)
     done = [t for t in study.trials if t.state == optuna.trial.TrialState.COMPLETE]

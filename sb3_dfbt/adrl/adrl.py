@@ -77,7 +77,9 @@ class ADRL(BPQL):
             )
         n_critics = (kwargs.get("policy_kwargs") or {}).get("n_critics", 2)
         if n_critics != 2:
-            raise ValueError(f"n_critics={n_critics}: ADRL pairs Q̄₁ with the auxiliary actor and Q̄₂ with the agent's; use 2")
+            raise ValueError(
+                f"n_critics={n_critics}: ADRL pairs Q̄₁ with the auxiliary actor and Q̄₂ with the agent's; use 2"
+            )
         self.aux_delay = aux_delay
         self._init_augmented(policy, env, n_steps=n_steps, **kwargs)
 
@@ -105,7 +107,9 @@ class ADRL(BPQL):
         a₁ ~ π_aux(·|s'), a₂ ~ π(·|x'), with s' = s_{j+n} and x' = x_{j+n}."""
         a_aux, log_prob_aux = self.aux_actor.action_log_prob(data.next_observations)
         a_agent, log_prob = self.actor.action_log_prob(data.next_actor_inputs)
-        q_aux = self.critic_target(data.next_observations, a_aux)[0] - self._aux_ent_coef() * log_prob_aux.reshape(-1, 1)
+        q_aux = self.critic_target(data.next_observations, a_aux)[0] - self._aux_ent_coef() * log_prob_aux.reshape(
+            -1, 1
+        )
         q_agent = self.critic_target(data.next_observations, a_agent)[1] - ent_coef * log_prob.reshape(-1, 1)
         return data.rewards + (1 - data.dones) * data.discounts * th.min(q_aux, q_agent)
 

@@ -27,7 +27,9 @@ class ADRLPolicy(BPQLPolicy):
             "features_dim": extractor.features_dim,
         }
         self.aux_actor = Actor(**kwargs).to(self.device)
-        self.aux_actor.optimizer = self.optimizer_class(self.aux_actor.parameters(), lr=lr_schedule(1), **self.optimizer_kwargs)
+        self.aux_actor.optimizer = self.optimizer_class(
+            self.aux_actor.parameters(), lr=lr_schedule(1), **self.optimizer_kwargs
+        )
 
     def set_training_mode(self, mode: bool) -> None:
         super().set_training_mode(mode)

@@ -117,10 +117,13 @@ class BeliefModel(nn.Module):
             value = torch.as_tensor(getattr(stats, name), dtype=torch.float32)
             buffer = getattr(self, name)
             if value.shape != buffer.shape:
-                raise ValueError(f"normalisation {name} has shape {tuple(value.shape)}; this belief needs {tuple(buffer.shape)}")
+                raise ValueError(
+                    f"normalisation {name} has shape {tuple(value.shape)}; this belief needs {tuple(buffer.shape)}"
+                )
             if not torch.isfinite(value).all() or (name.endswith("_std") and (value <= 0).any()):
                 raise ValueError(
-                    f"normalisation {name} is not finite{' and > 0' if name.endswith('_std') else ''}: {value.tolist()}; "
+                    f"normalisation {name} is not finite{' and > 0' if name.endswith('_std') else ''}: "
+                    f"{value.tolist()}; "
                     "the data it was computed from holds NaN/inf (check the dataset)"
                 )
             buffer.copy_(value)
@@ -149,15 +152,21 @@ class BeliefModel(nn.Module):
                 f"got {tuple(observation.shape)} and {tuple(actions.shape)}"
             )
         if rewards.shape != (B, L) or mask.shape != (B, L):
-            raise ValueError(f"rewards and mask must be (B, L) = ({B}, {L}); got {tuple(rewards.shape)}, {tuple(mask.shape)}")
+            raise ValueError(
+                f"rewards and mask must be (B, L) = ({B}, {L}); got {tuple(rewards.shape)}, {tuple(mask.shape)}"
+            )
         if L > self.horizon:
-            raise ValueError(f"window length {L} exceeds this belief's horizon {self.horizon}; train one with a larger horizon")
+            raise ValueError(
+                f"window length {L} exceeds this belief's horizon {self.horizon}; train one with a larger horizon"
+            )
         if L == 0:
             return observation.new_zeros(B, 0, self.obs_dim)
         s, a, r = self.normalize_inputs(observation, actions, rewards)
         return self._forecast_normalized(s, a, r, mask) * self.obs_std + self.obs_mean
 
-    def _forecast_normalized(self, s: torch.Tensor, a: torch.Tensor, r: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    def _forecast_normalized(
+        self, s: torch.Tensor, a: torch.Tensor, r: torch.Tensor, mask: torch.Tensor
+    ) -> torch.Tensor:
         raise NotImplementedError
 
     def loss(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:

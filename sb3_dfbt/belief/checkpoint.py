@@ -76,7 +76,9 @@ def read_checkpoint(path: str | os.PathLike) -> dict[str, Any]:
     except pickle.UnpicklingError as exc:
         refused = [ln.strip() for ln in str(exc).splitlines() if "global" in ln.lower()]
         if not refused:  # the pickle stream itself is broken: junk, not an attack
-            raise ValueError(f"{path}: not a sb3-dfbt belief checkpoint (unreadable: {str(exc).splitlines()[-1]})") from None
+            raise ValueError(
+                f"{path}: not a sb3-dfbt belief checkpoint (unreadable: {str(exc).splitlines()[-1]})"
+            ) from None
         raise ValueError(
             f"{path}: refusing to load, the file holds objects that would run code when unpickled "
             f"(only tensors and plain data are allowed). {refused[0]}"
@@ -89,7 +91,10 @@ def read_checkpoint(path: str | os.PathLike) -> dict[str, Any]:
     if not isinstance(version, int) or isinstance(version, bool) or version < 1:
         raise ValueError(f"{path}: format_version={version!r} is not a checkpoint format version (an int >= 1)")
     if version > FORMAT_VERSION:
-        raise ValueError(f"{path}: checkpoint format {version} is newer than this sb3-dfbt reads ({FORMAT_VERSION}); upgrade sb3-dfbt")
+        raise ValueError(
+            f"{path}: checkpoint format {version} is newer than this sb3-dfbt reads ({FORMAT_VERSION}); "
+            "upgrade sb3-dfbt"
+        )
     expected = {"model": str, "obs_dim": int, "act_dim": int, "horizon": int, "config": dict, "state_dict": dict}
     for key, kind in expected.items():
         if key not in payload:
@@ -135,7 +140,9 @@ def belief_skeleton(where: str, name: Any, obs_dim: Any, act_dim: Any, horizon: 
 def _checked_skeleton(path: Path, payload: dict[str, Any]) -> tuple[type[BeliefModel], dict[str, Any]]:
     """The class and config to rebuild, checked against the weights without allocating any."""
     name = payload["model"]
-    skeleton = belief_skeleton(str(path), name, payload["obs_dim"], payload["act_dim"], payload["horizon"], payload["config"])
+    skeleton = belief_skeleton(
+        str(path), name, payload["obs_dim"], payload["act_dim"], payload["horizon"], payload["config"]
+    )
     expected = {k: tuple(v.shape) for k, v in skeleton.state_dict().items()}
     stored = {k: tuple(v.shape) for k, v in payload["state_dict"].items()}
     if expected != stored:
@@ -166,7 +173,9 @@ def load_belief(
     cls, config = _checked_skeleton(Path(path), payload)
     for key, expected in (("obs_dim", obs_dim), ("act_dim", act_dim)):
         if expected is not None and payload[key] != expected:
-            raise ValueError(f"{path}: belief has {key}={payload[key]} but the env has {key}={expected}; pretrain one for this env")
+            raise ValueError(
+                f"{path}: belief has {key}={payload[key]} but the env has {key}={expected}; pretrain one for this env"
+            )
     if min_horizon is not None and payload["horizon"] < min_horizon:
         raise ValueError(
             f"{path}: belief horizon {payload['horizon']} is shorter than the env's max delay {min_horizon}; "

@@ -63,12 +63,16 @@ class DFBT(BeliefModel):
         c = self.config
         d = c["d_model"]
         h = int(c["state_hidden"])
-        self.state_in = nn.Linear(obs_dim, d) if h == 0 else nn.Sequential(nn.Linear(obs_dim, h), nn.GELU(), nn.Linear(h, d))
+        self.state_in = (
+            nn.Linear(obs_dim, d) if h == 0 else nn.Sequential(nn.Linear(obs_dim, h), nn.GELU(), nn.Linear(h, d))
+        )
         self.kernel = int(c["action_kernel"])
         self.window_in = nn.Conv1d(act_dim + int(c["use_rewards"]), d, self.kernel, bias=False)
         self.position = nn.Parameter(torch.randn(horizon, d) * 0.02)
         self.drop = nn.Dropout(c["dropout"])
-        self.blocks = nn.ModuleList(CausalBlock(d, c["n_heads"], c["dropout"], c["ff_mult"]) for _ in range(c["n_layers"]))
+        self.blocks = nn.ModuleList(
+            CausalBlock(d, c["n_heads"], c["dropout"], c["ff_mult"]) for _ in range(c["n_layers"])
+        )
         self.ln_out = nn.LayerNorm(d)
         self.head = nn.Linear(d, obs_dim * (2 if c["head"] == "gaussian" else 1))
         nn.init.zeros_(self.head.weight)  # start at "the state does not change"

@@ -127,7 +127,9 @@ def check_beats_no_change(
     label = name or type(model).__name__
     unreached = [h for h in horizons if out[h]["n"] == 0]
     if unreached:
-        raise ValueError(f"{label}: no held-out window reaches horizon(s) {unreached}; use longer or more test episodes")
+        raise ValueError(
+            f"{label}: no held-out window reaches horizon(s) {unreached}; use longer or more test episodes"
+        )
     worse = [h for h in horizons if not out[h]["model"] < out[h]["no_change"]]
     if worse:
         detail = ", ".join(f"h={h}: {out[h]['model']:.4g} vs {out[h]['no_change']:.4g}" for h in worse)
@@ -149,7 +151,9 @@ def _threads(n: int):
 
 
 @torch.inference_mode()
-def forecast_latency_ms(model: BeliefModel, delay: int, *, calls: int = 300, warmup: int = 50, threads: int = 1) -> float:
+def forecast_latency_ms(
+    model: BeliefModel, delay: int, *, calls: int = 300, warmup: int = 50, threads: int = 1
+) -> float:
     """Median wall time (ms) of one batch-1 forecast over a window of ``delay`` steps."""
     model.eval()
     obs = torch.zeros(1, model.obs_dim)
@@ -193,7 +197,10 @@ def evaluate_checkpoints(
 
     models = [load_belief(p) for p in checkpoints]
     if not horizons or max(horizons) > max(m.horizon for m in models):
-        raise ValueError(f"horizons {list(horizons)} exceed every checkpoint's horizon (the longest is {max(m.horizon for m in models)})")
+        raise ValueError(
+            f"horizons {list(horizons)} exceed every checkpoint's horizon (the longest is "
+            f"{max(m.horizon for m in models)})"
+        )
     meta = models[0].checkpoint_metadata
     dataset = dataset or meta.get("dataset")
     if dataset is None:
@@ -210,7 +217,7 @@ def evaluate_checkpoints(
     labels = list(labels) if labels is not None else [Path(p).stem for p in checkpoints]
 
     rows = []
-    entries = [("state does not change", None)] + list(zip(labels, models))
+    entries = [("state does not change", None)] + list(zip(labels, models, strict=True))
     for label, model in entries:
         usable = [h for h in horizons if model is None or h <= model.horizon]
         errors = horizon_errors(model, data, usable, n_windows=n_windows, groups=groups, norm_std=std)
@@ -265,7 +272,13 @@ def evaluate_checkpoints(
     fig, ax = plt.subplots(figsize=(6.5, 4))
     for r in rows:
         hs = [h for h in horizons if r[f"L1norm@{h}"] is not None]
-        ax.plot(hs, [r[f"L1norm@{h}"] for h in hs], marker="o", label=r["belief"], linestyle="--" if r["model"] == "-" else "-")
+        ax.plot(
+            hs,
+            [r[f"L1norm@{h}"] for h in hs],
+            marker="o",
+            label=r["belief"],
+            linestyle="--" if r["model"] == "-" else "-",
+        )
     ax.set_xscale("log", base=2)
     ax.set_xlabel("forecast horizon (steps)")
     ax.set_ylabel("normalised L1 error")

@@ -170,7 +170,9 @@ class AutoregressiveTransformer(BeliefModel):
         self.state_in = nn.Linear(obs_dim, d)
         self.action_in = nn.Linear(act_dim, d, bias=False)
         self.position = nn.Parameter(torch.randn(horizon, d) * 0.02)
-        self.blocks = nn.ModuleList(CausalBlock(d, c["n_heads"], c["dropout"], c["ff_mult"]) for _ in range(c["n_layers"]))
+        self.blocks = nn.ModuleList(
+            CausalBlock(d, c["n_heads"], c["dropout"], c["ff_mult"]) for _ in range(c["n_layers"])
+        )
         self.ln_out = nn.LayerNorm(d)
         self.head = nn.Linear(d, obs_dim)
         nn.init.zeros_(self.head.weight)

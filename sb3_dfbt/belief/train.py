@@ -61,7 +61,9 @@ def check_budget(max_updates: Any, time_budget_s: Any, batch_size: Any = 64, lr:
     if max_updates is not None and (not _is_int(max_updates) or max_updates < 1):
         raise ValueError(f"max_updates={max_updates!r} must be an int >= 1 (or None with a time budget)")
     if time_budget_s is not None and (
-        isinstance(time_budget_s, bool) or not isinstance(time_budget_s, numbers.Real) or not 0 < time_budget_s < math.inf
+        isinstance(time_budget_s, bool)
+        or not isinstance(time_budget_s, numbers.Real)
+        or not 0 < time_budget_s < math.inf
     ):
         raise ValueError(f"time_budget_s={time_budget_s!r} must be a number of seconds > 0 (or None with max_updates)")
     if not _is_int(batch_size) or batch_size < 1:
@@ -92,7 +94,9 @@ def validation_mse(model: BeliefModel, data: WindowDataset, starts: np.ndarray, 
 def no_change_mse(model: BeliefModel, data: WindowDataset, starts: np.ndarray) -> float:
     """The same yardstick for the guess "the state does not change" (ŝ_{k+i} = s_k)."""
     batch = to_tensors(data.batch(starts, min(model.horizon, data.horizon)))
-    err = ((model.normalize_states(batch["targets"]) - model.normalize_states(batch["observation"])[:, None]) ** 2).mean(-1)
+    err = (
+        (model.normalize_states(batch["targets"]) - model.normalize_states(batch["observation"])[:, None]) ** 2
+    ).mean(-1)
     return float((err * batch["mask"]).sum() / batch["mask"].sum().clamp_min(1.0))
 
 
@@ -146,7 +150,9 @@ def train_belief(
     target = None if checkpoint_path is None else Path(checkpoint_path)
     if target is not None:
         if target.is_dir():
-            raise IsADirectoryError(f"checkpoint_path {target} is a folder; give a file name, e.g. {target / 'belief.pt'}")
+            raise IsADirectoryError(
+                f"checkpoint_path {target} is a folder; give a file name, e.g. {target / 'belief.pt'}"
+            )
         target.parent.mkdir(parents=True, exist_ok=True)
         remove_stale_temporaries(target)
     torch.manual_seed(seed)
@@ -160,7 +166,9 @@ def train_belief(
     # keeps more of the budget on the long horizons.
     if random_lengths not in (False, True, "uniform", "proportional"):
         raise ValueError(f"random_lengths={random_lengths!r}: use False, True, 'uniform' or 'proportional'")
-    lengths = sorted({min(length, 2**j) for j in range(3, max(3, length.bit_length()) + 1)}) if random_lengths else [length]
+    lengths = (
+        sorted({min(length, 2**j) for j in range(3, max(3, length.bit_length()) + 1)}) if random_lengths else [length]
+    )
     weights = np.array(lengths, float) if random_lengths == "proportional" else np.ones(len(lengths))
     weights /= weights.sum()
     opt = torch.optim.AdamW(model.parameters(), lr=lr, weight_decay=weight_decay, betas=(0.9, 0.999))
@@ -180,7 +188,9 @@ def train_belief(
         desc=f"pretrain {type(model).__name__}",
         disable=not progress,
         # seconds advance in fractions: show them rounded
-        bar_format=None if time_budget_s is None else "{l_bar}{bar}| {n:.0f}/{total:.0f} s [{elapsed}<{remaining}{postfix}]",
+        bar_format=None
+        if time_budget_s is None
+        else "{l_bar}{bar}| {n:.0f}/{total:.0f} s [{elapsed}<{remaining}{postfix}]",
     )
 
     def fraction_done(updates: int, seconds: float) -> float:
@@ -220,7 +230,9 @@ def train_belief(
             updates += 1
             elapsed = time.perf_counter() - start
             train_seconds += elapsed
-            bar.update(1 if time_budget_s is None else max(0.0, min(elapsed, bar.total - bar.n)))  # the last update overshoots
+            bar.update(
+                1 if time_budget_s is None else max(0.0, min(elapsed, bar.total - bar.n))
+            )  # the last update overshoots
             if writer is not None and updates % 20 == 0:
                 writer.add_scalar("train/loss", loss_value, updates)
                 writer.add_scalar("train/lr", lr * scale, updates)
@@ -228,7 +240,9 @@ def train_belief(
             if val_starts is not None and (frac >= next_eval or frac >= 1.0):
                 next_eval += 1.0 / evaluations
                 val_mse = validation_mse(model, val, val_starts)
-                result.history.append(dict(update=updates, seconds=train_seconds, train_loss=loss_value, val_mse=val_mse))
+                result.history.append(
+                    dict(update=updates, seconds=train_seconds, train_loss=loss_value, val_mse=val_mse)
+                )
                 if writer is not None:
                     writer.add_scalar("val/forecast_mse", val_mse, updates)
                 bar.set_postfix(loss=f"{loss_value:.4f}", val=f"{val_mse:.4f}", refresh=False)
@@ -256,7 +270,9 @@ def train_belief(
         raise
 
 
-def _metadata(extra: dict[str, Any] | None, updates: int, seconds: float, val_mse: float | None, baseline: float | None):
+def _metadata(
+    extra: dict[str, Any] | None, updates: int, seconds: float, val_mse: float | None, baseline: float | None
+):
     return {
         **(extra or {}),
         "updates": updates,

@@ -67,7 +67,8 @@ class BPQL(DelayFreeCriticSAC):
         env = self._flat(env)
         if hasattr(env, "get_attr") and isinstance(env.observation_space, spaces.Dict):
             raise ValueError(
-                "BPQL got a VecEnv of Dict DelayedObservation envs: build them with DelayedObservation(..., flatten=True) "
+                "BPQL got a VecEnv of Dict DelayedObservation envs: build them with DelayedObservation(..., "
+                "flatten=True) "
                 "(with rl-zoo3: `env_kwargs: {flatten: true}` in the config), or pass one Dict env, which BPQL flattens"
             )
         if isinstance(env, gym.Env) or hasattr(env, "get_attr"):

@@ -16,7 +16,14 @@ class BPQLPolicy(SACPolicy):
     sees the observed state s, a slice of x_t.
     """
 
-    def __init__(self, observation_space, action_space, lr_schedule, critic_observation_space: spaces.Box | None = None, **kwargs: Any):
+    def __init__(
+        self,
+        observation_space,
+        action_space,
+        lr_schedule,
+        critic_observation_space: spaces.Box | None = None,
+        **kwargs: Any,
+    ):
         if critic_observation_space is None:
             raise ValueError("BPQLPolicy needs critic_observation_space (BPQL passes the env's state space)")
         if kwargs.get("share_features_extractor"):

@@ -121,16 +121,22 @@ class DelayFreeReplayBuffer(ReplayBuffer):
                 data = {k: archive[k] for k in archive.files}
         except (ValueError, OSError, EOFError) as exc:
             raise ValueError(
-                f"{where}: not a delay-free replay buffer saved by sb3-dfbt ({exc}); save it again with model.save_replay_buffer()"
+                f"{where}: not a delay-free replay buffer saved by sb3-dfbt ({exc}); save it again with "
+                "model.save_replay_buffer()"
             ) from None
-        if str(data.get("format", "")) != BUFFER_FORMAT or set(_BUFFER_ARRAYS) - set(data) or data["meta"].shape != (3,):
+        if (
+            str(data.get("format", "")) != BUFFER_FORMAT
+            or set(_BUFFER_ARRAYS) - set(data)
+            or data["meta"].shape != (3,)
+        ):
             raise ValueError(f"{where}: not a delay-free replay buffer saved by sb3-dfbt ({BUFFER_FORMAT})")
         size = len(data["observations"])
         for name in _BUFFER_ARRAYS:
             mine = getattr(self, name)
             if data[name].shape[1:] != mine.shape[1:] or len(data[name]) != size:
                 raise ValueError(
-                    f"{where}: {name} rows have shape {data[name].shape[1:]}, this agent's buffer needs {mine.shape[1:]}: "
+                    f"{where}: {name} rows have shape {data[name].shape[1:]}, this agent's buffer needs "
+                    f"{mine.shape[1:]}: "
                     "the buffer was saved by an agent with other spaces (another algorithm, env or delay)"
                 )
             if not np.isfinite(data[name]).all():
@@ -188,7 +194,9 @@ class DelayFreeCriticSAC(SAC):
         **kwargs: Any,
     ):
         if kwargs.pop("replay_buffer_class", None) not in (None, DelayFreeReplayBuffer):
-            raise ValueError(f"{type(self).__name__} builds its own DelayFreeReplayBuffer; do not pass replay_buffer_class")
+            raise ValueError(
+                f"{type(self).__name__} builds its own DelayFreeReplayBuffer; do not pass replay_buffer_class"
+            )
         if not isinstance(n_steps, (int, np.integer)) or isinstance(n_steps, (bool, np.bool_)) or n_steps < 1:
             raise ValueError(f"n_steps={n_steps!r} must be an int >= 1 (the N of the multi-step target)")
         if kwargs.get("optimize_memory_usage"):
@@ -197,7 +205,9 @@ class DelayFreeCriticSAC(SAC):
                 "delivered transition, with s_{j+n} beside s_j; leave it False"
             )
         if not isinstance(policy_delay, int) or isinstance(policy_delay, bool) or policy_delay < 1:
-            raise ValueError(f"policy_delay={policy_delay!r} must be an int >= 1 (1 updates the actor with every critic update)")
+            raise ValueError(
+                f"policy_delay={policy_delay!r} must be an int >= 1 (1 updates the actor with every critic update)"
+            )
         init_setup = kwargs.pop("_init_setup_model", True)
         super().__init__(policy, env, replay_buffer_class=DelayFreeReplayBuffer, _init_setup_model=False, **kwargs)
         self.n_steps = int(n_steps)
@@ -224,7 +234,11 @@ class DelayFreeCriticSAC(SAC):
     def _setup_model(self) -> None:
         if self.replay_buffer is None:  # built here, so SAC's set-up keeps it as it is
             self.replay_buffer = DelayFreeReplayBuffer(
-                self.buffer_size, self._critic_space(), self.action_space, self.device, actor_input_space=self._actor_input_space()
+                self.buffer_size,
+                self._critic_space(),
+                self.action_space,
+                self.device,
+                actor_input_space=self._actor_input_space(),
             )
         # SAC's own n-step buffer must not be built: this buffer does the sums itself.
         n_steps, self.n_steps = self.n_steps, 1
@@ -236,11 +250,15 @@ class DelayFreeCriticSAC(SAC):
         self.actor_lr_schedule = FloatSchedule(lr)
         update_learning_rate(self.actor.optimizer, self.actor_lr_schedule(1))
 
-    def _setup_learn(self, total_timesteps, callback=None, reset_num_timesteps=True, tb_log_name="run", progress_bar=False):
+    def _setup_learn(
+        self, total_timesteps, callback=None, reset_num_timesteps=True, tb_log_name="run", progress_bar=False
+    ):
         reset = reset_num_timesteps or self._last_obs is None
         result = super()._setup_learn(total_timesteps, callback, reset_num_timesteps, tb_log_name, progress_bar)
         if self._vec_normalize_env is not None:
-            raise ValueError(f"{type(self).__name__} does not support VecNormalize: the critic needs raw delivered states")
+            raise ValueError(
+                f"{type(self).__name__} does not support VecNormalize: the critic needs raw delivered states"
+            )
         if reset or self._builders is None:
             horizon = self._delay_horizon()
             self._builders = []
@@ -291,8 +309,13 @@ class DelayFreeCriticSAC(SAC):
             truncated = bool(info.get("TimeLimit.truncated", False))
             requests.append(
                 self._builders[i].record(
-                    buffer_action[i], float(reward[i]), info, self._actor_input(batch, 0),
-                    terminated=final and not truncated, truncated=final and truncated, env_action=env_actions[i],
+                    buffer_action[i],
+                    float(reward[i]),
+                    info,
+                    self._actor_input(batch, 0),
+                    terminated=final and not truncated,
+                    truncated=final and truncated,
+                    env_action=env_actions[i],
                 )
             )
         # One belief call for every state delivered beside a fresher one, over all envs.
@@ -358,7 +381,9 @@ class DelayFreeCriticSAC(SAC):
                 log_prob = log_prob.reshape(-1, 1)
                 if self.ent_coef_optimizer is not None and self.log_ent_coef is not None:
                     # α: −log α (log π(a|u_{j+n}) + target entropy), masked by (1 − done)
-                    ent_coef_loss = -(alive * self.log_ent_coef * (log_prob + self.target_entropy).detach()).sum() / n_alive
+                    ent_coef_loss = (
+                        -(alive * self.log_ent_coef * (log_prob + self.target_entropy).detach()).sum() / n_alive
+                    )
                     ent_coef_losses.append(ent_coef_loss.item())
                     self.ent_coef_optimizer.zero_grad()
                     ent_coef_loss.backward()
@@ -412,7 +437,9 @@ class DelayFreeCriticSAC(SAC):
             path.write(self.replay_buffer.to_bytes())
             return
         path = pathlib.Path(path)
-        write_bytes_atomic(path if path.suffix == ".pkl" else path.with_name(path.name + ".pkl"), self.replay_buffer.to_bytes())
+        write_bytes_atomic(
+            path if path.suffix == ".pkl" else path.with_name(path.name + ".pkl"), self.replay_buffer.to_bytes()
+        )
 
     def load_replay_buffer(self, path: str | pathlib.Path | io.BufferedIOBase, truncate_last_traj: bool = True) -> None:
         """Load a buffer saved by :meth:`save_replay_buffer` of an agent with the same spaces (else ``ValueError``)."""
@@ -446,7 +473,14 @@ class _StoreBeforeCallbacks(BaseCallback):
 
     def _on_step(self) -> bool:
         step = self.locals
-        self.model._store_delivered(step["replay_buffer"], step["buffer_actions"], step["new_obs"], step["rewards"], step["dones"], step["infos"])
+        self.model._store_delivered(
+            step["replay_buffer"],
+            step["buffer_actions"],
+            step["new_obs"],
+            step["rewards"],
+            step["dones"],
+            step["infos"],
+        )
         self.model._stored_this_step = True
         return self.callback.on_step()
 
@@ -464,5 +498,9 @@ def check_delayed_env(env: VecEnv, algo: str, need_forecast: bool) -> None:
     """Refuse envs without the delay wrapper's bookkeeping, with what to do instead."""
     infos_ok = env.has_attr("delay_low")
     if not infos_ok:
-        what = "BeliefObservation(DelayedObservation(env, delay), belief)" if need_forecast else "DelayedObservation(env, delay)"
+        what = (
+            "BeliefObservation(DelayedObservation(env, delay), belief)"
+            if need_forecast
+            else "DelayedObservation(env, delay)"
+        )
         raise TypeError(f"{algo} learns from delivered states only: wrap the env as {what}")

@@ -159,14 +159,16 @@ class DelayedTransitionBuilder:
         self.t = t = t + 1
         self.inputs[t] = np.array(actor_input)
         self._end, self._terminated = bool(terminated or truncated), bool(terminated)
-        arrived = list(zip(info["arrived_indices"], info["arrived_observations"]))
+        arrived = list(zip(info["arrived_indices"], info["arrived_observations"], strict=True))
         if self._end:  # the pending states are delivered at the end and give their own transitions
-            arrived += list(zip(info.get("pending_indices", ()), info.get("pending_observations", ())))
+            arrived += list(zip(info.get("pending_indices", ()), info.get("pending_observations", ()), strict=True))
         for k, s in arrived:
             self._deliver(int(k), s)
         if self._end and self._n_delivered != t + 1:
             missing = sorted(set(range(self._oldest_undelivered, t + 1)) - self._delivered)[:5]
-            raise RuntimeError(f"episode ended at T={t} but states {missing}... were never delivered: pass the end step's info")
+            raise RuntimeError(
+                f"episode ended at T={t} but states {missing}... were never delivered: pass the end step's info"
+            )
         if self.actor_input != "forecast":
             return []
 
@@ -193,8 +195,10 @@ class DelayedTransitionBuilder:
     def complete(self, forecasts: Sequence[np.ndarray] = ()) -> list[Transition]:
         """Take forecast n of each request of the last :meth:`record` (in order); return the finished transitions."""
         if len(forecasts) != len(self._requests):
-            raise ValueError(f"expected {len(self._requests)} forecasts for the requested windows, got {len(forecasts)}")
-        for o, u in zip(self._requests, forecasts):
+            raise ValueError(
+                f"expected {len(self._requests)} forecasts for the requested windows, got {len(forecasts)}"
+            )
+        for o, u in zip(self._requests, forecasts, strict=True):
             o.u = np.array(u)
         self._requests = []
         t, done_now, still_open = self.t, [], []

@@ -24,6 +24,7 @@ def dataset_name(env_id: str, kind: str) -> str:
     """The id ``sb3-dfbt collect`` gives a dataset: ``sb3-dfbt/<task>-<kind>-v0``."""
     return f"sb3-dfbt/{env_id.split('-')[0].lower()}-{kind}-v0"
 
+
 __all__ = [
     "Episode",
     "EpisodeRecorder",

@@ -45,7 +45,9 @@ class EpisodeRecorder(gym.Wrapper):
         return obs, reward, terminated, truncated, info
 
     def _finish(self, terminated: bool, truncated: bool) -> None:
-        self.episodes.append(Episode(np.stack(self._obs), np.stack(self._actions), np.array(self._rewards), terminated, truncated))
+        self.episodes.append(
+            Episode(np.stack(self._obs), np.stack(self._actions), np.array(self._rewards), terminated, truncated)
+        )
         self._obs = []
 
     def _close_partial(self) -> None:
@@ -101,7 +103,9 @@ def train_sac_and_record(env_id: str, steps: int, seed: int = 0, progress: bool 
     return env.finish(), model
 
 
-def collect_policy(env_id: str, model, steps: int, seed: int = 0, deterministic: bool = False, progress: bool = True) -> list[Episode]:
+def collect_policy(
+    env_id: str, model, steps: int, seed: int = 0, deterministic: bool = False, progress: bool = True
+) -> list[Episode]:
     """Rollouts of a trained SB3 policy (D4RL "medium"/"expert" style; stochastic by default for coverage)."""
     return _policy_rollouts(env_id, model, steps, seed, deterministic, progress)[0]
 
@@ -137,7 +141,9 @@ def collect_mixed(
     """Random + SAC replay + trained-policy rollouts, the local stand-in for D4RL's mixtures."""
     random = collect_random(env_id, random_steps, seed, progress) if random_steps else []
     replay, model = train_sac_and_record(env_id, sac_steps, seed + 1, progress, **sac_kwargs)
-    policy, complete = _policy_rollouts(env_id, model, policy_steps, seed + 2, False, progress) if policy_steps else ([], 0)
+    policy, complete = (
+        _policy_rollouts(env_id, model, policy_steps, seed + 2, False, progress) if policy_steps else ([], 0)
+    )
     returns = [float(ep.rewards.sum()) for ep in policy[:complete]]
     info = dict(
         env_id=env_id,

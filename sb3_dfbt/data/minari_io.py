@@ -163,7 +163,9 @@ def check_dataset_absent(dataset_id: str, root: str | os.PathLike | None, overwr
     """Raise ``FileExistsError`` (before any work) when ``dataset_id`` exists and ``overwrite`` is not set."""
     dest = datasets_root(root) / check_dataset_id(dataset_id)
     if dest.exists() and not overwrite:
-        raise FileExistsError(f"dataset {dataset_id!r} already exists at {dest}; pass overwrite=True (--overwrite) to replace it")
+        raise FileExistsError(
+            f"dataset {dataset_id!r} already exists at {dest}; pass overwrite=True (--overwrite) to replace it"
+        )
 
 
 def _data_path(dataset: str | os.PathLike, root: str | os.PathLike | None) -> Path:

@@ -81,11 +81,17 @@ class DFBTSAC(DelayFreeCriticSAC):
         **kwargs: Any,
     ):
         if actor_input not in ACTOR_INPUTS:
-            raise ValueError(f"actor_input={actor_input!r}: use 'forecast' (the paper) or 'acted' (what the agent acted on)")
+            raise ValueError(
+                f"actor_input={actor_input!r}: use 'forecast' (the paper) or 'acted' (what the agent acted on)"
+            )
         self.actor_input = actor_input
         self.belief_finetune = belief_finetune
         self.finetune_every, self.finetune_updates = finetune_every, finetune_updates
-        self.finetune_lr, self.finetune_batch_size, self.finetune_episodes = finetune_lr, finetune_batch_size, finetune_episodes
+        self.finetune_lr, self.finetune_batch_size, self.finetune_episodes = (
+            finetune_lr,
+            finetune_batch_size,
+            finetune_episodes,
+        )
         self._finetuner: BeliefFinetuner | None = None
         self.belief_checkpoint: str | None = None
         #: The belief's class and shape (plain data, saved with the agent) so it can be rebuilt on load.
@@ -114,7 +120,9 @@ class DFBTSAC(DelayFreeCriticSAC):
     def _in_process_beliefs(self) -> list[BeliefModel]:
         """The beliefs the envs act with, as objects of this process (fine-tuning trains them in place)."""
         if not self._beliefs_in_process():
-            raise ValueError("belief_finetune=True trains the env's belief in place: use a DummyVecEnv (not SubprocVecEnv)")
+            raise ValueError(
+                "belief_finetune=True trains the env's belief in place: use a DummyVecEnv (not SubprocVecEnv)"
+            )
         return self._env_beliefs()
 
     def _adopt_env_belief(self) -> None:
@@ -124,7 +132,8 @@ class DFBTSAC(DelayFreeCriticSAC):
         if self.belief_spec is not None and spec is not None and spec != self.belief_spec:
             raise ValueError(
                 f"this agent was trained with the belief {self.belief_spec}, but the env's belief is {spec}: "
-                "build the env with the agent's belief (`BeliefObservation(..., model.belief)`) or the checkpoint it came from"
+                "build the env with the agent's belief (`BeliefObservation(..., model.belief)`) or the "
+                "checkpoint it came from"
             )
         own = self.belief
         if own is not None and own is not env_belief:
@@ -149,7 +158,10 @@ class DFBTSAC(DelayFreeCriticSAC):
         if self.env is not None:
             check_delayed_env(self.env, type(self).__name__, need_forecast=True)
             if not self.env.has_attr("belief") and self._vec_belief() is None:
-                raise TypeError("DFBTSAC acts on forecasts: wrap the env as BeliefObservation(DelayedObservation(env, delay), belief)")
+                raise TypeError(
+                    "DFBTSAC acts on forecasts: wrap the env as BeliefObservation(DelayedObservation(env, "
+                    "delay), belief)"
+                )
             vec = self._vec_belief()
             #: The belief checkpoint the agent was trained with (saved with the model; None if not from a file).
             if self.belief_checkpoint is None:
@@ -193,7 +205,9 @@ class DFBTSAC(DelayFreeCriticSAC):
         if self.belief_finetune:
             beliefs = self._in_process_beliefs()
             if self._finetuner is None or self._finetuner.belief is not beliefs[0]:
-                self._finetuner = BeliefFinetuner(beliefs[0], self.finetune_lr, self.finetune_batch_size, self.finetune_episodes, self.seed)
+                self._finetuner = BeliefFinetuner(
+                    beliefs[0], self.finetune_lr, self.finetune_batch_size, self.finetune_episodes, self.seed
+                )
                 self._last_finetune = self.num_timesteps
             self._assemblers = [EpisodeAssembler(self._critic_state(self._last_obs, i)) for i in range(self.n_envs)]
         return result
@@ -204,7 +218,9 @@ class DFBTSAC(DelayFreeCriticSAC):
             for i, info in enumerate(infos):
                 final = bool(dones[i])
                 truncated = bool(info.get("TimeLimit.truncated", False))
-                episode = self._assemblers[i].step(env_actions[i], float(reward[i]), info, final, final and not truncated)
+                episode = self._assemblers[i].step(
+                    env_actions[i], float(reward[i]), info, final, final and not truncated
+                )
                 if episode is not None:
                     self._finetuner.add(episode)
                     self._assemblers[i] = EpisodeAssembler(self._critic_state(new_obs, i))
@@ -241,7 +257,13 @@ def _belief_spec(belief: BeliefModel) -> dict[str, Any] | None:
     name = type(belief).__name__
     if belief_classes().get(name) is not type(belief):
         return None
-    spec = {"model": name, "obs_dim": belief.obs_dim, "act_dim": belief.act_dim, "horizon": belief.horizon, "config": dict(belief.config)}
+    spec = {
+        "model": name,
+        "obs_dim": belief.obs_dim,
+        "act_dim": belief.act_dim,
+        "horizon": belief.horizon,
+        "config": dict(belief.config),
+    }
     return json.loads(json.dumps(spec))  # as it comes back from the saved agent
 
 

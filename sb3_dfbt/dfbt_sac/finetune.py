@@ -24,18 +24,22 @@ class EpisodeAssembler:
         self.actions: list[np.ndarray] = []
         self.rewards: list[float] = []
 
-    def step(self, env_action: np.ndarray, reward: float, info: dict[str, Any], end: bool, terminated: bool) -> Episode | None:
+    def step(
+        self, env_action: np.ndarray, reward: float, info: dict[str, Any], end: bool, terminated: bool
+    ) -> Episode | None:
         self.actions.append(np.array(env_action, dtype=np.float32))
         self.rewards.append(float(reward))
-        for k, s in zip(info["arrived_indices"], info["arrived_observations"]):
+        for k, s in zip(info["arrived_indices"], info["arrived_observations"], strict=True):
             self.states[int(k)] = np.array(s)
         if not end:
             return None
-        for k, s in zip(info.get("pending_indices", ()), info.get("pending_observations", ())):
+        for k, s in zip(info.get("pending_indices", ()), info.get("pending_observations", ()), strict=True):
             self.states[int(k)] = np.array(s)
         T = len(self.actions)
         obs = np.stack([self.states[k] for k in range(T + 1)])
-        return Episode(obs, np.stack(self.actions), np.array(self.rewards), terminated=terminated, truncated=not terminated)
+        return Episode(
+            obs, np.stack(self.actions), np.array(self.rewards), terminated=terminated, truncated=not terminated
+        )
 
 
 class BeliefFinetuner:

@@ -37,7 +37,11 @@ def evaluate_returns(
     """
     if isinstance(episodes, bool) or not isinstance(episodes, int) or episodes < 1:
         raise ValueError(f"episodes={episodes!r} must be an int >= 1: a mean over no episodes is not a result")
-    act = policy if callable(policy) and not hasattr(policy, "predict") else (lambda o: policy.predict(o, deterministic=deterministic)[0])
+    act = (
+        policy
+        if callable(policy) and not hasattr(policy, "predict")
+        else (lambda o: policy.predict(o, deterministic=deterministic)[0])
+    )
     returns = []
     for ep in range(episodes):
         obs, _ = env.reset(seed=seed + ep)
@@ -64,7 +68,9 @@ def normalized_return(value: float, random: float, sac: float) -> float:
     return (value - random) / (sac - random)
 
 
-def save_references(path: str | os.PathLike, env_id: str, random: list[float], sac: list[float], how: dict[str, Any]) -> None:
+def save_references(
+    path: str | os.PathLike, env_id: str, random: list[float], sac: list[float], how: dict[str, Any]
+) -> None:
     """Add (or replace) one env's references in a JSON file, atomically."""
     path = Path(path)
     data = json.loads(path.read_text()) if path.is_file() else {}
@@ -73,7 +79,7 @@ def save_references(path: str | os.PathLike, env_id: str, random: list[float], s
         "sac_return": float(np.mean(sac)),
         "random_returns": [float(r) for r in random],
         "sac_returns": [float(r) for r in sac],
-        "measured": {**how, "date": dt.datetime.now(dt.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")},
+        "measured": {**how, "date": dt.datetime.now(dt.UTC).strftime("%Y-%m-%d %H:%M UTC")},
     }
     path.parent.mkdir(parents=True, exist_ok=True)
     write_text_atomic(path, json.dumps(data, indent=2) + "\n")
@@ -82,7 +88,9 @@ def save_references(path: str | os.PathLike, env_id: str, random: list[float], s
 def load_references(path: str | os.PathLike, env_id: str) -> dict[str, Any]:
     path = Path(path)
     if not path.is_file():
-        raise FileNotFoundError(f"no reference file at {path}; run benchmarks/delayed_control.py to measure R_sac and R_random")
+        raise FileNotFoundError(
+            f"no reference file at {path}; run benchmarks/delayed_control.py to measure R_sac and R_random"
+        )
     data = json.loads(path.read_text())
     if env_id not in data:
         raise KeyError(f"{path} has no references for {env_id} (it has {sorted(data)})")

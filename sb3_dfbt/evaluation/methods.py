@@ -76,8 +76,15 @@ DFBT_SAC_KWARGS: dict[str, dict[str, Any]] = {
 }
 
 
-def method_env(env_id: str, method: str, delay, beliefs: Mapping[str, Any] | None = None, arrival: str = "ordered",
-               device: str = "cpu", horizon: int | None = None) -> gym.Env:
+def method_env(
+    env_id: str,
+    method: str,
+    delay,
+    beliefs: Mapping[str, Any] | None = None,
+    arrival: str = "ordered",
+    device: str = "cpu",
+    horizon: int | None = None,
+) -> gym.Env:
     """The env ``method`` learns and is scored in; ``beliefs`` maps the kinds of ``NEEDS_BELIEF``
     (``"dfbt"``, ``"recursive"``, ``"rnn"``, ``"ar"``) to checkpoints (run on ``device``).
     ``horizon`` is the delay window's length (default: the largest delay; see ``DelayedObservation``)."""
@@ -95,7 +102,9 @@ def method_env(env_id: str, method: str, delay, beliefs: Mapping[str, Any] | Non
     kind = NEEDS_BELIEF[method]
     if not beliefs or kind not in beliefs:
         raise ValueError(f"{method} acts on a belief: pass beliefs={{{kind!r}: <checkpoint>}}")
-    return BeliefObservation(DelayedObservation(base, delay, arrival=arrival, horizon=horizon), beliefs[kind], device=device)
+    return BeliefObservation(
+        DelayedObservation(base, delay, arrival=arrival, horizon=horizon), beliefs[kind], device=device
+    )
 
 
 def method_model(method: str, env: gym.Env, seed: int, **sac_kwargs: Any):
@@ -191,7 +200,11 @@ def train_and_evaluate(
     if segment is not None and (not isinstance(segment, int) or segment < 1):
         raise ValueError(f"segment={segment!r} must be an int >= 1 (env steps between saved segments)")
     folder = None if resume_dir is None else Path(resume_dir)
-    state = json.loads((folder / "state.json").read_text()) if folder is not None and (folder / "state.json").is_file() else None
+    state = (
+        json.loads((folder / "state.json").read_text())
+        if folder is not None and (folder / "state.json").is_file()
+        else None
+    )
     env = method_env(env_id, method, delay, beliefs, arrival)
     if state is None:
         model = method_model(method, env, seed, **dict(sac_kwargs or {}))
@@ -215,7 +228,12 @@ def train_and_evaluate(
                 on_steps(report_every)
             if self.num_timesteps % eval_every == 0 and self.num_timesteps < steps:
                 seconds[0] += time.perf_counter() - self.start
-                curve.append((self.num_timesteps, float(np.mean(evaluate_returns(model, eval_env, curve_episodes, EVAL_SEED_OFFSET + 500)))))
+                curve.append(
+                    (
+                        self.num_timesteps,
+                        float(np.mean(evaluate_returns(model, eval_env, curve_episodes, EVAL_SEED_OFFSET + 500))),
+                    )
+                )
                 self.start = time.perf_counter()
             return True
 
@@ -233,8 +251,18 @@ def train_and_evaluate(
             model.save(folder / f".agent-{done}.zip")
             os.replace(folder / f".agent-{done}.zip", folder / f"agent-{done}.zip")
             _save_buffer(model, folder / f"buffer-{done}.pkl")
-            write_text_atomic(folder / "state.json", json.dumps(dict(
-                steps_done=done, agent=f"agent-{done}.zip", buffer=f"buffer-{done}.pkl", curve=curve, seconds=seconds[0])))
+            write_text_atomic(
+                folder / "state.json",
+                json.dumps(
+                    dict(
+                        steps_done=done,
+                        agent=f"agent-{done}.zip",
+                        buffer=f"buffer-{done}.pkl",
+                        curve=curve,
+                        seconds=seconds[0],
+                    )
+                ),
+            )
             for old in folder.glob("*-*.*"):  # earlier segments, now superseded
                 if old.name not in (f"agent-{done}.zip", f"buffer-{done}.pkl"):
                     old.unlink(missing_ok=True)
@@ -248,5 +276,15 @@ def train_and_evaluate(
         import shutil
 
         shutil.rmtree(folder, ignore_errors=True)  # finished: the segments are not needed any more
-    return dict(env_id=env_id, method=method, seed=seed, steps=steps, arrival=arrival, returns=returns, curve=curve,
-                seconds_per_step=seconds[0] / steps, transitions_per_step=per_step, resumed_from=state["steps_done"] if state else None)
+    return dict(
+        env_id=env_id,
+        method=method,
+        seed=seed,
+        steps=steps,
+        arrival=arrival,
+        returns=returns,
+        curve=curve,
+        seconds_per_step=seconds[0] / steps,
+        transitions_per_step=per_step,
+        resumed_from=state["steps_done"] if state else None,
+    )

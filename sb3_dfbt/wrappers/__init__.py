@@ -15,4 +15,10 @@ def __getattr__(name: str):
     raise AttributeError(f"module 'sb3_dfbt.wrappers' has no attribute {name!r}")
 
 
-__all__ = ["BeliefObservation", "DelayedObservation", "VecBeliefObservation", "flatten_delayed_observation", "parse_delay"]
+__all__ = [
+    "BeliefObservation",
+    "DelayedObservation",
+    "VecBeliefObservation",
+    "flatten_delayed_observation",
+    "parse_delay",
+]

@@ -35,7 +35,9 @@ def pretrain_commands(env_id: str, horizon: int, out: str | os.PathLike) -> str:
     )
 
 
-def resolve_belief(belief: Any, obs_dim: int, act_dim: int, horizon: int, device: str = "auto", env_id: str | None = None):
+def resolve_belief(
+    belief: Any, obs_dim: int, act_dim: int, horizon: int, device: str = "auto", env_id: str | None = None
+):
     """The belief model for an env, from a model or a checkpoint path, checked to fit it.
 
     Returns ``(model in eval mode on its device, device, checkpoint path or None)``. A missing
@@ -84,8 +86,15 @@ def forecast_batch(belief, x: dict[str, np.ndarray], device) -> tuple[np.ndarray
     L = int(delays.max(initial=0))
     if L > 0:
         with torch.inference_mode():
-            t = {k: torch.as_tensor(np.asarray(x[k]), dtype=torch.float32, device=device) for k in ("observation", "actions", "rewards", "mask")}
-            out = belief.forecast(t["observation"], t["actions"][:, :L], t["rewards"][:, :L], t["mask"][:, :L]).cpu().numpy()
+            t = {
+                k: torch.as_tensor(np.asarray(x[k]), dtype=torch.float32, device=device)
+                for k in ("observation", "actions", "rewards", "mask")
+            }
+            out = (
+                belief.forecast(t["observation"], t["actions"][:, :L], t["rewards"][:, :L], t["mask"][:, :L])
+                .cpu()
+                .numpy()
+            )
         for i, d in enumerate(delays):
             if d > 0:
                 forecasts[i] = out[i, :d]
@@ -159,4 +168,3 @@ class BeliefObservation(gym.Wrapper, gym.utils.RecordConstructorArgs):
     def step(self, action):
         x, reward, terminated, truncated, info = self.env.step(action)
         return self._belief_state(x, info), reward, terminated, truncated, info
-

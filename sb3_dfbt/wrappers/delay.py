@@ -33,7 +33,10 @@ def parse_delay(delay: int | tuple[int, int] | list[int]) -> tuple[int, int]:
 
     Raises ``TypeError``/``ValueError`` with the accepted forms when ``delay`` is not one.
     """
-    usage = f"use an int in 1..{MAX_DELAY} (constant delay) or a pair (low, high) with 0 <= low <= high, 1 <= high <= {MAX_DELAY}"
+    usage = (
+        f"use an int in 1..{MAX_DELAY} (constant delay) or a pair (low, high) with 0 <= low <= high, 1 <= "
+        f"high <= {MAX_DELAY}"
+    )
     if _is_int(delay):
         if not 1 <= delay <= MAX_DELAY:
             raise ValueError(f"delay={delay!r} is not a delay this wrapper can hold: {usage}.")
@@ -132,7 +135,8 @@ class DelayedObservation(gym.Wrapper, gym.utils.RecordConstructorArgs):
         self.delay_low, self.delay_high = parse_delay(delay)
         if horizon is not None and (not _is_int(horizon) or not self.delay_high <= horizon <= MAX_DELAY):
             raise ValueError(
-                f"horizon={horizon!r}: the window must hold the largest delay, so give an int in {self.delay_high}..{MAX_DELAY} (or None)"
+                f"horizon={horizon!r}: the window must hold the largest delay, so give an int in "
+                f"{self.delay_high}..{MAX_DELAY} (or None)"
             )
         if arrival not in ("ordered", "independent"):
             raise ValueError(f"arrival={arrival!r}: use 'ordered' (network-like) or 'independent' (redrawn each step).")
@@ -162,7 +166,9 @@ class DelayedObservation(gym.Wrapper, gym.utils.RecordConstructorArgs):
                 "delay": spaces.Box(0.0, float(H), (1,), np.float32),
             }
         )
-        self.observation_space = flat_observation_space(self.dict_observation_space) if self.flatten else self.dict_observation_space
+        self.observation_space = (
+            flat_observation_space(self.dict_observation_space) if self.flatten else self.dict_observation_space
+        )
 
         self._rng: np.random.Generator | None = None
         self._draws = np.empty(0, dtype=np.int64)
@@ -192,7 +198,9 @@ class DelayedObservation(gym.Wrapper, gym.utils.RecordConstructorArgs):
         space: spaces.Box = self.env.action_space
         flat = np.asarray(action, dtype=np.float32).reshape(-1)
         if flat.size != self.act_dim:
-            raise ValueError(f"action of shape {np.shape(action)} does not fit the action space {space} (shape {space.shape})")
+            raise ValueError(
+                f"action of shape {np.shape(action)} does not fit the action space {space} (shape {space.shape})"
+            )
         if not np.isfinite(flat).all():
             raise ValueError(f"action {flat.tolist()} at step {self._t + 1} is not finite; the policy produced NaN/inf")
         return np.clip(flat, space.low.reshape(-1), space.high.reshape(-1)).reshape(space.shape).astype(space.dtype)

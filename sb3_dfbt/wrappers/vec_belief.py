@@ -27,7 +27,9 @@ class VecBeliefObservation(VecEnvWrapper):
             raise TypeError("VecBeliefObservation needs Dict DelayedObservation envs (flatten=False)")
         base_space = dict_space["observation"]
         act_dim, horizon = int(venv.get_attr("act_dim")[0]), int(max(venv.get_attr("horizon")))
-        self.belief, self.device, self.belief_path = resolve_belief(belief, base_space.shape[0], act_dim, horizon, device)
+        self.belief, self.device, self.belief_path = resolve_belief(
+            belief, base_space.shape[0], act_dim, horizon, device
+        )
         super().__init__(venv, observation_space=base_space)
 
     def _forecast(self, x: dict[str, np.ndarray]) -> tuple[np.ndarray, list[np.ndarray]]:

@@ -36,8 +36,14 @@ def delayed_env_id(base_id: str, delay: int | tuple[int, int]) -> str:
     return f"{name}-{tag}-v{version}"
 
 
-def make_delayed_env(base_id: str, delay: int | tuple[int, int] | list[int], arrival: str = "ordered", flatten: bool = False,
-                     privileged_info: bool = False, **base_kwargs: Any) -> gym.Env:
+def make_delayed_env(
+    base_id: str,
+    delay: int | tuple[int, int] | list[int],
+    arrival: str = "ordered",
+    flatten: bool = False,
+    privileged_info: bool = False,
+    **base_kwargs: Any,
+) -> gym.Env:
     """The env behind a delayed id: the base task (with its time limit) inside ``DelayedObservation``.
 
     ``flatten=True`` gives the flat augmented state of A-SAC; other keyword arguments go to the base env.
@@ -46,8 +52,9 @@ def make_delayed_env(base_id: str, delay: int | tuple[int, int] | list[int], arr
 
     if isinstance(delay, list):
         delay = tuple(delay)
-    return DelayedObservation(gym.make(base_id, **base_kwargs), delay, arrival=arrival, flatten=flatten,
-                              privileged_info=privileged_info)
+    return DelayedObservation(
+        gym.make(base_id, **base_kwargs), delay, arrival=arrival, flatten=flatten, privileged_info=privileged_info
+    )
 
 
 def register_delayed_envs() -> list[str]:
@@ -58,7 +65,9 @@ def register_delayed_envs() -> list[str]:
             env_id = delayed_env_id(base_id, delay)
             if env_id not in gym.registry:
                 # A string entry point keeps the spec serialisable (spec.to_json()), like any Gymnasium id.
-                gym.register(env_id, entry_point=f"{__name__}:make_delayed_env", kwargs={"base_id": base_id, "delay": delay})
+                gym.register(
+                    env_id, entry_point=f"{__name__}:make_delayed_env", kwargs={"base_id": base_id, "delay": delay}
+                )
             ids.append(env_id)
     return ids
 
@@ -83,4 +92,8 @@ def base_env_id(env: gym.Env) -> str | None:
     spec = env.unwrapped.spec
     if spec is None:
         return None
-    return spec.kwargs.get("base_id", spec.id) if spec.entry_point in (make_delayed_env, f"{__name__}:make_delayed_env") else spec.id
+    return (
+        spec.kwargs.get("base_id", spec.id)
+        if spec.entry_point in (make_delayed_env, f"{__name__}:make_delayed_env")
+        else spec.id
+    )
