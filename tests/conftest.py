@@ -1,8 +1,7 @@
 import os
-import sys
 
-# Tests import the counter env as a plain module; keep one thread per worker on a 2-core machine.
-sys.path.insert(0, os.path.dirname(__file__))
+# One torch thread per worker on a 2-core machine. (Shared helpers are in helpers.py: pytest puts
+# this folder on sys.path, as it has no __init__.py.)
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 

@@ -6,7 +6,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch as th
-from counter_env import CounterEnv, reward_for
+from helpers import CounterEnv, reward_for
 from stable_baselines3.common.env_util import make_vec_env
 
 from sb3_dfbt import ADRL, DelayedObservation

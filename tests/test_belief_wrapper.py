@@ -6,19 +6,10 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch
-from counter_env import CounterEnv, action_for
+from helpers import CounterEnv, CountingBelief, action_for
 
 from sb3_dfbt import BeliefObservation, DelayedObservation
 from sb3_dfbt.belief import DFBT
-from sb3_dfbt.belief.base import BeliefModel
-
-
-class CountingBelief(BeliefModel):
-    """Knows the counter env exactly: forecast i of a window starting at s_k is k + i + 1."""
-
-    def _forecast_normalized(self, s, a, r, mask):
-        steps = torch.arange(1, a.shape[1] + 1, dtype=s.dtype)
-        return s[:, None, :] + steps[None, :, None]
 
 
 @pytest.mark.parametrize("delay, arrival", [(3, "ordered"), ((0, 6), "ordered"), ((1, 6), "independent")])

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from counter_env import CounterEnv, action_for
+from helpers import CounterEnv, action_for
 
 from sb3_dfbt import DelayedObservation
 from sb3_dfbt.data import (

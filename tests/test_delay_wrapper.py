@@ -5,8 +5,8 @@ from __future__ import annotations
 import gymnasium as gym
 import numpy as np
 import pytest
-from counter_env import CounterEnv, action_for, reward_for
 from gymnasium.wrappers import TimeLimit
+from helpers import CounterEnv, action_for, reward_for
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -246,7 +246,7 @@ def test_invariants_hold_for_any_delay_range(low, width, arrival, length, seed):
 
 def test_a_longer_window_keeps_the_shape_under_shorter_delays():
     """horizon=H: the observation of Δ8 in a 32-row window, so an agent trained at U(1,32) can be scored at Δ8."""
-    from counter_env import action_for
+    from helpers import action_for
 
     env = DelayedObservation(CounterEnv(length=40), 8, horizon=32)
     obs, _ = env.reset(seed=0)

@@ -15,10 +15,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from helpers import random_episodes as episodes
 
 from sb3_dfbt.belief import DFBT, RecurrentBelief, RecursiveMLP, load_belief, train_belief
 from sb3_dfbt.belief.checkpoint import read_checkpoint
-from sb3_dfbt.data import Episode, NormStats, WindowDataset, check_dataset_id, load_episodes, write_minari_dataset
+from sb3_dfbt.data import NormStats, WindowDataset, check_dataset_id, load_episodes, write_minari_dataset
 from sb3_dfbt.io import write_text_atomic
 
 KILL = """
@@ -41,14 +42,6 @@ def run_killed(code: str, kill_at: int | str, cwd: Path) -> int:
     ) + textwrap.dedent(code)
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(Path(__file__).parent), *sys.path])}
     return subprocess.run([sys.executable, "-c", script], cwd=cwd, env=env, capture_output=True, text=True).returncode
-
-
-def episodes(n=6, length=30, seed=0, obs_dim=3, act_dim=1):
-    rng = np.random.default_rng(seed)
-    return [
-        Episode(rng.normal(size=(length + 1, obs_dim)), rng.uniform(-1, 1, (length, act_dim)), rng.normal(size=length))
-        for _ in range(n)
-    ]
 
 
 def leftovers(folder: Path) -> list[str]:
@@ -197,7 +190,7 @@ def test_non_finite_data_is_refused_at_write_and_at_read(tmp_path, field, step):
 
 WRITE = """
 import numpy as np
-from test_faults_files import episodes
+from helpers import random_episodes as episodes
 from sb3_dfbt.data import write_minari_dataset
 write_minari_dataset("tt/data-v0", episodes(seed=1), "Pendulum-v1", root="root", overwrite=True)
 """
@@ -224,7 +217,7 @@ def test_a_killed_overwrite_never_loses_the_dataset(tmp_path, kill_at):
 # -- checkpoints and pretraining ----------------------------------------------------------------------
 PRETRAIN = """
 import torch
-from test_faults_files import episodes
+from helpers import random_episodes as episodes
 from sb3_dfbt.belief import DFBT, train_belief
 from sb3_dfbt.data import NormStats, WindowDataset
 eps = episodes(seed=3)

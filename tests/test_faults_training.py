@@ -9,9 +9,8 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch as th
-from counter_env import CounterEnv, reward_for
+from helpers import CounterEnv, belief_env, check_rows, counter_env_with_belief, reward_for
 from stable_baselines3.common.callbacks import BaseCallback
-from test_run import _check_rows, _counter_env, belief_env
 
 from sb3_dfbt import BPQL, DFBTSAC, DelayedObservation
 
@@ -30,11 +29,13 @@ class _Interrupt(BaseCallback):
 # -- item 1: every stop, then a resumed learn(), keeps every row exact --------------------------------------
 def test_keyboard_interrupt_in_a_callback_then_resume_keeps_every_row_exact():
     gamma, N = 0.9, 8
-    model = DFBTSAC("MlpPolicy", _counter_env((1, 8)), n_steps=N, gamma=gamma, learning_starts=10_000, seed=0)
+    model = DFBTSAC(
+        "MlpPolicy", counter_env_with_belief((1, 8)), n_steps=N, gamma=gamma, learning_starts=10_000, seed=0
+    )
     with pytest.raises(KeyboardInterrupt):
         model.learn(180, callback=_Interrupt(41))
     model.learn(180 - model.num_timesteps, reset_num_timesteps=False)
-    k = _check_rows(model.replay_buffer, gamma, N, 60, 8)
+    k = check_rows(model.replay_buffer, gamma, N, 60, 8)
     assert sorted(k) == sorted(list(range(60)) * 3) and model.n_transitions == 180
 
 
@@ -42,7 +43,7 @@ def test_keyboard_interrupt_during_a_gradient_step_then_resume_keeps_every_row_e
     gamma, N = 0.9, 8
     model = DFBTSAC(
         "MlpPolicy",
-        _counter_env((1, 8), "independent"),
+        counter_env_with_belief((1, 8), "independent"),
         n_steps=N,
         gamma=gamma,
         learning_starts=20,
@@ -62,7 +63,7 @@ def test_keyboard_interrupt_during_a_gradient_step_then_resume_keeps_every_row_e
         model.learn(180)
     assert model.num_timesteps == 50  # interrupted after the step was collected and stored
     model.learn(180 - model.num_timesteps, reset_num_timesteps=False)
-    k = _check_rows(model.replay_buffer, gamma, N, 60, 8)
+    k = check_rows(model.replay_buffer, gamma, N, 60, 8)
     assert sorted(k) == sorted(list(range(60)) * 3)
 
 
@@ -83,16 +84,18 @@ def test_bpql_resumes_exactly_after_a_stop():
 def test_save_load_resume_with_the_replay_buffer_keeps_every_row_exact(tmp_path):
     """The interrupted episode's open transitions are dropped; every stored row stays right; a new episode starts."""
     gamma, N = 0.9, 8
-    model = DFBTSAC("MlpPolicy", _counter_env((1, 8)), n_steps=N, gamma=gamma, learning_starts=10_000, seed=0)
+    model = DFBTSAC(
+        "MlpPolicy", counter_env_with_belief((1, 8)), n_steps=N, gamma=gamma, learning_starts=10_000, seed=0
+    )
     model.learn(100)  # one episode and 40 steps of the next
     model.save(tmp_path / "agent.zip")
     model.save_replay_buffer(tmp_path / "buffer")
     rows_before = model.replay_buffer.size()
-    loaded = DFBTSAC.load(tmp_path / "agent.zip", env=_counter_env((1, 8)))
+    loaded = DFBTSAC.load(tmp_path / "agent.zip", env=counter_env_with_belief((1, 8)))
     loaded.load_replay_buffer(tmp_path / "buffer")  # ".pkl" added, as SB3 does
     assert loaded.replay_buffer.size() == rows_before
     loaded.learn(120, reset_num_timesteps=False)  # two whole episodes from a fresh reset
-    k = _check_rows(loaded.replay_buffer, gamma, N, 60, 8)
+    k = check_rows(loaded.replay_buffer, gamma, N, 60, 8)
     counts = Counter(k.tolist())
     assert set(counts) == set(range(60))
     assert all(counts[j] in (3, 4) for j in range(40))  # 3 whole episodes, plus the interrupted one's finished rows

@@ -6,23 +6,14 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch as th
-from counter_env import CounterEnv, reward_for
+from helpers import BELIEF, CounterEnv, belief_env, check_rows, counter_env_with_belief, reward_for
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.logger import configure
-from test_belief_wrapper import CountingBelief
 
 from sb3_dfbt import DFBTSAC, BeliefObservation, DelayedObservation
 from sb3_dfbt.belief import DFBT
 from sb3_dfbt.common.delay_free import DelayFreeSamples
-
-BELIEF = dict(d_model=16, n_layers=1, n_heads=2)
-
-
-def belief_env(delay=4, arrival="ordered", horizon=8, env_id="Pendulum-v1"):
-    return BeliefObservation(
-        DelayedObservation(gym.make(env_id), delay, arrival=arrival), DFBT(3, 1, horizon, **BELIEF)
-    )
 
 
 @pytest.mark.parametrize("n_steps", [1, 8])
@@ -54,25 +45,6 @@ def test_sac_n_step_buffer_is_never_built():
     assert model.n_steps == 8
 
 
-def _counter_env(delay, arrival="ordered", length=60):
-    env = DelayedObservation(CounterEnv(length=length), delay, arrival=arrival)
-    return BeliefObservation(env, CountingBelief(1, 2, horizon=env.horizon))
-
-
-def _check_rows(buf, gamma, N, length, H):
-    """On the counter env s_k = k, so each row says which states it used; return the start indices."""
-    size = buf.size()
-    k = buf.observations[:size, 0].astype(int)
-    n = (buf.next_observations[:size, 0] - buf.observations[:size, 0]).astype(int)
-    assert np.all((n >= 1) & (n <= min(N, H)))
-    np.testing.assert_allclose(buf.discounts[:size, 0], gamma**n, rtol=1e-6)
-    expected = [sum(gamma**i * reward_for(kk + i) for i in range(nn)) for kk, nn in zip(k, n, strict=True)]
-    np.testing.assert_allclose(buf.rewards[:size, 0], expected, rtol=1e-5)
-    np.testing.assert_array_equal(buf.next_actor_inputs[:size, 0], k + n)  # forecast n of an exact belief / ŝ_{k+n}
-    np.testing.assert_array_equal(buf.dones[:size, 0] == 1, k + n == length)  # termination only at the end
-    return k
-
-
 @pytest.mark.parametrize("actor_input", ["forecast", "acted"])
 @pytest.mark.parametrize(
     "delay, arrival", [(6, "ordered"), ((1, 8), "ordered"), ((1, 8), "independent"), ((1, 32), "ordered")]
@@ -80,10 +52,10 @@ def _check_rows(buf, gamma, N, length, H):
 def test_buffer_rows_match_the_multi_step_equation(delay, arrival, actor_input):
     """Every index of every episode gives exactly one row, with the right s_j, rewards, γ^n, s_{j+n} and u_{j+n}."""
     gamma, N = 0.9, 8
-    env = _counter_env(delay, arrival)
+    env = counter_env_with_belief(delay, arrival)
     model = DFBTSAC("MlpPolicy", env, n_steps=N, actor_input=actor_input, gamma=gamma, learning_starts=10_000, seed=0)
     model.learn(total_timesteps=180)  # three 60-step episodes, no gradient step
-    k = _check_rows(model.replay_buffer, gamma, N, 60, env.delayed_env.horizon)
+    k = check_rows(model.replay_buffer, gamma, N, 60, env.delayed_env.horizon)
     assert sorted(k) == sorted(list(range(60)) * 3)
     assert model.n_transitions == 180 == model.num_timesteps  # one transition per env step
 
@@ -91,10 +63,10 @@ def test_buffer_rows_match_the_multi_step_equation(delay, arrival, actor_input):
 @pytest.mark.parametrize("actor_input", ["forecast", "acted"])
 def test_buffer_rows_through_an_auto_resetting_vec_env_with_two_envs(actor_input):
     gamma, N = 0.9, 8
-    venv = make_vec_env(lambda: _counter_env((1, 8), "independent", length=45), n_envs=2, seed=0)
+    venv = make_vec_env(lambda: counter_env_with_belief((1, 8), "independent", length=45), n_envs=2, seed=0)
     model = DFBTSAC("MlpPolicy", venv, n_steps=N, actor_input=actor_input, gamma=gamma, learning_starts=10_000, seed=0)
     model.learn(total_timesteps=180)  # 90 steps per env: two 45-step episodes each
-    k = _check_rows(model.replay_buffer, gamma, N, 45, 8)
+    k = check_rows(model.replay_buffer, gamma, N, 45, 8)
     assert sorted(k) == sorted(list(range(45)) * 4)
 
 
@@ -269,7 +241,7 @@ def test_online_belief_finetuning_trains_the_envs_belief(tmp_path):
 
 def test_extra_forecasts_are_one_batched_belief_call_per_step():
     """States delivered beside a fresher one, in every env, share one belief call per VecEnv step."""
-    venv = make_vec_env(lambda: _counter_env((1, 16), "ordered", length=60), n_envs=2, seed=0)
+    venv = make_vec_env(lambda: counter_env_with_belief((1, 16), "ordered", length=60), n_envs=2, seed=0)
     model = DFBTSAC("MlpPolicy", venv, n_steps=8, actor_input="forecast", learning_starts=10_000, seed=0)
     belief = venv.get_attr("belief")[0]
     calls, real_forecast = [], belief.forecast
@@ -314,7 +286,7 @@ def test_resuming_after_a_stop_keeps_every_row_exact(stop):
 
     gamma, N = 0.9, 8
     model = DFBTSAC(
-        "MlpPolicy", _counter_env((1, 8), "ordered"), n_steps=N, gamma=gamma, learning_starts=10_000, seed=0
+        "MlpPolicy", counter_env_with_belief((1, 8), "ordered"), n_steps=N, gamma=gamma, learning_starts=10_000, seed=0
     )
     callback = {
         "false": _StopAt(37),
@@ -329,5 +301,5 @@ def test_resuming_after_a_stop_keeps_every_row_exact(stop):
     assert stopped_at == (60 if stop == "max_episodes" else 37)
     model.learn(180 - stopped_at, reset_num_timesteps=False)
     assert model.num_timesteps == 180
-    k = _check_rows(model.replay_buffer, gamma, N, 60, 8)
+    k = check_rows(model.replay_buffer, gamma, N, 60, 8)
     assert sorted(k) == sorted(list(range(60)) * 3) and model.n_transitions == 180

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch as th
-from test_run import belief_env
+from helpers import belief_env
 
 from sb3_dfbt import DFBTSAC
 

@@ -5,11 +5,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
-from counter_env import CounterEnv, action_for, reward_for
 from gymnasium.wrappers import TimeLimit
+from helpers import CounterEnv, CountingBelief, action_for, reward_for
 from hypothesis import given, settings
 from hypothesis import strategies as st
-from test_belief_wrapper import CountingBelief
 
 from sb3_dfbt import BeliefObservation, DelayedObservation
 from sb3_dfbt.belief import DFBT
