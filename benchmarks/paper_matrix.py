@@ -46,7 +46,7 @@ its runs (one trial per run, its result JSON in the trial's user attributes), an
 is one worker: start any number, on any machines that reach the storage, one torch thread
 each. The grid gives trial k the k-th run, so no two workers start the same run. A worker
 that dies leaves its trial RUNNING; its heartbeat stops, and after the grace period the next
-worker marks it FAIL and queues it again (Optuna's ``RetryFailedTrialCallback``). A run that
+worker marks it FAIL and queues it again (Optuna's ``RetryHeartbeatStaleTrialCallback``). A run that
 raised is queued again when a worker starts. The tables are then built from the study.
 
 The tables show how many of the planned runs each cell has, the normalised return (by
@@ -291,7 +291,7 @@ def open_study(url: str, name: str, cells: list[str], heartbeat: float):
             url,
             heartbeat_interval=max(1, int(heartbeat)),
             grace_period=max(2, int(2 * heartbeat)),
-            failed_trial_callback=optuna.storages.RetryFailedTrialCallback(max_retry=3),
+            heartbeat_stale_trial_callback=optuna.storages.RetryHeartbeatStaleTrialCallback(max_retry=3),
         )
     sampler = optuna.samplers.GridSampler({"cell": cells}, seed=0)
     return optuna.create_study(
@@ -319,18 +319,18 @@ def study_worker(
 
     def objective(trial) -> float:
         cell = trial.suggest_categorical("cell", sorted(cells))
-        others = [
-            t for t in study.get_trials(deepcopy=False) if t.number != trial.number and t.params.get("cell") == cell
-        ]
-        if any(t.state in (state.COMPLETE, state.RUNNING) for t in others):
-            # The grid is used up and this is a repeat: leave it to the trial that has it, and stop.
-            study.stop()
+        others = [t for t in study.get_trials(deepcopy=False) if t.number != trial.number]
+        taken = {t.params.get("cell") for t in others if t.state in (state.COMPLETE, state.RUNNING)}
+        if cell in taken:
+            # A repeat (the grid handed out a cell twice: a retried trial, or the grid is used up): leave it
+            # to the trial that has it. Stop only when every cell is done or being done elsewhere.
+            if set(cells) <= taken:
+                study.stop()
             raise optuna.TrialPruned(f"{cell} is done or running in another trial")
         run = cells[cell]
         trial.set_user_attr("worker", worker)
-        if not run.result_path(
-            budget
-        ).is_file():  # a run saved before (another worker's disk, an earlier session) counts
+        # A run saved before (on this disk, by an earlier session or worker) counts as done.
+        if not run.result_path(budget).is_file():
             train_one(run, budget, beliefs_for(run, budget))
         result = json.loads(run.result_path(budget).read_text())
         trial.set_user_attr("result", result)

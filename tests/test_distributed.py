@@ -13,20 +13,10 @@ from pathlib import Path
 import optuna
 
 SCRIPT = Path(__file__).resolve().parents[1] / "benchmarks" / "paper_matrix.py"
-#: A tiny matrix: phase 1's belief-free runs (R_sac and A-SAC at three delays, three seeds), 200 steps each.
-TINY = [
-    "--phase",
-    "1",
-    "--methods",
-    "SAC (no delay)",
-    "A-SAC",
-    "--steps",
-    "200",
-    "--eval-every",
-    "200",
-    "--episodes",
-    "1",
-]
+#: A small matrix: phase 1's belief-free runs (R_sac, and A-SAC, BPQL and ADRL at three delays; three seeds: 30 runs),
+#: 200 steps each. Enough runs that a worker which starts late on a busy machine still finds work.
+METHODS = ["SAC (no delay)", "A-SAC", "BPQL", "ADRL"]
+TINY = ["--phase", "1", "--methods", *METHODS, "--steps", "200", "--eval-every", "200", "--episodes", "1"]
 
 
 def worker(tmp_path: Path, url: str, study: str) -> subprocess.Popen:
@@ -75,12 +65,13 @@ def test_workers_share_the_matrix_and_a_dead_workers_run_is_picked_up(tmp_path, 
     trials = study.get_trials(deepcopy=False)
     done = [t for t in trials if t.state == optuna.trial.TrialState.COMPLETE]
     cells = Counter(t.params["cell"] for t in done)
-    assert len(cells) == 12 and set(cells.values()) == {1}, cells  # every run exactly once
+    assert len(cells) == 30 and set(cells.values()) == {1}, cells  # every run exactly once
     per_worker = Counter(t.user_attrs["worker"] for t in done)
-    assert len(per_worker) >= 2 and all(n >= 1 for n in per_worker.values()), per_worker
+    logs = "\n".join(out[-300:] + err[-1500:] for out, err in outputs)
+    assert len(per_worker) >= 2 and all(n >= 1 for n in per_worker.values()), f"{per_worker}\n{logs}"
     assert any(t.state == optuna.trial.TrialState.FAIL for t in trials)  # the dead worker's trial, marked and retried
     assert all("returns" in t.user_attrs["result"] for t in done)
     print("runs per worker:", dict(per_worker))
     # The table is built from the study: complete, every cell 3/3.
     table = (tmp_path / "results" / "halfcheetah-v5.md").read_text()
-    assert "- runs: 12 of 12 planned" in table and table.count("| 3/3 |") == 4
+    assert "- runs: 30 of 30 planned" in table and table.count("| 3/3 |") == 10
