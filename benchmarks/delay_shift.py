@@ -34,7 +34,7 @@ sys.path.insert(0, str(HERE))
 from belief_accuracy import machine, slug  # noqa: E402
 from paper_matrix import AGENTS, PHASE1_METHODS, REFERENCE, RESULTS, Budget, belief_path, phase_runs, saved_results  # noqa: E402
 
-from sb3_dfbt.evaluation.methods import NEEDS_BELIEF  # noqa: E402
+from sb3_dfbt.evaluation.methods import NEEDS_BELIEF, method_class  # noqa: E402
 from sb3_dfbt.io import write_text_atomic  # noqa: E402
 
 #: (trained at, [(scored at, arrival)]): delays as paper_matrix writes them.
@@ -46,12 +46,11 @@ WINDOW = 32  # the trained window length of every agent above
 READS_THE_WINDOW = ("A-SAC", "BPQL", "ADRL")
 
 
-def agent_class(method: str):
-    from stable_baselines3 import SAC
-
-    from sb3_dfbt import ADRL, BPQL, DFBTSAC
-
-    return {"BPQL": BPQL, "ADRL": ADRL}.get(method, DFBTSAC if method.startswith("DFBT-SAC") else SAC)
+def fits(method: str, delay) -> bool:
+    """Whether an agent of ``method`` can be scored at ``delay``: one that reads the 32-row window itself cannot
+    see a longer delay."""
+    high = delay if isinstance(delay, int) else delay[1]
+    return high <= WINDOW or method not in READS_THE_WINDOW
 
 
 def shift_env(run, delay, arrival: str, budget: Budget):
@@ -59,8 +58,8 @@ def shift_env(run, delay, arrival: str, budget: Budget):
     from sb3_dfbt.evaluation.methods import method_env
 
     high = delay if isinstance(delay, int) else delay[1]
-    if high > WINDOW and run.method in READS_THE_WINDOW:
-        return None  # the agent reads a 32-row window: a 64-step delay does not fit in what it can see
+    if not fits(run.method, delay):
+        return None
     beliefs = {}
     if run.method in NEEDS_BELIEF:
         kind = NEEDS_BELIEF[run.method]
@@ -103,7 +102,9 @@ def main() -> None:
                     if env is None:
                         break
                     # Loaded without the env: a belief agent keeps the env's belief (h128 at U(1,64)), not its own.
-                    agent = agent_class(method).load(budget.agents / slug(r.env_id) / results[r]["agent"], device="cpu")
+                    agent = method_class(method).load(
+                        budget.agents / slug(r.env_id) / results[r]["agent"], device="cpu"
+                    )
                     ret = evaluate_returns(agent, env, args.episodes, EVAL_SEED_OFFSET)
                     scores.append(normalized_return(float(np.mean(ret)), r_random, r_sac))
                 rows.append(
@@ -114,7 +115,7 @@ def main() -> None:
                         runs=len(scores),
                         home=home,
                         scores=scores,
-                        fits=shift_env(mine[0], delay, arrival, budget) is not None if mine else True,
+                        fits=fits(method, delay),
                     )
                 )
     fmt = lambda xs: f"{np.mean(xs):.2f} ± {np.std(xs):.2f}" if xs else "–"  # noqa: E731

@@ -173,25 +173,38 @@ def beliefs_for(run: Run, budget: Budget) -> dict[str, str]:
     return {kind: str(belief_path(run.env_id, kind, 32 if run.horizon <= 32 else 128, budget))}
 
 
-def prepare_beliefs(
-    runs: list[Run], budget: Budget, data_root: Path, threads: int, train: bool = True
-) -> dict[Path, dict]:
-    """Pretrain (or reuse) and check every belief the runs need (``train=False``: only those that exist)."""
-    checks = {}
-    for env_id in dict.fromkeys(r.env_id for r in runs):
-        needed = sorted(
-            {(kind, Path(path)) for r in runs if r.env_id == env_id for kind, path in beliefs_for(r, budget).items()}
-        )
-        needed = [(kind, path) for kind, path in needed if train or path.is_file()]
-        if not needed:
-            continue
-        dataset_id = ensure_dataset(env_id, data_root, 0) if train else None
-        for kind, path in needed:
-            horizon = int(path.stem.split("-h")[1].split("-")[0])
-            if train:
-                pretrain(dataset_id, data_root, kind, horizon, PRETRAIN_UPDATES, threads, path, 0)
-            checks[path] = {**check_belief(str(path), horizon), "kind": kind}
-    return checks
+def needed_beliefs(runs: list[Run], budget: Budget) -> list[tuple[str, str, Path]]:
+    """(env id, kind, checkpoint) of every belief ``runs`` act on, each once."""
+    return sorted({(r.env_id, kind, Path(path)) for r in runs for kind, path in beliefs_for(r, budget).items()})
+
+
+def belief_horizon(path: Path) -> int:
+    return int(path.stem.split("-h")[1].split("-")[0])
+
+
+def pretrain_beliefs(runs: list[Run], budget: Budget, data_root: Path, threads: int) -> None:
+    """Pretrain every belief ``runs`` need that does not exist yet (on the task's mixed dataset)."""
+    for env_id, kind, path in needed_beliefs(runs, budget):
+        if not path.is_file():
+            pretrain(
+                ensure_dataset(env_id, data_root, 0),
+                data_root,
+                kind,
+                belief_horizon(path),
+                PRETRAIN_UPDATES,
+                threads,
+                path,
+                0,
+            )
+
+
+def check_beliefs(runs: list[Run], budget: Budget) -> dict[Path, dict]:
+    """Check every existing belief ``runs`` need against the no-change guess (stops if one loses); for the tables."""
+    return {
+        path: {**check_belief(str(path), belief_horizon(path)), "kind": kind}
+        for _, kind, path in needed_beliefs(runs, budget)
+        if path.is_file()
+    }
 
 
 def train_one(run: Run, budget: Budget, beliefs: dict[str, str]) -> str:
@@ -525,8 +538,9 @@ def main() -> None:
             print(f"  pending: {r.env_id} {r.setting} {r.method} seed {r.seed}")
         return
     train = not args.tables
-    checks = prepare_beliefs(pending if train else planned, budget, args.data_root, args.pretrain_threads, train=train)
-    checks.update(prepare_beliefs(planned, budget, args.data_root, args.pretrain_threads, train=False))
+    if train:
+        pretrain_beliefs(pending, budget, args.data_root, args.pretrain_threads)
+    checks = check_beliefs(planned, budget)  # once each, before any run uses it
     command = "python " + " ".join([os.path.relpath(__file__)] + sys.argv[1:])
     if args.storage:
         if train:

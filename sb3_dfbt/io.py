@@ -11,6 +11,8 @@ import os
 import re
 import shutil
 import tempfile
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 _KIND = re.compile(r"\.(tmp|running)(\.[^.]+)?$")
@@ -62,17 +64,29 @@ def replace_atomic(tmp: Path, path: Path) -> Path:
     return path
 
 
-def write_bytes_atomic(path: str | os.PathLike, data: bytes) -> Path:
+@contextmanager
+def atomic_write(path: str | os.PathLike) -> Iterator[Path]:
+    """Yield a temporary sibling of ``path`` to write; it replaces ``path`` in one rename when the block ends.
+
+    If the block raises, the temporary file is removed and ``path`` is left as it was; the
+    leftovers of a killed writer are removed by the next one (``remove_stale_temporaries``).
+    """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     remove_stale_temporaries(path)
     tmp = temp_path(path)
     try:
-        tmp.write_bytes(data)
-        return replace_atomic(tmp, path)
+        yield tmp
+        replace_atomic(tmp, path)
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise
+
+
+def write_bytes_atomic(path: str | os.PathLike, data: bytes) -> Path:
+    with atomic_write(path) as tmp:
+        tmp.write_bytes(data)
+    return Path(path)
 
 
 def write_text_atomic(path: str | os.PathLike, text: str) -> Path:
@@ -81,13 +95,6 @@ def write_text_atomic(path: str | os.PathLike, text: str) -> Path:
 
 def save_figure_atomic(fig, path: str | os.PathLike, dpi: int = 120) -> Path:
     """Save a matplotlib figure; the temporary name keeps the suffix so the format is right."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    remove_stale_temporaries(path)
-    tmp = temp_path(path)
-    try:
+    with atomic_write(path) as tmp:
         fig.savefig(tmp, dpi=dpi)
-        return replace_atomic(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
+    return Path(path)

@@ -14,7 +14,7 @@ from typing import Any
 import torch
 
 from sb3_dfbt.belief.base import BeliefModel, check_config, check_dims
-from sb3_dfbt.io import remove_stale_temporaries, replace_atomic, temp_path
+from sb3_dfbt.io import atomic_write
 
 FORMAT = "sb3-dfbt-belief"
 FORMAT_VERSION = 1
@@ -41,7 +41,6 @@ def save_belief(model: BeliefModel, path: str | os.PathLike, metadata: dict[str,
     path = Path(path)
     state = {k: v.detach().cpu().clone() for k, v in model.state_dict().items()}
     _check_finite(state, f"{name} (not saved to {path})")
-    path.parent.mkdir(parents=True, exist_ok=True)
     payload = {
         "format": FORMAT,
         "format_version": FORMAT_VERSION,
@@ -54,15 +53,8 @@ def save_belief(model: BeliefModel, path: str | os.PathLike, metadata: dict[str,
         "versions": _versions(),
         "metadata": dict(metadata or {}),
     }
-    remove_stale_temporaries(path)
-    tmp = temp_path(path)
-    try:
-        with open(tmp, "wb") as f:
-            torch.save(payload, f)
-        replace_atomic(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
+    with atomic_write(path) as tmp, open(tmp, "wb") as f:
+        torch.save(payload, f)
     return path
 
 

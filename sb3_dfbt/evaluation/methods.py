@@ -195,7 +195,7 @@ def train_and_evaluate(
     from stable_baselines3.common.callbacks import BaseCallback
 
     from sb3_dfbt.evaluation import EVAL_SEED_OFFSET, evaluate_returns
-    from sb3_dfbt.io import write_text_atomic
+    from sb3_dfbt.io import atomic_write, write_text_atomic
 
     if segment is not None and (not isinstance(segment, int) or segment < 1):
         raise ValueError(f"segment={segment!r} must be an int >= 1 (env steps between saved segments)")
@@ -248,8 +248,8 @@ def train_and_evaluate(
         if folder is not None and model.num_timesteps < steps:
             folder.mkdir(parents=True, exist_ok=True)
             done = model.num_timesteps
-            model.save(folder / f".agent-{done}.zip")
-            os.replace(folder / f".agent-{done}.zip", folder / f"agent-{done}.zip")
+            with atomic_write(folder / f"agent-{done}.zip") as tmp:
+                model.save(tmp)
             _save_buffer(model, folder / f"buffer-{done}.pkl")
             write_text_atomic(
                 folder / "state.json",
