@@ -293,6 +293,28 @@ def run_pending(pending: list[Run], budget: Budget, workers: int, stop_after_min
 
 
 # -- the matrix as an Optuna grid study (any number of workers, on any machines) -------------------------
+def rdb_storage(url: str, heartbeat: float, attempts: int = 5):
+    """Optuna's RDB storage. Workers started together on an empty database race to create its
+    tables, and the losers fail on PostgreSQL's catalog (a duplicate type); the tables exist by
+    then, so they simply connect again."""
+    import optuna
+    import sqlalchemy.exc
+
+    for attempt in range(attempts):
+        try:
+            return optuna.storages.RDBStorage(
+                url,
+                heartbeat_interval=max(1, int(heartbeat)),
+                grace_period=max(2, int(2 * heartbeat)),
+                heartbeat_stale_trial_callback=optuna.storages.RetryHeartbeatStaleTrialCallback(max_retry=3),
+            )
+        except (sqlalchemy.exc.IntegrityError, sqlalchemy.exc.ProgrammingError):
+            if attempt == attempts - 1:
+                raise
+            time.sleep(0.5 * (attempt + 1))
+    raise AssertionError("unreachable")
+
+
 def open_study(url: str, name: str, cells: list[str], heartbeat: float):
     """The study, created by whichever worker comes first; a heartbeat on each trial marks dead workers."""
     import optuna
@@ -300,12 +322,7 @@ def open_study(url: str, name: str, cells: list[str], heartbeat: float):
     if url.endswith(".log"):  # a journal file: workers on one machine or a shared disk
         storage = optuna.storages.JournalStorage(optuna.storages.journal.JournalFileBackend(url))
     else:
-        storage = optuna.storages.RDBStorage(
-            url,
-            heartbeat_interval=max(1, int(heartbeat)),
-            grace_period=max(2, int(2 * heartbeat)),
-            heartbeat_stale_trial_callback=optuna.storages.RetryHeartbeatStaleTrialCallback(max_retry=3),
-        )
+        storage = rdb_storage(url, heartbeat)
     sampler = optuna.samplers.GridSampler({"cell": cells}, seed=0)
     return optuna.create_study(
         study_name=name, storage=storage, sampler=sampler, load_if_exists=True, direction="maximize"

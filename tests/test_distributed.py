@@ -75,3 +75,35 @@ def test_workers_share_the_matrix_and_a_dead_workers_run_is_picked_up(tmp_path, 
     # The table is built from the study: complete, every cell 3/3.
     table = (tmp_path / "results" / "halfcheetah-v5.md").read_text()
     assert "- runs: 30 of 30 planned" in table and table.count("| 3/3 |") == 10
+
+
+def test_workers_that_start_together_on_an_empty_database_all_connect(postgres_url):
+    """The first workers on a new database race to create Optuna's tables; none of them may fail."""
+    import importlib.util
+    import threading
+
+    import psycopg
+
+    spec = importlib.util.spec_from_file_location("paper_matrix", SCRIPT)
+    paper_matrix = importlib.util.module_from_spec(spec)
+    sys.modules["paper_matrix"] = paper_matrix  # its dataclasses look their module up there
+    spec.loader.exec_module(paper_matrix)
+    with psycopg.connect(postgres_url, autocommit=True) as connection:
+        connection.execute("CREATE DATABASE race_test")
+    url = postgres_url.rsplit("/", 1)[0] + "/race_test"
+    start, errors, storages = threading.Barrier(6), [], []
+
+    def connect() -> None:
+        start.wait()
+        try:
+            storages.append(paper_matrix.rdb_storage(url, heartbeat=1))
+        except Exception as error:  # noqa: BLE001 - the test reports every failure
+            errors.append(repr(error))
+
+    threads = [threading.Thread(target=connect) for _ in range(6)]
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        thread.join(timeout=120)
+    assert not errors and len(storages) == 6, errors
+    assert storages[0].get_all_studies() == []

@@ -350,6 +350,22 @@ def test_two_zoo_workers_share_one_study_on_postgresql(zoo_dir, postgres_url):
         "dfbt-pendulum-pg",
         "--no-optim-plots",
     ]
+    # As the README says: create the study once, then start the workers. Two processes that both
+    # find an empty database race to create Optuna's tables, and one fails on PostgreSQL's catalog.
+    subprocess.run(
+        [
+            str(Path(sys.executable).with_name("optuna")),
+            "create-study",
+            "--storage",
+            postgres_url,
+            "--study-name",
+            "dfbt-pendulum-pg",
+            "--direction",
+            "maximize",
+        ],
+        check=True,
+        capture_output=True,
+    )
     # Each worker gets its own log folder: two zoo processes in one folder pick the same experiment id.
     workers = [
         subprocess.Popen(
