@@ -30,7 +30,7 @@ HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
 from _common import machine as _machine  # noqa: E402
 
-from sb3_dfbt.io import write_text_atomic  # noqa: E402
+from sb3_dfbt.files import write_text_atomic  # noqa: E402
 
 RESULTS = HERE / "results"
 HORIZON = 128

@@ -35,7 +35,7 @@ from belief_accuracy import machine, slug  # noqa: E402
 from paper_matrix import AGENTS, PHASE1_METHODS, REFERENCE, RESULTS, Budget, belief_path, phase_runs, saved_results  # noqa: E402
 
 from sb3_dfbt.evaluation.methods import NEEDS_BELIEF, method_class  # noqa: E402
-from sb3_dfbt.io import write_text_atomic  # noqa: E402
+from sb3_dfbt.files import write_text_atomic  # noqa: E402
 
 #: (trained at, [(scored at, arrival)]): delays as paper_matrix writes them.
 SHIFTS = {

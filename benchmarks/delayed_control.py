@@ -60,7 +60,7 @@ from belief_accuracy import ensure_dataset, machine, slug  # noqa: E402
 from sb3_dfbt.cli import parse_delay_arg  # noqa: E402
 from sb3_dfbt.evaluation.methods import METHODS as ALL_METHODS  # noqa: E402
 from sb3_dfbt.evaluation.methods import NEEDS_BELIEF  # noqa: E402
-from sb3_dfbt.io import write_text_atomic  # noqa: E402
+from sb3_dfbt.files import write_text_atomic  # noqa: E402
 
 RESULTS = HERE / "results"
 #: The compared methods (the table needs all of them): the methods of sb3_dfbt.evaluation.methods but
@@ -578,7 +578,7 @@ def main() -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from sb3_dfbt.io import save_figure_atomic
+    from sb3_dfbt.files import save_figure_atomic
 
     fig, axes = plt.subplots(1, len(labels), figsize=(5 * len(labels), 3.8), squeeze=False)
     for ax, label in zip(axes[0], labels, strict=True):

@@ -24,7 +24,7 @@ HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
 from belief_accuracy import HORIZON, ensure_dataset, machine  # noqa: E402
 
-from sb3_dfbt.io import write_text_atomic  # noqa: E402
+from sb3_dfbt.files import write_text_atomic  # noqa: E402
 
 HORIZONS = [1, 8, 32, 64, 128]
 BASE = dict(d_model=64, n_layers=2)
@@ -170,7 +170,7 @@ def main() -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from sb3_dfbt.io import save_figure_atomic
+    from sb3_dfbt.files import save_figure_atomic
 
     fig, ax = plt.subplots(figsize=(7.5, 4.2))
     for r in rows:

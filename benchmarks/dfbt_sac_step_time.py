@@ -28,7 +28,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import machine  # noqa: E402
 
-from sb3_dfbt.io import save_figure_atomic, write_text_atomic  # noqa: E402
+from sb3_dfbt.files import save_figure_atomic, write_text_atomic  # noqa: E402
 
 RESULTS = Path(__file__).resolve().parent / "results"
 

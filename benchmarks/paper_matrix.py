@@ -76,7 +76,7 @@ from belief_accuracy import ensure_dataset, machine, slug  # noqa: E402
 from delayed_control import BELIEF_MODELS, belief_section, check_belief, delay_label, pretrain, setting_label  # noqa: E402
 
 from sb3_dfbt.evaluation.methods import NEEDS_BELIEF  # noqa: E402
-from sb3_dfbt.io import write_text_atomic  # noqa: E402
+from sb3_dfbt.files import write_text_atomic  # noqa: E402
 
 RESULTS = HERE / "results" / "paper_matrix"
 AGENTS = HERE / "runs" / "paper_matrix"  # trained agents (zip): large, kept out of git
@@ -417,7 +417,7 @@ def build_tables(
     import matplotlib.pyplot as plt
 
     from sb3_dfbt.evaluation import normalized_return, random_returns
-    from sb3_dfbt.io import save_figure_atomic
+    from sb3_dfbt.files import save_figure_atomic
 
     for env_id in dict.fromkeys(r.env_id for r in planned):
         mine = [r for r in planned if r.env_id == env_id]

@@ -26,7 +26,7 @@ import numpy as np
 from tqdm import tqdm
 
 from sb3_dfbt import DelayedObservation
-from sb3_dfbt.io import save_figure_atomic, write_text_atomic
+from sb3_dfbt.files import save_figure_atomic, write_text_atomic
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import machine  # noqa: E402

@@ -33,7 +33,7 @@ from typing import Any
 
 import numpy as np
 
-from sb3_dfbt.io import save_figure_atomic, write_text_atomic
+from sb3_dfbt.files import save_figure_atomic, write_text_atomic
 
 DEMO_METHODS = ("DFBT-SAC", "SAC on DFBT belief", "BPQL", "A-SAC", "SAC (no delay)")
 

@@ -20,7 +20,7 @@ from helpers import random_episodes as episodes
 from sb3_dfbt.belief import DFBT, RecurrentBelief, RecursiveMLP, load_belief, train_belief
 from sb3_dfbt.belief.checkpoint import read_checkpoint
 from sb3_dfbt.data import NormStats, WindowDataset, check_dataset_id, load_episodes, write_minari_dataset
-from sb3_dfbt.io import write_text_atomic
+from sb3_dfbt.files import write_text_atomic
 
 KILL = """
 import os
@@ -268,7 +268,7 @@ def test_a_killed_or_failed_pretrain_run_keeps_the_previous_checkpoint(tmp_path,
 
 def test_a_killed_text_write_leaves_the_old_file(tmp_path):
     write_text_atomic(tmp_path / "table.md", "old\n")
-    code = "from sb3_dfbt.io import write_text_atomic; write_text_atomic('table.md', 'new\\n')"
+    code = "from sb3_dfbt.files import write_text_atomic; write_text_atomic('table.md', 'new\\n')"
     assert run_killed(code, 1, tmp_path) == 137
     assert (tmp_path / "table.md").read_text() == "old\n" and leftovers(tmp_path)
     write_text_atomic(tmp_path / "table.md", "newer\n")

@@ -14,7 +14,7 @@ from typing import Any
 import torch
 
 from sb3_dfbt.belief.base import BeliefModel, check_config, check_dims
-from sb3_dfbt.io import atomic_write
+from sb3_dfbt.files import atomic_write
 
 FORMAT = "sb3-dfbt-belief"
 FORMAT_VERSION = 1

@@ -11,7 +11,7 @@ import torch
 
 from sb3_dfbt.belief.base import BeliefModel
 from sb3_dfbt.data.windows import WindowDataset
-from sb3_dfbt.io import save_figure_atomic, write_text_atomic
+from sb3_dfbt.files import save_figure_atomic, write_text_atomic
 
 #: State-dimension groups for a per-group report (positions vs velocities in MuJoCo's layout).
 DIM_GROUPS: dict[str, dict[str, slice]] = {

@@ -18,7 +18,7 @@ import torch
 
 from sb3_dfbt.belief.base import BeliefModel
 from sb3_dfbt.data.windows import NormStats, WindowDataset
-from sb3_dfbt.io import remove_stale_temporaries, temp_path
+from sb3_dfbt.files import remove_stale_temporaries, temp_path
 
 #: Names accepted by ``make_belief`` and ``sb3-dfbt pretrain --model``.
 MODEL_NAMES = {

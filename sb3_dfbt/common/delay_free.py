@@ -37,7 +37,7 @@ from stable_baselines3.common.utils import FloatSchedule, polyak_update, update_
 from stable_baselines3.common.vec_env import VecEnv, VecNormalize
 
 from sb3_dfbt.common.transitions import ActorInput, DelayedTransitionBuilder, ForecastRequest, Transition
-from sb3_dfbt.io import write_bytes_atomic
+from sb3_dfbt.files import write_bytes_atomic
 
 BUFFER_FORMAT = "sb3-dfbt-delay-free-buffer-v1"
 _BUFFER_ARRAYS = ("observations", "next_observations", "next_actor_inputs", "actions", "rewards", "discounts", "dones")

@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from sb3_dfbt.data.episodes import Episode
-from sb3_dfbt.io import pid_alive
+from sb3_dfbt.files import pid_alive
 
 _ID_PART = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_-]*$")
 #: Folders a write builds in, under the datasets root: ``.sb3-dfbt-<pid>-<random>`` (the new

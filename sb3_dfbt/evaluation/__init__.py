@@ -17,7 +17,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from sb3_dfbt.io import write_text_atomic
+from sb3_dfbt.files import write_text_atomic
 
 #: Evaluation seeds start here, so they never coincide with training seeds.
 EVAL_SEED_OFFSET = 10_000

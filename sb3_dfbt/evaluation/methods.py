@@ -127,7 +127,7 @@ def method_class(method: str) -> type:
 def _save_buffer(model, path: Path) -> None:
     """The replay buffer as plain arrays (never a pickle): our algorithms' own format, or SB3's ReplayBuffer rows."""
     from sb3_dfbt.common.delay_free import DelayFreeCriticSAC
-    from sb3_dfbt.io import write_bytes_atomic
+    from sb3_dfbt.files import write_bytes_atomic
 
     if isinstance(model, DelayFreeCriticSAC):
         model.save_replay_buffer(path)
@@ -195,7 +195,7 @@ def train_and_evaluate(
     from stable_baselines3.common.callbacks import BaseCallback
 
     from sb3_dfbt.evaluation import EVAL_SEED_OFFSET, evaluate_returns
-    from sb3_dfbt.io import atomic_write, write_text_atomic
+    from sb3_dfbt.files import atomic_write, write_text_atomic
 
     if segment is not None and (not isinstance(segment, int) or segment < 1):
         raise ValueError(f"segment={segment!r} must be an int >= 1 (env steps between saved segments)")
