@@ -23,7 +23,8 @@ from __future__ import annotations
 import io
 import os
 import pathlib
-from typing import Any, NamedTuple
+from dataclasses import dataclass, field
+from typing import Any, NamedTuple, Protocol
 
 import numpy as np
 import torch as th
@@ -32,9 +33,11 @@ from gymnasium import spaces
 from stable_baselines3 import SAC
 from stable_baselines3.common.buffers import BaseBuffer, ReplayBuffer
 from stable_baselines3.common.callbacks import BaseCallback
-from stable_baselines3.common.type_aliases import Schedule
+from stable_baselines3.common.noise import ActionNoise
+from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
 from stable_baselines3.common.utils import FloatSchedule, polyak_update, update_learning_rate
-from stable_baselines3.common.vec_env import VecEnv, VecNormalize
+from stable_baselines3.common.vec_env import VecNormalize
+from stable_baselines3.sac.policies import SACPolicy
 
 from sb3_dfbt.common.transitions import ActorInput, DelayedTransitionBuilder, ForecastRequest, Transition
 from sb3_dfbt.files import write_bytes_atomic
@@ -151,10 +154,14 @@ class DelayFreeReplayBuffer(ReplayBuffer):
         self.full = size == self.buffer_size
         self.pos = pos if (self.full and full and saved_size == self.buffer_size) else size % self.buffer_size
 
-    def sample(self, batch_size: int, env: VecNormalize | None = None) -> DelayFreeSamples:
+    # The batch is not SB3's ReplayBufferSamples: it carries u_{j+n} too, and only
+    # DelayFreeCriticSAC.train samples this buffer.
+    def sample(self, batch_size: int, env: VecNormalize | None = None) -> DelayFreeSamples:  # type: ignore[override]
         return self._get_samples(np.random.randint(0, self.size(), size=batch_size), env)
 
-    def _get_samples(self, batch_inds: np.ndarray, env: VecNormalize | None = None) -> DelayFreeSamples:
+    def _get_samples(  # type: ignore[override]  # the delay-free batch, as for sample()
+        self, batch_inds: np.ndarray, env: VecNormalize | None = None
+    ) -> DelayFreeSamples:
         data = (
             self.observations[batch_inds],
             self.actions[batch_inds],
@@ -175,31 +182,119 @@ class DelayFreeCriticSAC(SAC):
     :meth:`_actor_input` for one env's observation; ``"forecast"`` also needs
     :meth:`_forecast_windows`.
 
+    :param policy: the policy model to use (``"MlpPolicy"``, ...), as in SAC.
+    :param env: the environment to learn from (if registered in Gym, can be str), as in SAC.
+    :param learning_rate: the critic's and the entropy coefficient's learning rate (float or
+        schedule of the progress remaining, from 1 to 0); the actor's too unless
+        ``actor_learning_rate`` is given.
+    :param buffer_size: the replay buffer's size, in transitions (one per delivered state).
+    :param learning_starts, batch_size, tau, gamma, train_freq, gradient_steps, action_noise:
+        as in SAC.
+    :param replay_buffer_class: refused unless ``None``: the delay-free buffer is built here.
+    :param replay_buffer_kwargs: as in SAC (passed on; the delay-free buffer does not read them).
+    :param optimize_memory_usage: refused unless ``False``: each row stores s_{j+n} beside s_j.
     :param n_steps: N of the multi-step target (not SB3's n-step buffer, which is never built).
+    :param ent_coef, target_update_interval, target_entropy: as in SAC.
     :param actor_learning_rate: the actor's learning rate (float or schedule); ``None`` uses
         ``learning_rate``, which the critic and the entropy coefficient always use.
     :param policy_delay: update the actor and the entropy coefficient every ``policy_delay``
         critic updates (1 = SB3's SAC).
+    :param use_sde, sde_sample_freq, use_sde_at_warmup, stats_window_size, tensorboard_log,
+        policy_kwargs, verbose, seed, device, _init_setup_model: as in SAC.
     """
 
     actor_input: ActorInput = "forecast"
+    replay_buffer: DelayFreeReplayBuffer | None  # built by _setup_model, never SB3's own
 
     def __init__(
         self,
-        policy,
-        env,
+        policy: str | type[SACPolicy],
+        env: GymEnv | str,
+        learning_rate: float | Schedule = 3e-4,
+        buffer_size: int = 1_000_000,  # 1e6
+        learning_starts: int = 100,
+        batch_size: int = 256,
+        tau: float = 0.005,
+        gamma: float = 0.99,
+        train_freq: int | tuple[int, str] = 1,
+        gradient_steps: int = 1,
+        action_noise: ActionNoise | None = None,
+        replay_buffer_class: type[ReplayBuffer] | None = None,
+        replay_buffer_kwargs: dict[str, Any] | None = None,
+        optimize_memory_usage: bool = False,
         n_steps: int = 8,
+        ent_coef: str | float = "auto",
+        target_update_interval: int = 1,
+        target_entropy: str | float = "auto",
         actor_learning_rate: float | Schedule | None = None,
         policy_delay: int = 1,
-        **kwargs: Any,
+        use_sde: bool = False,
+        sde_sample_freq: int = -1,
+        use_sde_at_warmup: bool = False,
+        stats_window_size: int = 100,
+        tensorboard_log: str | None = None,
+        policy_kwargs: dict[str, Any] | None = None,
+        verbose: int = 0,
+        seed: int | None = None,
+        device: th.device | str = "auto",
+        _init_setup_model: bool = True,
     ):
-        if kwargs.pop("replay_buffer_class", None) not in (None, DelayFreeReplayBuffer):
+        self._refuse_unsupported(replay_buffer_class, n_steps, optimize_memory_usage, policy_delay)
+        super().__init__(
+            policy,
+            env,
+            learning_rate=learning_rate,
+            buffer_size=buffer_size,
+            learning_starts=learning_starts,
+            batch_size=batch_size,
+            tau=tau,
+            gamma=gamma,
+            train_freq=train_freq,
+            gradient_steps=gradient_steps,
+            action_noise=action_noise,
+            replay_buffer_class=DelayFreeReplayBuffer,
+            replay_buffer_kwargs=replay_buffer_kwargs,
+            optimize_memory_usage=False,
+            # n_steps stays SAC's 1 here: SB3's n-step buffer is never built (self.n_steps is set below)
+            ent_coef=ent_coef,
+            target_update_interval=target_update_interval,
+            target_entropy=target_entropy,
+            use_sde=use_sde,
+            sde_sample_freq=sde_sample_freq,
+            use_sde_at_warmup=use_sde_at_warmup,
+            stats_window_size=stats_window_size,
+            tensorboard_log=tensorboard_log,
+            policy_kwargs=policy_kwargs,
+            verbose=verbose,
+            seed=seed,
+            device=device,
+            _init_setup_model=False,
+        )
+        self.n_steps = int(n_steps)
+        self.actor_learning_rate = actor_learning_rate
+        self.policy_delay = policy_delay
+        #: Transitions stored since the model was made (per env step: ``n_transitions / num_timesteps``).
+        self.n_transitions = 0
+        self._builders: list[DelayedTransitionBuilder] | None = None
+        self._stored_this_step = False
+        if _init_setup_model:
+            self._setup_model()
+
+    def _refuse_unsupported(
+        self,
+        replay_buffer_class: type[ReplayBuffer] | None,
+        n_steps: int,
+        optimize_memory_usage: bool,
+        policy_delay: int,
+    ) -> None:
+        """Refuse the SAC options this algorithm cannot honour, and malformed N / policy delay."""
+        if replay_buffer_class not in (None, DelayFreeReplayBuffer):
             raise ValueError(
                 f"{type(self).__name__} builds its own DelayFreeReplayBuffer; do not pass replay_buffer_class"
             )
         if not isinstance(n_steps, (int, np.integer)) or isinstance(n_steps, (bool, np.bool_)) or n_steps < 1:
             raise ValueError(f"n_steps={n_steps!r} must be an int >= 1 (the N of the multi-step target)")
-        if kwargs.get("optimize_memory_usage"):
+        if optimize_memory_usage:
             raise ValueError(
                 f"{type(self).__name__} does not support optimize_memory_usage=True: its buffer stores one row per "
                 "delivered transition, with s_{j+n} beside s_j; leave it False"
@@ -208,17 +303,6 @@ class DelayFreeCriticSAC(SAC):
             raise ValueError(
                 f"policy_delay={policy_delay!r} must be an int >= 1 (1 updates the actor with every critic update)"
             )
-        init_setup = kwargs.pop("_init_setup_model", True)
-        super().__init__(policy, env, replay_buffer_class=DelayFreeReplayBuffer, _init_setup_model=False, **kwargs)
-        self.n_steps = int(n_steps)
-        self.actor_learning_rate = actor_learning_rate
-        self.policy_delay = policy_delay
-        #: Transitions stored since the model was made (per env step: ``n_transitions / num_timesteps``).
-        self.n_transitions = 0
-        self._builders: list[DelayedTransitionBuilder] | None = None
-        self._stored_this_step = False
-        if init_setup:
-            self._setup_model()
 
     # -- set-up -------------------------------------------------------------------------------
     def _delay_horizon(self) -> int:
@@ -226,13 +310,14 @@ class DelayFreeCriticSAC(SAC):
         return int(max(horizons)) if horizons else self.n_steps
 
     def _actor_input_space(self) -> spaces.Box:
-        return self.observation_space
+        return _as_box(self.observation_space, "the actor's input")
 
     def _critic_space(self) -> spaces.Box:
-        return self.observation_space
+        return _as_box(self.observation_space, "the critic's state")
 
     def _setup_model(self) -> None:
         if self.replay_buffer is None:  # built here, so SAC's set-up keeps it as it is
+            assert isinstance(self.action_space, spaces.Box)  # SAC supports Box action spaces only
             self.replay_buffer = DelayFreeReplayBuffer(
                 self.buffer_size,
                 self._critic_space(),
@@ -250,11 +335,26 @@ class DelayFreeCriticSAC(SAC):
         self.actor_lr_schedule = FloatSchedule(lr)
         update_learning_rate(self.actor.optimizer, self.actor_lr_schedule(1))
 
+    def _delay_free_buffer(self) -> DelayFreeReplayBuffer:
+        assert self.replay_buffer is not None, "the replay buffer is not built yet"
+        return self.replay_buffer
+
     def _setup_learn(
-        self, total_timesteps, callback=None, reset_num_timesteps=True, tb_log_name="run", progress_bar=False
-    ):
+        self,
+        total_timesteps: int,
+        callback: MaybeCallback = None,
+        reset_num_timesteps: bool = True,
+        tb_log_name: str = "run",
+        progress_bar: bool = False,
+    ) -> tuple[int, BaseCallback]:
         reset = reset_num_timesteps or self._last_obs is None
-        result = super()._setup_learn(total_timesteps, callback, reset_num_timesteps, tb_log_name, progress_bar)
+        result = super()._setup_learn(
+            total_timesteps,
+            callback=callback,
+            reset_num_timesteps=reset_num_timesteps,
+            tb_log_name=tb_log_name,
+            progress_bar=progress_bar,
+        )
         if self._vec_normalize_env is not None:
             raise ValueError(
                 f"{type(self).__name__} does not support VecNormalize: the critic needs raw delivered states"
@@ -268,10 +368,10 @@ class DelayFreeCriticSAC(SAC):
                 self._builders.append(builder)
         return result
 
-    def _critic_state(self, obs, i: int) -> np.ndarray:
+    def _critic_state(self, obs: Any, i: int) -> np.ndarray:
         raise NotImplementedError
 
-    def _actor_input(self, obs, i: int) -> np.ndarray:
+    def _actor_input(self, obs: Any, i: int) -> np.ndarray:
         raise NotImplementedError
 
     def _forecast_windows(self, requests: list[ForecastRequest]) -> list[np.ndarray]:
@@ -279,24 +379,41 @@ class DelayFreeCriticSAC(SAC):
         raise NotImplementedError
 
     @staticmethod
-    def _row(obs, i: int):
+    def _row(obs: np.ndarray | dict[str, np.ndarray], i: int) -> np.ndarray | dict[str, np.ndarray]:
         return {k: v[i] for k, v in obs.items()} if isinstance(obs, dict) else obs[i]
 
     # -- storing causal transitions -----------------------------------------------------------
-    def _init_callback(self, callback=None, progress_bar: bool = False) -> BaseCallback:
+    def _init_callback(self, callback: MaybeCallback = None, progress_bar: bool = False) -> BaseCallback:
         wrapper = _StoreBeforeCallbacks(super()._init_callback(callback, progress_bar))
         wrapper.init_callback(self)  # the user's callbacks were initialised by SB3 already
         return wrapper
 
-    def _store_transition(self, replay_buffer, buffer_action, new_obs, reward, dones, infos) -> None:
+    def _store_transition(
+        self,
+        replay_buffer: ReplayBuffer,
+        buffer_action: np.ndarray,
+        new_obs: np.ndarray | dict[str, np.ndarray],
+        reward: np.ndarray,
+        dones: np.ndarray,
+        infos: list[dict[str, Any]],
+    ) -> None:
         # SB3 calls this after the callbacks, and not at all when one stops training: the step was
         # stored already, before them (_StoreBeforeCallbacks), so the builders never miss a step.
         if self._stored_this_step:
             self._stored_this_step = False
             return
+        assert isinstance(replay_buffer, DelayFreeReplayBuffer)  # SB3 passes self.replay_buffer
         self._store_delivered(replay_buffer, buffer_action, new_obs, reward, dones, infos)
 
-    def _store_delivered(self, replay_buffer, buffer_action, new_obs, reward, dones, infos) -> None:
+    def _store_delivered(
+        self,
+        replay_buffer: DelayFreeReplayBuffer,
+        buffer_action: np.ndarray,
+        new_obs: np.ndarray | dict[str, np.ndarray],
+        reward: np.ndarray,
+        dones: np.ndarray,
+        infos: list[dict[str, Any]],
+    ) -> None:
         """Feed one VecEnv step to the transition builders and store the transitions they complete."""
         assert self._builders is not None
         env_actions = self.policy.unscale_action(buffer_action) if self.actor_input == "forecast" else buffer_action
@@ -347,10 +464,28 @@ class DelayFreeCriticSAC(SAC):
         """Called after each actor update, on the same batch: for algorithms with more than one actor (ADRL)."""
 
     def train(self, gradient_steps: int, batch_size: int = 64) -> None:
-        if self.replay_buffer.size() == 0:
+        buffer = self._delay_free_buffer()
+        if buffer.size() == 0:
             return  # nothing delivered yet: early steps of a long delay
         self.policy.set_training_mode(True)
-        optimizers = [self.critic.optimizer]
+        self._update_learning_rates()
+        losses = _TrainLosses()
+        for gradient_step in range(gradient_steps):
+            data = buffer.sample(batch_size)
+            if self.use_sde:
+                self.actor.reset_noise()
+            update_actor = (self._n_updates + gradient_step + 1) % self.policy_delay == 0
+            self._gradient_step(data, update_actor, losses)
+            if gradient_step % self.target_update_interval == 0:
+                # Q̄ ← τ Q + (1 − τ) Q̄
+                polyak_update(self.critic.parameters(), self.critic_target.parameters(), self.tau)
+                polyak_update(self.batch_norm_stats, self.batch_norm_stats_target, 1.0)
+        self._n_updates += gradient_steps
+        self._record_train(losses, buffer.size())
+
+    def _update_learning_rates(self) -> None:
+        """The critic and α follow ``learning_rate``; the actors follow ``actor_learning_rate``."""
+        optimizers: list[th.optim.Optimizer] = [self.critic.optimizer]
         if self.ent_coef_optimizer is not None:
             optimizers += [self.ent_coef_optimizer]
         self._update_learning_rate(optimizers)
@@ -359,69 +494,80 @@ class DelayFreeCriticSAC(SAC):
             update_learning_rate(actor_optimizer, actor_lr)
         self.logger.record("train/actor_learning_rate", actor_lr)
 
-        ent_coef_losses, ent_coefs, actor_losses, critic_losses = [], [], [], []
-        for gradient_step in range(gradient_steps):
-            data: DelayFreeSamples = self.replay_buffer.sample(batch_size)
-            if self.use_sde:
-                self.actor.reset_noise()
-            update_actor = (self._n_updates + gradient_step + 1) % self.policy_delay == 0
-            # (1 − done): a terminal s_{j+n} is never an actor input.
-            alive = 1.0 - data.dones
-            n_alive = alive.sum().clamp(min=1.0)
-
+    def _gradient_step(self, data: DelayFreeSamples, update_actor: bool, losses: _TrainLosses) -> None:
+        """One batch: α and the actor (when ``update_actor``) around the critic, in SB3's SAC order."""
+        # (1 − done): a terminal s_{j+n} is never an actor input.
+        alive = 1.0 - data.dones
+        n_alive = alive.sum().clamp(min=1.0)
+        ent_coef = self._ent_coef()
+        losses.ent_coefs.append(ent_coef.item())
+        if update_actor:
+            # a ~ π(·|u_{j+n}): the actor acts on what the agent sees (forecast / augmented state)
+            actions_pi, log_prob = self.actor.action_log_prob(data.next_actor_inputs)
+            log_prob = log_prob.reshape(-1, 1)
             if self.ent_coef_optimizer is not None and self.log_ent_coef is not None:
-                ent_coef = th.exp(self.log_ent_coef.detach())
-            else:
-                ent_coef = self.ent_coef_tensor
-            ent_coefs.append(ent_coef.item())
+                losses.ent_coef_losses.append(self._ent_coef_step(log_prob, alive, n_alive))
+        losses.critic_losses.append(self._critic_step(data, ent_coef))
+        if update_actor:
+            losses.actor_losses.append(self._actor_step(data, actions_pi, log_prob, ent_coef, alive, n_alive))
+            self._update_other_actors(data, alive, n_alive)
 
-            if update_actor:
-                # a ~ π(·|u_{j+n}): the actor acts on what the agent sees (forecast / augmented state)
-                actions_pi, log_prob = self.actor.action_log_prob(data.next_actor_inputs)
-                log_prob = log_prob.reshape(-1, 1)
-                if self.ent_coef_optimizer is not None and self.log_ent_coef is not None:
-                    # α: −log α (log π(a|u_{j+n}) + target entropy), masked by (1 − done)
-                    ent_coef_loss = (
-                        -(alive * self.log_ent_coef * (log_prob + self.target_entropy).detach()).sum() / n_alive
-                    )
-                    ent_coef_losses.append(ent_coef_loss.item())
-                    self.ent_coef_optimizer.zero_grad()
-                    ent_coef_loss.backward()
-                    self.ent_coef_optimizer.step()
+    def _ent_coef(self) -> th.Tensor:
+        """α for this batch: exp(log α) (detached) when it is learned, else the fixed coefficient."""
+        if self.ent_coef_optimizer is not None and self.log_ent_coef is not None:
+            return th.exp(self.log_ent_coef.detach())
+        return self.ent_coef_tensor
 
-            target_q = self.critic_target_values(data, ent_coef)
+    def _ent_coef_step(self, log_prob: th.Tensor, alive: th.Tensor, n_alive: th.Tensor) -> float:
+        """One update of log α; returns its loss."""
+        assert self.ent_coef_optimizer is not None and self.log_ent_coef is not None
+        assert isinstance(self.target_entropy, float)  # SAC's set-up turns "auto" into a number
+        # α: −log α (log π(a|u_{j+n}) + target entropy), masked by (1 − done)
+        ent_coef_loss = -(alive * self.log_ent_coef * (log_prob + self.target_entropy).detach()).sum() / n_alive
+        self.ent_coef_optimizer.zero_grad()
+        ent_coef_loss.backward()
+        self.ent_coef_optimizer.step()
+        return ent_coef_loss.item()
 
-            # critic on the delivered state s_j and the action actually taken, a_j
-            current_q = self.critic(data.observations, data.actions)
-            critic_loss = 0.5 * sum(F.mse_loss(q, target_q) for q in current_q)
-            critic_losses.append(critic_loss.item())
-            self.critic.optimizer.zero_grad()
-            critic_loss.backward()
-            self.critic.optimizer.step()
+    def _critic_step(self, data: DelayFreeSamples, ent_coef: th.Tensor) -> float:
+        """One update of the critics towards :meth:`critic_target_values`; returns the loss."""
+        target_q = self.critic_target_values(data, ent_coef)
+        # critic: ½ Σ_i (Q_i(s_j, a_j) − target)², on the delivered state s_j and the action actually taken, a_j
+        current_q = self.critic(data.observations, data.actions)
+        critic_loss = 0.5 * sum(F.mse_loss(q, target_q) for q in current_q)
+        assert isinstance(critic_loss, th.Tensor)  # a sum of tensors, for the type checker (as in SB3's SAC)
+        self.critic.optimizer.zero_grad()
+        critic_loss.backward()
+        self.critic.optimizer.step()
+        return critic_loss.item()
 
-            if update_actor:
-                # actor: (1 − done) (α log π(a|u_{j+n}) − min_i Q_i(s_{j+n}, a))
-                q_pi = th.cat(self.critic(data.next_observations, actions_pi), dim=1)
-                actor_loss = (alive * (ent_coef * log_prob - th.min(q_pi, dim=1, keepdim=True)[0])).sum() / n_alive
-                actor_losses.append(actor_loss.item())
-                self.actor.optimizer.zero_grad()
-                actor_loss.backward()
-                self.actor.optimizer.step()
-                self._update_other_actors(data, alive, n_alive)
+    def _actor_step(
+        self,
+        data: DelayFreeSamples,
+        actions_pi: th.Tensor,
+        log_prob: th.Tensor,
+        ent_coef: th.Tensor,
+        alive: th.Tensor,
+        n_alive: th.Tensor,
+    ) -> float:
+        """One update of the actor on a ~ π(·|u_{j+n}) drawn before the critic's update; returns the loss."""
+        # actor: (1 − done) (α log π(a|u_{j+n}) − min_i Q_i(s_{j+n}, a))
+        q_pi = th.cat(self.critic(data.next_observations, actions_pi), dim=1)
+        actor_loss = (alive * (ent_coef * log_prob - th.min(q_pi, dim=1, keepdim=True)[0])).sum() / n_alive
+        self.actor.optimizer.zero_grad()
+        actor_loss.backward()
+        self.actor.optimizer.step()
+        return actor_loss.item()
 
-            if gradient_step % self.target_update_interval == 0:
-                polyak_update(self.critic.parameters(), self.critic_target.parameters(), self.tau)
-                polyak_update(self.batch_norm_stats, self.batch_norm_stats_target, 1.0)
-
-        self._n_updates += gradient_steps
+    def _record_train(self, losses: _TrainLosses, buffer_size: int) -> None:
         self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
-        self.logger.record("train/ent_coef", np.mean(ent_coefs))
-        if actor_losses:
-            self.logger.record("train/actor_loss", np.mean(actor_losses))
-        self.logger.record("train/critic_loss", np.mean(critic_losses))
-        self.logger.record("train/buffer_size", self.replay_buffer.size())
-        if ent_coef_losses:
-            self.logger.record("train/ent_coef_loss", np.mean(ent_coef_losses))
+        self.logger.record("train/ent_coef", np.mean(losses.ent_coefs))
+        if losses.actor_losses:
+            self.logger.record("train/actor_loss", np.mean(losses.actor_losses))
+        self.logger.record("train/critic_loss", np.mean(losses.critic_losses))
+        self.logger.record("train/buffer_size", buffer_size)
+        if losses.ent_coef_losses:
+            self.logger.record("train/ent_coef_loss", np.mean(losses.ent_coef_losses))
 
     def _excluded_save_params(self) -> list[str]:
         return super()._excluded_save_params() + ["_builders", "actor_lr_schedule", "_stored_this_step"]
@@ -432,14 +578,12 @@ class DelayFreeCriticSAC(SAC):
 
         Unlike SB3's pickle, loading the file runs no code, and the file is written atomically.
         """
-        assert self.replay_buffer is not None, "the replay buffer is not built yet"
+        buffer = self._delay_free_buffer()
         if isinstance(path, io.IOBase):
-            path.write(self.replay_buffer.to_bytes())
+            path.write(buffer.to_bytes())
             return
         path = pathlib.Path(path)
-        write_bytes_atomic(
-            path if path.suffix == ".pkl" else path.with_name(path.name + ".pkl"), self.replay_buffer.to_bytes()
-        )
+        write_bytes_atomic(path if path.suffix == ".pkl" else path.with_name(path.name + ".pkl"), buffer.to_bytes())
 
     def load_replay_buffer(self, path: str | pathlib.Path | io.BufferedIOBase, truncate_last_traj: bool = True) -> None:
         """Load a buffer saved by :meth:`save_replay_buffer` of an agent with the same spaces (else ``ValueError``)."""
@@ -450,6 +594,22 @@ class DelayFreeCriticSAC(SAC):
                 raise FileNotFoundError(f"no replay buffer at {path}; save one with model.save_replay_buffer()")
         assert isinstance(self.replay_buffer, DelayFreeReplayBuffer)
         self.replay_buffer.load_arrays(path)
+
+
+@dataclass
+class _TrainLosses:
+    """What one call of :meth:`DelayFreeCriticSAC.train` logs, one entry per update."""
+
+    ent_coefs: list[float] = field(default_factory=list)
+    ent_coef_losses: list[float] = field(default_factory=list)
+    actor_losses: list[float] = field(default_factory=list)
+    critic_losses: list[float] = field(default_factory=list)
+
+
+def _as_box(space: spaces.Space, what: str) -> spaces.Box:
+    if not isinstance(space, spaces.Box):
+        raise TypeError(f"{what} must be a flat Box space, got {space}")
+    return space
 
 
 class _StoreBeforeCallbacks(BaseCallback):
@@ -473,6 +633,7 @@ class _StoreBeforeCallbacks(BaseCallback):
 
     def _on_step(self) -> bool:
         step = self.locals
+        assert isinstance(self.model, DelayFreeCriticSAC)  # only DelayFreeCriticSAC._init_callback makes one
         self.model._store_delivered(
             step["replay_buffer"],
             step["buffer_actions"],
@@ -494,7 +655,13 @@ class _StoreBeforeCallbacks(BaseCallback):
         self.callback.update_locals(locals_)
 
 
-def check_delayed_env(env: VecEnv, algo: str, need_forecast: bool) -> None:
+class HasAttr(Protocol):
+    """What :func:`check_delayed_env` needs of an env: a VecEnv, or BPQL's one-env stand-in."""
+
+    def has_attr(self, attr_name: str, /) -> bool: ...
+
+
+def check_delayed_env(env: HasAttr, algo: str, need_forecast: bool) -> None:
     """Refuse envs without the delay wrapper's bookkeeping, with what to do instead."""
     infos_ok = env.has_attr("delay_low")
     if not infos_ok:

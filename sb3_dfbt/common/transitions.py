@@ -171,11 +171,16 @@ class DelayedTransitionBuilder:
             )
         if self.actor_input != "forecast":
             return []
+        return self._request_forecasts(int(info["observed_index"]), info.get("forecast"))
 
-        # Forecast n from s_j's window, once a_{j+n-1} is known. The freshest state's window is x_t's.
-        observed, forecasts = int(info["observed_index"]), info.get("forecast")
+    def _request_forecasts(self, observed: int, forecasts: Sequence[np.ndarray] | None) -> list[ForecastRequest]:
+        """Forecast n from s_j's window, once a_{j+n-1} is known.
+
+        The freshest state's window is x_t's, whose forecasts the env computed (``forecasts``);
+        the other windows are returned as requests.
+        """
         for o in self.open:
-            if o.u is not None or o.index + o.n > t:
+            if o.u is not None or o.index + o.n > self.t:
                 continue
             if o.index == observed and forecasts is not None and len(forecasts) >= o.n:
                 o.u = np.array(forecasts[o.n - 1])
@@ -198,8 +203,8 @@ class DelayedTransitionBuilder:
             raise ValueError(
                 f"expected {len(self._requests)} forecasts for the requested windows, got {len(forecasts)}"
             )
-        for o, u in zip(self._requests, forecasts, strict=True):
-            o.u = np.array(u)
+        for o, forecast in zip(self._requests, forecasts, strict=True):
+            o.u = np.array(forecast)
         self._requests = []
         t, done_now, still_open = self.t, [], []
         for o in self.open:
@@ -231,9 +236,11 @@ class DelayedTransitionBuilder:
     ) -> list[Transition]:
         """:meth:`record` then :meth:`complete` for one env; ``forecaster`` answers the requests."""
         requests = self.record(action, reward, info, actor_input, terminated, truncated, env_action)
-        if requests and forecaster is None:
+        if not requests:
+            return self.complete()
+        if forecaster is None:
             raise ValueError("actor_input='forecast' needs a forecaster for states delivered beside a fresher one")
-        return self.complete(forecaster(requests) if requests else ())
+        return self.complete(forecaster(requests))
 
     def _emit(self, k: int, n: int, u: np.ndarray, done: bool) -> Transition:
         rewards = np.array([self.rewards[k + i] for i in range(n)])
