@@ -17,18 +17,26 @@ touches simulator ground truth.
 from __future__ import annotations
 
 import json
-from typing import Any
+import os
+from typing import Any, TypeVar
 
 import numpy as np
 import torch
-from stable_baselines3.common.vec_env import DummyVecEnv
+from stable_baselines3.common.buffers import ReplayBuffer
+from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.noise import ActionNoise
+from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule, TensorDict
+from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv
+from stable_baselines3.sac.policies import SACPolicy
 
 from sb3_dfbt.belief.base import BeliefModel
 from sb3_dfbt.belief.checkpoint import belief_classes, belief_skeleton
-from sb3_dfbt.common.delay_free import DelayFreeCriticSAC, check_delayed_env
+from sb3_dfbt.common.delay_free import DelayFreeCriticSAC, DelayFreeReplayBuffer, check_delayed_env
 from sb3_dfbt.common.transitions import ACTOR_INPUTS, ActorInput, ForecastRequest, forecast_requests
 from sb3_dfbt.dfbt_sac.finetune import BeliefFinetuner, EpisodeAssembler
 from sb3_dfbt.wrappers.vec_belief import VecBeliefObservation
+
+SelfDFBTSAC = TypeVar("SelfDFBTSAC", bound="DFBTSAC")
 
 
 class DFBTSAC(DelayFreeCriticSAC):
@@ -36,8 +44,16 @@ class DFBTSAC(DelayFreeCriticSAC):
 
     :param policy: a SAC policy ("MlpPolicy", ...): actor and critic share the state space.
     :param env: ``BeliefObservation(DelayedObservation(env, delay), belief)`` (or a VecEnv of them).
+    :param learning_rate: the critic's and the entropy coefficient's learning rate (float or
+        schedule); the actor's too unless ``actor_learning_rate`` is given.
+    :param buffer_size: the replay buffer's size, in transitions (one per delivered state).
+    :param learning_starts, batch_size, tau, gamma, train_freq, gradient_steps, action_noise,
+        replay_buffer_kwargs: as in :class:`~stable_baselines3.SAC`.
+    :param replay_buffer_class: refused unless ``None`` (the delay-free buffer is built here).
+    :param optimize_memory_usage: refused unless ``False``.
     :param n_steps: N, the bootstrapping steps; ``n_steps=1`` is DFBT-SAC(1). This is not SAC's
         ``n_steps`` (SB3's NStepReplayBuffer is never built: the delay-aware buffer does the sums).
+    :param ent_coef, target_update_interval, target_entropy: as in :class:`~stable_baselines3.SAC`.
     :param actor_input: what the actor learns on for s_{j+n}: ``"forecast"`` (forecast n from
         s_j's window, the paper) or ``"acted"`` (the belief state the agent acted on at j+n).
     :param actor_learning_rate: the actor's learning rate (``None``: ``learning_rate``, which the
@@ -50,7 +66,8 @@ class DFBTSAC(DelayFreeCriticSAC):
     :param finetune_lr: the belief's learning rate for fine-tuning.
     :param finetune_batch_size: windows per belief update.
     :param finetune_episodes: how many recent episodes fine-tuning draws windows from.
-    :param kwargs: everything else goes to :class:`~stable_baselines3.SAC`.
+    :param use_sde, sde_sample_freq, use_sde_at_warmup, stats_window_size, tensorboard_log,
+        policy_kwargs, verbose, seed, device, _init_setup_model: as in :class:`~stable_baselines3.SAC`.
 
     The env's belief is saved with the agent (fine-tuned weights included). ``DFBTSAC.load``
     and ``set_env`` put those weights into the env's belief, so a loaded agent acts with the
@@ -68,17 +85,43 @@ class DFBTSAC(DelayFreeCriticSAC):
 
     def __init__(
         self,
-        policy,
-        env,
+        policy: str | type[SACPolicy],
+        env: GymEnv | str,
+        learning_rate: float | Schedule = 3e-4,
+        buffer_size: int = 1_000_000,  # 1e6
+        learning_starts: int = 100,
+        batch_size: int = 256,
+        tau: float = 0.005,
+        gamma: float = 0.99,
+        train_freq: int | tuple[int, str] = 1,
+        gradient_steps: int = 1,
+        action_noise: ActionNoise | None = None,
+        replay_buffer_class: type[ReplayBuffer] | None = None,
+        replay_buffer_kwargs: dict[str, Any] | None = None,
+        optimize_memory_usage: bool = False,
         n_steps: int = 8,
+        ent_coef: str | float = "auto",
+        target_update_interval: int = 1,
+        target_entropy: str | float = "auto",
         actor_input: ActorInput = "forecast",
+        actor_learning_rate: float | Schedule | None = None,
+        policy_delay: int = 1,
         belief_finetune: bool = False,
         finetune_every: int = 1_000,
         finetune_updates: int = 50,
         finetune_lr: float = 1e-4,
         finetune_batch_size: int = 32,
         finetune_episodes: int = 100,
-        **kwargs: Any,
+        use_sde: bool = False,
+        sde_sample_freq: int = -1,
+        use_sde_at_warmup: bool = False,
+        stats_window_size: int = 100,
+        tensorboard_log: str | None = None,
+        policy_kwargs: dict[str, Any] | None = None,
+        verbose: int = 0,
+        seed: int | None = None,
+        device: torch.device | str = "auto",
+        _init_setup_model: bool = True,
     ):
         if actor_input not in ACTOR_INPUTS:
             raise ValueError(
@@ -97,7 +140,56 @@ class DFBTSAC(DelayFreeCriticSAC):
         #: The belief's class and shape (plain data, saved with the agent) so it can be rebuilt on load.
         self.belief_spec: dict[str, Any] | None = None
         self.belief: BeliefModel | None = None
-        super().__init__(policy, env, n_steps=n_steps, **kwargs)
+        super().__init__(
+            policy,
+            env,
+            learning_rate=learning_rate,
+            buffer_size=buffer_size,
+            learning_starts=learning_starts,
+            batch_size=batch_size,
+            tau=tau,
+            gamma=gamma,
+            train_freq=train_freq,
+            gradient_steps=gradient_steps,
+            action_noise=action_noise,
+            replay_buffer_class=replay_buffer_class,
+            replay_buffer_kwargs=replay_buffer_kwargs,
+            optimize_memory_usage=optimize_memory_usage,
+            n_steps=n_steps,
+            ent_coef=ent_coef,
+            target_update_interval=target_update_interval,
+            target_entropy=target_entropy,
+            actor_learning_rate=actor_learning_rate,
+            policy_delay=policy_delay,
+            use_sde=use_sde,
+            sde_sample_freq=sde_sample_freq,
+            use_sde_at_warmup=use_sde_at_warmup,
+            stats_window_size=stats_window_size,
+            tensorboard_log=tensorboard_log,
+            policy_kwargs=policy_kwargs,
+            verbose=verbose,
+            seed=seed,
+            device=device,
+            _init_setup_model=_init_setup_model,
+        )
+
+    def learn(
+        self: SelfDFBTSAC,
+        total_timesteps: int,
+        callback: MaybeCallback = None,
+        log_interval: int = 4,
+        tb_log_name: str = "DFBTSAC",
+        reset_num_timesteps: bool = True,
+        progress_bar: bool = False,
+    ) -> SelfDFBTSAC:
+        return super().learn(
+            total_timesteps=total_timesteps,
+            callback=callback,
+            log_interval=log_interval,
+            tb_log_name=tb_log_name,
+            reset_num_timesteps=reset_num_timesteps,
+            progress_bar=progress_bar,
+        )
 
     # -- the env's belief ------------------------------------------------------------------------
     def _vec_belief(self) -> VecBeliefObservation | None:
@@ -109,13 +201,17 @@ class DFBTSAC(DelayFreeCriticSAC):
             inner = inner.venv
         return None
 
+    def _vec_env(self) -> VecEnv:
+        assert self.env is not None, "this needs the agent's env (set_env)"
+        return self.env
+
     def _env_beliefs(self) -> list[BeliefModel]:
         vec = self._vec_belief()
-        return [vec.belief] if vec is not None else self.env.get_attr("belief")
+        return [vec.belief] if vec is not None else self._vec_env().get_attr("belief")
 
     def _env_device(self) -> torch.device:
         vec = self._vec_belief()
-        return vec.device if vec is not None else self.env.get_attr("device")[0]
+        return vec.device if vec is not None else self._vec_env().get_attr("device")[0]
 
     def _in_process_beliefs(self) -> list[BeliefModel]:
         """The beliefs the envs act with, as objects of this process (fine-tuning trains them in place)."""
@@ -152,7 +248,7 @@ class DFBTSAC(DelayFreeCriticSAC):
                 if belief is not source:
                     belief.load_state_dict(source.state_dict())
         else:
-            self.env.env_method("set_belief_weights", {k: v.cpu() for k, v in source.state_dict().items()})
+            self._vec_env().env_method("set_belief_weights", {k: v.cpu() for k, v in source.state_dict().items()})
 
     def _setup_model(self) -> None:
         if self.env is not None:
@@ -171,12 +267,14 @@ class DFBTSAC(DelayFreeCriticSAC):
             self.belief = _build_belief(self.belief_spec)
         super()._setup_model()
 
-    def set_parameters(self, load_path_or_dict, exact_match: bool = True, device="auto") -> None:
+    def set_parameters(
+        self, load_path_or_dict: str | TensorDict, exact_match: bool = True, device: torch.device | str = "auto"
+    ) -> None:
         super().set_parameters(load_path_or_dict, exact_match, device)
         if self.env is not None and self.belief is not None:
             self._push_belief_weights(self.belief)  # the other envs' beliefs, and copies in subprocesses
 
-    def set_env(self, env, force_reset: bool = True) -> None:
+    def set_env(self, env: GymEnv, force_reset: bool = True) -> None:
         super().set_env(env, force_reset)
         self._adopt_env_belief()
 
@@ -184,9 +282,14 @@ class DFBTSAC(DelayFreeCriticSAC):
         state_dicts, variables = super()._get_torch_save_params()
         return (state_dicts + ["belief"] if self.belief_spec is not None else state_dicts), variables
 
-    def save_belief(self, path) -> None:
+    def save_belief(self, path: str | os.PathLike) -> None:
         """Write the env's (possibly fine-tuned) belief as a checkpoint."""
         belief = self._env_beliefs()[0] if self.env is not None else self.belief
+        if belief is None:
+            raise ValueError(
+                "this agent has no belief of its own (its class is not one sb3-dfbt rebuilds): "
+                "set_env() with the env it acts in, then save_belief() saves that env's belief"
+            )
         belief.save(path, {"finetuned_updates": getattr(self._finetuner, "updates", 0)})
 
     def _excluded_save_params(self) -> list[str]:
@@ -199,8 +302,21 @@ class DFBTSAC(DelayFreeCriticSAC):
         return forecast_requests(belief, requests, device)
 
     # -- optional online fine-tuning of the belief ------------------------------------------------
-    def _setup_learn(self, *args, **kwargs):
-        result = super()._setup_learn(*args, **kwargs)
+    def _setup_learn(
+        self,
+        total_timesteps: int,
+        callback: MaybeCallback = None,
+        reset_num_timesteps: bool = True,
+        tb_log_name: str = "run",
+        progress_bar: bool = False,
+    ) -> tuple[int, BaseCallback]:
+        result = super()._setup_learn(
+            total_timesteps,
+            callback=callback,
+            reset_num_timesteps=reset_num_timesteps,
+            tb_log_name=tb_log_name,
+            progress_bar=progress_bar,
+        )
         self._forecast_source = (self._env_beliefs()[0], self._env_device())
         if self.belief_finetune:
             beliefs = self._in_process_beliefs()
@@ -212,8 +328,17 @@ class DFBTSAC(DelayFreeCriticSAC):
             self._assemblers = [EpisodeAssembler(self._critic_state(self._last_obs, i)) for i in range(self.n_envs)]
         return result
 
-    def _store_delivered(self, replay_buffer, buffer_action, new_obs, reward, dones, infos) -> None:
+    def _store_delivered(
+        self,
+        replay_buffer: DelayFreeReplayBuffer,
+        buffer_action: np.ndarray,
+        new_obs: np.ndarray | dict[str, np.ndarray],
+        reward: np.ndarray,
+        dones: np.ndarray,
+        infos: list[dict[str, Any]],
+    ) -> None:
         if self.belief_finetune:
+            assert self._finetuner is not None  # made by _setup_learn
             env_actions = self.policy.unscale_action(buffer_action)
             for i, info in enumerate(infos):
                 final = bool(dones[i])
@@ -230,6 +355,7 @@ class DFBTSAC(DelayFreeCriticSAC):
         super().train(gradient_steps, batch_size)
         if self.belief_finetune and self.num_timesteps - self._last_finetune >= self.finetune_every:
             self._last_finetune = self.num_timesteps
+            assert self._finetuner is not None  # made by _setup_learn
             loss = self._finetuner.train(self.finetune_updates)
             if loss is not None:
                 beliefs = self._in_process_beliefs()
@@ -239,14 +365,14 @@ class DFBTSAC(DelayFreeCriticSAC):
                 self.logger.record("belief/finetune_loss", loss)
                 self.logger.record("belief/finetune_updates", self._finetuner.updates)
 
-    def _critic_state(self, obs, i: int) -> np.ndarray:
+    def _critic_state(self, obs: Any, i: int) -> np.ndarray:
         return np.asarray(obs[i])  # at reset (d_0 = 0) the belief state is s_0 itself
 
-    def _actor_input(self, obs, i: int) -> np.ndarray:
+    def _actor_input(self, obs: Any, i: int) -> np.ndarray:
         return np.asarray(obs[i])
 
 
-def _innermost(env):
+def _innermost(env: Any) -> Any:
     while hasattr(env, "venv"):
         env = env.venv
     return env
