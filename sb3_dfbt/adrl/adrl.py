@@ -33,11 +33,16 @@ builder does not assemble it.
 
 from __future__ import annotations
 
-from typing import Any, ClassVar
+from typing import Any, ClassVar, TypeVar
 
 import numpy as np
 import torch as th
+from stable_baselines3.common.buffers import ReplayBuffer
+from stable_baselines3.common.noise import ActionNoise
+from stable_baselines3.common.policies import BasePolicy
+from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
 from stable_baselines3.common.utils import update_learning_rate
+from stable_baselines3.sac.policies import Actor
 
 from sb3_dfbt.adrl.policies import ADRLPolicy
 from sb3_dfbt.bpql.bpql import BPQL
@@ -47,17 +52,25 @@ from sb3_dfbt.common.delay_free import DelayFreeSamples
 DEFAULT_AUX_DELAY = 0
 DEFAULT_N_STEPS = 3
 
+SelfADRL = TypeVar("SelfADRL", bound="ADRL")
+
 
 class ADRL(BPQL):
     """ADRL (AD-SAC): ``ADRL("MlpPolicy", DelayedObservation(env, delay))``.
 
     :param env: a Dict ``DelayedObservation`` (flattened here for the actor), or an env / VecEnv
         built with ``DelayedObservation(..., flatten=True)``.
+    :param policy: ``"MlpPolicy"`` (:class:`~sb3_dfbt.adrl.ADRLPolicy`) or a subclass of it.
     :param n_steps: N of the multi-step target (ADRL's default: 3).
     :param aux_delay: the auxiliary task's delay δ; 0 (ADRL's default) is the one supported.
-    :param kwargs: everything else goes to :class:`~stable_baselines3.SAC` (``actor_learning_rate``
-        and ``policy_delay`` as in :class:`~sb3_dfbt.DFBTSAC`); both actors use the actor's
-        learning rate.
+    :param actor_learning_rate, policy_delay: as in :class:`~sb3_dfbt.DFBTSAC`; both actors use
+        the actor's learning rate.
+    :param learning_rate, buffer_size, learning_starts, batch_size, tau, gamma, train_freq,
+        gradient_steps, action_noise, replay_buffer_kwargs, ent_coef, target_update_interval,
+        target_entropy, use_sde, sde_sample_freq, use_sde_at_warmup, stats_window_size,
+        tensorboard_log, policy_kwargs, verbose, seed, device, _init_setup_model: as in
+        :class:`~stable_baselines3.SAC` (``replay_buffer_class`` and ``optimize_memory_usage``
+        are refused, as in :class:`~sb3_dfbt.DFBTSAC`); ``policy_kwargs["n_critics"]`` must be 2.
 
     Example:
         >>> import gymnasium as gym
@@ -67,27 +80,118 @@ class ADRL(BPQL):
         (1, 1)
     """
 
-    policy_aliases: ClassVar[dict] = {"MlpPolicy": ADRLPolicy}
+    policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {"MlpPolicy": ADRLPolicy}
+    policy: ADRLPolicy
+    aux_actor: Actor
+    log_ent_coef_aux: th.Tensor | None
+    ent_coef_aux_optimizer: th.optim.Adam | None
+    _aux_losses: list[float]
 
-    def __init__(self, policy, env, n_steps: int = DEFAULT_N_STEPS, aux_delay: int = DEFAULT_AUX_DELAY, **kwargs: Any):
+    def __init__(
+        self,
+        policy: str | type[ADRLPolicy],
+        env: GymEnv | str,
+        learning_rate: float | Schedule = 3e-4,
+        buffer_size: int = 1_000_000,  # 1e6
+        learning_starts: int = 100,
+        batch_size: int = 256,
+        tau: float = 0.005,
+        gamma: float = 0.99,
+        train_freq: int | tuple[int, str] = 1,
+        gradient_steps: int = 1,
+        action_noise: ActionNoise | None = None,
+        replay_buffer_class: type[ReplayBuffer] | None = None,
+        replay_buffer_kwargs: dict[str, Any] | None = None,
+        optimize_memory_usage: bool = False,
+        n_steps: int = DEFAULT_N_STEPS,
+        ent_coef: str | float = "auto",
+        target_update_interval: int = 1,
+        target_entropy: str | float = "auto",
+        aux_delay: int = DEFAULT_AUX_DELAY,
+        actor_learning_rate: float | Schedule | None = None,
+        policy_delay: int = 1,
+        use_sde: bool = False,
+        sde_sample_freq: int = -1,
+        use_sde_at_warmup: bool = False,
+        stats_window_size: int = 100,
+        tensorboard_log: str | None = None,
+        policy_kwargs: dict[str, Any] | None = None,
+        verbose: int = 0,
+        seed: int | None = None,
+        device: th.device | str = "auto",
+        _init_setup_model: bool = True,
+    ):
         if type(aux_delay) is not int or aux_delay != 0:
             raise ValueError(
                 f"aux_delay={aux_delay!r}: only δ = 0 (ADRL's default, a delay-free auxiliary task) is supported; "
                 "an auxiliary state with δ > 0 can need states that have not been delivered yet"
             )
-        n_critics = (kwargs.get("policy_kwargs") or {}).get("n_critics", 2)
+        n_critics = (policy_kwargs or {}).get("n_critics", 2)
         if n_critics != 2:
             raise ValueError(
                 f"n_critics={n_critics}: ADRL pairs Q̄₁ with the auxiliary actor and Q̄₂ with the agent's; use 2"
             )
         self.aux_delay = aux_delay
-        self._init_augmented(policy, env, n_steps=n_steps, **kwargs)
+        super().__init__(
+            policy,
+            env,
+            learning_rate=learning_rate,
+            buffer_size=buffer_size,
+            learning_starts=learning_starts,
+            batch_size=batch_size,
+            tau=tau,
+            gamma=gamma,
+            train_freq=train_freq,
+            gradient_steps=gradient_steps,
+            action_noise=action_noise,
+            replay_buffer_class=replay_buffer_class,
+            replay_buffer_kwargs=replay_buffer_kwargs,
+            optimize_memory_usage=optimize_memory_usage,
+            n_steps=n_steps,
+            ent_coef=ent_coef,
+            target_update_interval=target_update_interval,
+            target_entropy=target_entropy,
+            actor_learning_rate=actor_learning_rate,
+            policy_delay=policy_delay,
+            use_sde=use_sde,
+            sde_sample_freq=sde_sample_freq,
+            use_sde_at_warmup=use_sde_at_warmup,
+            stats_window_size=stats_window_size,
+            tensorboard_log=tensorboard_log,
+            policy_kwargs=policy_kwargs,
+            verbose=verbose,
+            seed=seed,
+            device=device,
+            _init_setup_model=_init_setup_model,
+        )
+
+    def _check_n_steps(self, n_steps: int) -> None:
+        """Any N >= 1 (checked by :class:`~sb3_dfbt.common.delay_free.DelayFreeCriticSAC`), unlike BPQL's 1."""
+
+    def learn(
+        self: SelfADRL,
+        total_timesteps: int,
+        callback: MaybeCallback = None,
+        log_interval: int = 4,
+        tb_log_name: str = "ADRL",
+        reset_num_timesteps: bool = True,
+        progress_bar: bool = False,
+    ) -> SelfADRL:
+        return super().learn(
+            total_timesteps=total_timesteps,
+            callback=callback,
+            log_interval=log_interval,
+            tb_log_name=tb_log_name,
+            reset_num_timesteps=reset_num_timesteps,
+            progress_bar=progress_bar,
+        )
 
     # -- set-up: the auxiliary actor and its entropy coefficient ------------------------------------
     def _setup_model(self) -> None:
         super()._setup_model()
         self.aux_actor = self.policy.aux_actor
         if self.ent_coef_optimizer is not None:  # "auto": α_aux starts where α does and is tuned alike
+            assert self.log_ent_coef is not None  # SAC makes both for ent_coef="auto"
             start = float(th.exp(self.log_ent_coef.detach()).item())
             self.log_ent_coef_aux = th.log(th.ones(1, device=self.device) * start).requires_grad_(True)
             self.ent_coef_aux_optimizer = th.optim.Adam([self.log_ent_coef_aux], lr=self.lr_schedule(1))
@@ -107,22 +211,19 @@ class ADRL(BPQL):
         a₁ ~ π_aux(·|s'), a₂ ~ π(·|x'), with s' = s_{j+n} and x' = x_{j+n}."""
         a_aux, log_prob_aux = self.aux_actor.action_log_prob(data.next_observations)
         a_agent, log_prob = self.actor.action_log_prob(data.next_actor_inputs)
-        q_aux = self.critic_target(data.next_observations, a_aux)[0] - self._aux_ent_coef() * log_prob_aux.reshape(
-            -1, 1
-        )
+        ent_coef_aux = self._aux_ent_coef()
+        q_aux = self.critic_target(data.next_observations, a_aux)[0] - ent_coef_aux * log_prob_aux.reshape(-1, 1)
         q_agent = self.critic_target(data.next_observations, a_agent)[1] - ent_coef * log_prob.reshape(-1, 1)
         return data.rewards + (1 - data.dones) * data.discounts * th.min(q_aux, q_agent)
 
     def _update_other_actors(self, data: DelayFreeSamples, alive: th.Tensor, n_alive: th.Tensor) -> None:
-        # π_aux: (1 − done) (α_aux log π_aux(a|s_{j+n}) − min_i Q_i(s_{j+n}, a)),  a ~ π_aux(·|s_{j+n})
+        """α_aux (when learned), then π_aux, on the batch the agent's actor was just updated on."""
+        # a ~ π_aux(·|s_{j+n})
         actions, log_prob = self.aux_actor.action_log_prob(data.next_observations)
         log_prob = log_prob.reshape(-1, 1)
         if self.ent_coef_aux_optimizer is not None:
-            # α_aux: −log α_aux (log π_aux(a|s_{j+n}) + target entropy), masked by (1 − done)
-            ent_loss = -(alive * self.log_ent_coef_aux * (log_prob + self.target_entropy).detach()).sum() / n_alive
-            self.ent_coef_aux_optimizer.zero_grad()
-            ent_loss.backward()
-            self.ent_coef_aux_optimizer.step()
+            self._aux_ent_coef_step(log_prob, alive, n_alive)
+        # π_aux: (1 − done) (α_aux log π_aux(a|s_{j+n}) − min_i Q_i(s_{j+n}, a))
         q = th.cat(self.critic(data.next_observations, actions), dim=1)
         loss = (alive * (self._aux_ent_coef() * log_prob - th.min(q, dim=1, keepdim=True)[0])).sum() / n_alive
         self.aux_actor.optimizer.zero_grad()
@@ -130,10 +231,19 @@ class ADRL(BPQL):
         self.aux_actor.optimizer.step()
         self._aux_losses.append(loss.item())
 
+    def _aux_ent_coef_step(self, log_prob: th.Tensor, alive: th.Tensor, n_alive: th.Tensor) -> None:
+        assert self.ent_coef_aux_optimizer is not None and self.log_ent_coef_aux is not None
+        assert isinstance(self.target_entropy, float)  # SAC's set-up turns "auto" into a number
+        # α_aux: −log α_aux (log π_aux(a|s_{j+n}) + target entropy), masked by (1 − done)
+        ent_loss = -(alive * self.log_ent_coef_aux * (log_prob + self.target_entropy).detach()).sum() / n_alive
+        self.ent_coef_aux_optimizer.zero_grad()
+        ent_loss.backward()
+        self.ent_coef_aux_optimizer.step()
+
     def train(self, gradient_steps: int, batch_size: int = 64) -> None:
         if self.ent_coef_aux_optimizer is not None:
             update_learning_rate(self.ent_coef_aux_optimizer, self.lr_schedule(self._current_progress_remaining))
-        self._aux_losses: list[float] = []
+        self._aux_losses = []
         super().train(gradient_steps, batch_size)
         if self._aux_losses:
             self.logger.record("train/aux_actor_loss", np.mean(self._aux_losses))

@@ -5,6 +5,7 @@ from __future__ import annotations
 from typing import Any
 
 from stable_baselines3.common.torch_layers import FlattenExtractor
+from stable_baselines3.common.type_aliases import Schedule
 from stable_baselines3.sac.policies import Actor
 
 from sb3_dfbt.bpql.policies import BPQLPolicy
@@ -17,7 +18,9 @@ class ADRLPolicy(BPQLPolicy):
     lives in the short-delayed auxiliary task and only feeds the critic's bootstrap.
     """
 
-    def _build(self, lr_schedule) -> None:
+    aux_actor: Actor
+
+    def _build(self, lr_schedule: Schedule) -> None:
         super()._build(lr_schedule)
         extractor = FlattenExtractor(self.critic_observation_space)
         kwargs: dict[str, Any] = {
@@ -27,8 +30,11 @@ class ADRLPolicy(BPQLPolicy):
             "features_dim": extractor.features_dim,
         }
         self.aux_actor = Actor(**kwargs).to(self.device)
+        # SB3 types optimizer_class as the bare Optimizer, which takes no lr (SACPolicy's own call ignores it too).
         self.aux_actor.optimizer = self.optimizer_class(
-            self.aux_actor.parameters(), lr=lr_schedule(1), **self.optimizer_kwargs
+            self.aux_actor.parameters(),
+            lr=lr_schedule(1),  # type: ignore[call-arg]
+            **self.optimizer_kwargs,
         )
 
     def set_training_mode(self, mode: bool) -> None:

@@ -13,15 +13,26 @@ input differs.
 
 from __future__ import annotations
 
-from typing import Any, ClassVar
+import io
+import pathlib
+from typing import Any, ClassVar, TypeVar
 
 import gymnasium as gym
 import numpy as np
+import torch as th
 from gymnasium import spaces
+from stable_baselines3.common.buffers import ReplayBuffer
+from stable_baselines3.common.noise import ActionNoise
+from stable_baselines3.common.policies import BasePolicy
+from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
+from stable_baselines3.common.vec_env import VecEnv
 
 from sb3_dfbt.bpql.policies import BPQLPolicy
 from sb3_dfbt.common.delay_free import DelayFreeCriticSAC, check_delayed_env
 from sb3_dfbt.wrappers.delay import DelayedObservation, flat_observation_space, flatten_delayed_observation
+
+SelfBPQL = TypeVar("SelfBPQL", bound="BPQL")
+_Env = TypeVar("_Env")
 
 
 class FlattenDelayedObservation(gym.ObservationWrapper):
@@ -41,9 +52,17 @@ class FlattenDelayedObservation(gym.ObservationWrapper):
 class BPQL(DelayFreeCriticSAC):
     """BPQL: ``BPQL("MlpPolicy", DelayedObservation(env, delay))``.
 
+    :param policy: ``"MlpPolicy"`` (:class:`~sb3_dfbt.bpql.BPQLPolicy`) or a subclass of it.
     :param env: a Dict ``DelayedObservation`` (flattened here for the actor), or an env / VecEnv
         built with ``DelayedObservation(..., flatten=True)``.
-    :param kwargs: everything else goes to :class:`~stable_baselines3.SAC`.
+    :param n_steps: 1: BPQL is a 1-step method (SB3's n-step buffer is never built).
+    :param actor_learning_rate, policy_delay: as in :class:`~sb3_dfbt.DFBTSAC`.
+    :param learning_rate, buffer_size, learning_starts, batch_size, tau, gamma, train_freq,
+        gradient_steps, action_noise, replay_buffer_kwargs, ent_coef, target_update_interval,
+        target_entropy, use_sde, sde_sample_freq, use_sde_at_warmup, stats_window_size,
+        tensorboard_log, policy_kwargs, verbose, seed, device, _init_setup_model: as in
+        :class:`~stable_baselines3.SAC` (``replay_buffer_class`` and ``optimize_memory_usage``
+        are refused, as in :class:`~sb3_dfbt.DFBTSAC`).
 
     Example:
         >>> import gymnasium as gym
@@ -53,55 +72,163 @@ class BPQL(DelayFreeCriticSAC):
         (1, 1)
     """
 
-    policy_aliases: ClassVar[dict] = {"MlpPolicy": BPQLPolicy}
+    policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {"MlpPolicy": BPQLPolicy}
+    policy: BPQLPolicy
     actor_input = "acted"
 
-    def __init__(self, policy, env, **kwargs: Any):
-        n_steps = kwargs.pop("n_steps", 1)
+    def __init__(
+        self,
+        policy: str | type[BPQLPolicy],
+        env: GymEnv | str,
+        learning_rate: float | Schedule = 3e-4,
+        buffer_size: int = 1_000_000,  # 1e6
+        learning_starts: int = 100,
+        batch_size: int = 256,
+        tau: float = 0.005,
+        gamma: float = 0.99,
+        train_freq: int | tuple[int, str] = 1,
+        gradient_steps: int = 1,
+        action_noise: ActionNoise | None = None,
+        replay_buffer_class: type[ReplayBuffer] | None = None,
+        replay_buffer_kwargs: dict[str, Any] | None = None,
+        optimize_memory_usage: bool = False,
+        n_steps: int = 1,
+        ent_coef: str | float = "auto",
+        target_update_interval: int = 1,
+        target_entropy: str | float = "auto",
+        actor_learning_rate: float | Schedule | None = None,
+        policy_delay: int = 1,
+        use_sde: bool = False,
+        sde_sample_freq: int = -1,
+        use_sde_at_warmup: bool = False,
+        stats_window_size: int = 100,
+        tensorboard_log: str | None = None,
+        policy_kwargs: dict[str, Any] | None = None,
+        verbose: int = 0,
+        seed: int | None = None,
+        device: th.device | str = "auto",
+        _init_setup_model: bool = True,
+    ):
+        self._check_n_steps(n_steps)
+        env, policy_kwargs = self._augmented(env, policy_kwargs)
+        super().__init__(
+            policy,
+            env,
+            learning_rate=learning_rate,
+            buffer_size=buffer_size,
+            learning_starts=learning_starts,
+            batch_size=batch_size,
+            tau=tau,
+            gamma=gamma,
+            train_freq=train_freq,
+            gradient_steps=gradient_steps,
+            action_noise=action_noise,
+            replay_buffer_class=replay_buffer_class,
+            replay_buffer_kwargs=replay_buffer_kwargs,
+            optimize_memory_usage=optimize_memory_usage,
+            n_steps=n_steps,
+            ent_coef=ent_coef,
+            target_update_interval=target_update_interval,
+            target_entropy=target_entropy,
+            actor_learning_rate=actor_learning_rate,
+            policy_delay=policy_delay,
+            use_sde=use_sde,
+            sde_sample_freq=sde_sample_freq,
+            use_sde_at_warmup=use_sde_at_warmup,
+            stats_window_size=stats_window_size,
+            tensorboard_log=tensorboard_log,
+            policy_kwargs=policy_kwargs,
+            verbose=verbose,
+            seed=seed,
+            device=device,
+            _init_setup_model=_init_setup_model,
+        )
+
+    def _check_n_steps(self, n_steps: int) -> None:
         if type(n_steps) is not int or n_steps != 1:
             raise ValueError(f"n_steps={n_steps!r}: BPQL is a 1-step method; use DFBTSAC (or ADRL) for n-step targets")
-        self._init_augmented(policy, env, n_steps=1, **kwargs)
 
-    def _init_augmented(self, policy, env, n_steps: int, **kwargs: Any) -> None:
-        """Everything but the choice of N: the flat augmented-state env and the critic's state space."""
+    def _augmented(
+        self, env: GymEnv | str, policy_kwargs: dict[str, Any] | None
+    ) -> tuple[GymEnv | str, dict[str, Any] | None]:
+        """The flat augmented-state env, and the policy kwargs with the critic's state space."""
         env = self._flat(env)
-        if hasattr(env, "get_attr") and isinstance(env.observation_space, spaces.Dict):
+        if isinstance(env, VecEnv) and isinstance(env.observation_space, spaces.Dict):
             raise ValueError(
                 "BPQL got a VecEnv of Dict DelayedObservation envs: build them with DelayedObservation(..., "
                 "flatten=True) "
                 "(with rl-zoo3: `env_kwargs: {flatten: true}` in the config), or pass one Dict env, which BPQL flattens"
             )
-        if isinstance(env, gym.Env) or hasattr(env, "get_attr"):
-            check_delayed_env(env if hasattr(env, "get_attr") else _AsVec(env), "BPQL", need_forecast=False)
-            state_space = _state_space(env)
-            policy_kwargs = {**(kwargs.pop("policy_kwargs", None) or {}), "critic_observation_space": state_space}
-        else:
-            policy_kwargs = kwargs.pop("policy_kwargs", None)  # loading: the saved policy kwargs come back
-        DelayFreeCriticSAC.__init__(self, policy, env, n_steps=n_steps, policy_kwargs=policy_kwargs, **kwargs)
+        if isinstance(env, (gym.Env, VecEnv)):
+            check_delayed_env(env if isinstance(env, VecEnv) else _AsVec(env), "BPQL", need_forecast=False)
+            return env, {**(policy_kwargs or {}), "critic_observation_space": _state_space(env)}
+        return env, policy_kwargs  # an env id, or no env when loading (the saved policy kwargs come back)
+
+    def learn(
+        self: SelfBPQL,
+        total_timesteps: int,
+        callback: MaybeCallback = None,
+        log_interval: int = 4,
+        tb_log_name: str = "BPQL",
+        reset_num_timesteps: bool = True,
+        progress_bar: bool = False,
+    ) -> SelfBPQL:
+        return super().learn(
+            total_timesteps=total_timesteps,
+            callback=callback,
+            log_interval=log_interval,
+            tb_log_name=tb_log_name,
+            reset_num_timesteps=reset_num_timesteps,
+            progress_bar=progress_bar,
+        )
 
     def _critic_space(self) -> spaces.Box:
         return self.policy_kwargs["critic_observation_space"]
 
-    def _critic_state(self, obs, i: int) -> np.ndarray:
+    def _critic_state(self, obs: Any, i: int) -> np.ndarray:
         return np.asarray(obs[i][: self._critic_space().shape[0]])  # the layout starts with s_{t-d_t}
 
-    def _actor_input(self, obs, i: int) -> np.ndarray:
+    def _actor_input(self, obs: Any, i: int) -> np.ndarray:
         return np.asarray(obs[i])
 
     @staticmethod
-    def _flat(env):
+    def _flat(env: _Env) -> _Env | FlattenDelayedObservation:
         if isinstance(env, gym.Env) and isinstance(env.observation_space, spaces.Dict):
             return FlattenDelayedObservation(env)
         return env
 
     @classmethod
-    def load(cls, path, env=None, **kwargs):
-        return super().load(path, env=cls._flat(env), **kwargs)
+    def load(
+        cls: type[SelfBPQL],
+        path: str | pathlib.Path | io.BufferedIOBase,
+        env: GymEnv | None = None,
+        device: th.device | str = "auto",
+        custom_objects: dict[str, Any] | None = None,
+        print_system_info: bool = False,
+        force_reset: bool = True,
+        **kwargs: Any,
+    ) -> SelfBPQL:
+        """SB3's ``load``; a Dict ``DelayedObservation`` env is flattened first, as in the constructor."""
+        return super().load(
+            path,
+            env=cls._flat(env),
+            device=device,
+            custom_objects=custom_objects,
+            print_system_info=print_system_info,
+            force_reset=force_reset,
+            **kwargs,
+        )
 
-    def set_env(self, env, force_reset: bool = True) -> None:
+    def set_env(self, env: GymEnv, force_reset: bool = True) -> None:
         super().set_env(self._flat(env), force_reset)
 
-    def predict(self, observation, state=None, episode_start=None, deterministic: bool = False):
+    def predict(
+        self,
+        observation: np.ndarray | dict[str, np.ndarray],
+        state: tuple[np.ndarray, ...] | None = None,
+        episode_start: np.ndarray | None = None,
+        deterministic: bool = False,
+    ) -> tuple[np.ndarray, tuple[np.ndarray, ...] | None]:
         """Also accepts the Dict observation of ``DelayedObservation`` (flattened as the actor expects)."""
         if isinstance(observation, dict):
             observation = flatten_delayed_observation(observation)
@@ -114,19 +241,19 @@ class _AsVec:
     def __init__(self, env: gym.Env):
         self.env = env
 
-    def has_attr(self, name: str) -> bool:
+    def has_attr(self, attr_name: str) -> bool:
         try:
-            self.env.get_wrapper_attr(name)
+            self.env.get_wrapper_attr(attr_name)
             return True
         except AttributeError:
             return False
 
-    def get_attr(self, name: str):
-        return [self.env.get_wrapper_attr(name)]
+    def get_attr(self, attr_name: str) -> list[Any]:
+        return [self.env.get_wrapper_attr(attr_name)]
 
 
-def _state_space(env) -> spaces.Box:
-    getter = env.get_attr if hasattr(env, "get_attr") else _AsVec(env).get_attr
+def _state_space(env: gym.Env | VecEnv) -> spaces.Box:
+    getter = env.get_attr if isinstance(env, VecEnv) else _AsVec(env).get_attr
     dict_space = getter("dict_observation_space")[0]
     space = dict_space["observation"]
     if len(space.shape) != 1:

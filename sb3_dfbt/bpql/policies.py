@@ -5,7 +5,8 @@ from __future__ import annotations
 from typing import Any
 
 from gymnasium import spaces
-from stable_baselines3.common.torch_layers import FlattenExtractor
+from stable_baselines3.common.torch_layers import BaseFeaturesExtractor, FlattenExtractor
+from stable_baselines3.common.type_aliases import Schedule
 from stable_baselines3.sac.policies import ContinuousCritic, SACPolicy
 
 
@@ -18,9 +19,9 @@ class BPQLPolicy(SACPolicy):
 
     def __init__(
         self,
-        observation_space,
-        action_space,
-        lr_schedule,
+        observation_space: spaces.Space,
+        action_space: spaces.Box,
+        lr_schedule: Schedule,
         critic_observation_space: spaces.Box | None = None,
         **kwargs: Any,
     ):
@@ -31,9 +32,9 @@ class BPQLPolicy(SACPolicy):
         self.critic_observation_space = critic_observation_space
         super().__init__(observation_space, action_space, lr_schedule, **{**kwargs, "share_features_extractor": False})
 
-    def make_critic(self, features_extractor=None) -> ContinuousCritic:
+    def make_critic(self, features_extractor: BaseFeaturesExtractor | None = None) -> ContinuousCritic:
         extractor = FlattenExtractor(self.critic_observation_space)
-        kwargs = {
+        kwargs: dict[str, Any] = {
             **self.critic_kwargs,
             "observation_space": self.critic_observation_space,
             "features_extractor": extractor,
