@@ -45,7 +45,7 @@ class FlattenDelayedObservation(gym.ObservationWrapper):
             raise TypeError("FlattenDelayedObservation wraps a Dict DelayedObservation")
         self.observation_space = flat_observation_space(delayed.dict_observation_space)
 
-    def observation(self, observation):
+    def observation(self, observation: dict[str, np.ndarray]) -> np.ndarray:
         return flatten_delayed_observation(observation)
 
 

@@ -91,7 +91,7 @@ class DelayFreeReplayBuffer(ReplayBuffer):
         self.discounts = np.zeros((N, 1), dtype=np.float32)
         self.dones = np.zeros((N, 1), dtype=np.float32)
 
-    def add(self, *args, **kwargs) -> None:
+    def add(self, *args: Any, **kwargs: Any) -> None:
         raise TypeError("DelayFreeReplayBuffer is filled with add_transition(); SB3's add() has no delay bookkeeping")
 
     def add_transition(self, tr: Transition) -> None:

@@ -34,7 +34,9 @@ from dataclasses import dataclass
 from typing import Any, Literal
 
 import numpy as np
+import torch
 
+from sb3_dfbt.belief.base import BeliefModel
 from sb3_dfbt.wrappers.belief import forecast_batch
 
 ActorInput = Literal["forecast", "acted"]
@@ -271,7 +273,9 @@ class DelayedTransitionBuilder:
                 del store[key]
 
 
-def forecast_requests(belief, requests: Sequence[ForecastRequest], device: Any = "cpu") -> list[np.ndarray]:
+def forecast_requests(
+    belief: BeliefModel, requests: Sequence[ForecastRequest], device: torch.device | str = "cpu"
+) -> list[np.ndarray]:
     """Forecast n of every request's window with ``belief``, in one batched call."""
     B, L = len(requests), max(r.n for r in requests)
     x = {

@@ -12,6 +12,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from sb3_dfbt.belief.base import BeliefModel
 from sb3_dfbt.data.episodes import Episode
 from sb3_dfbt.data.windows import WindowDataset
 
@@ -45,7 +46,7 @@ class EpisodeAssembler:
 class BeliefFinetuner:
     """Keeps the last ``max_episodes`` episodes and trains the belief on windows of them."""
 
-    def __init__(self, belief, lr: float, batch_size: int, max_episodes: int, seed: int | None):
+    def __init__(self, belief: BeliefModel, lr: float, batch_size: int, max_episodes: int, seed: int | None):
         self.belief, self.batch_size, self.max_episodes = belief, batch_size, max_episodes
         self.episodes: list[Episode] = []
         self.optimizer = torch.optim.AdamW(belief.parameters(), lr=lr, weight_decay=1e-4)
