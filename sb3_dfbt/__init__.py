@@ -4,19 +4,17 @@ Importing the package is cheap (numpy and gymnasium only); the torch-based algor
 on first use.
 """
 
-from importlib.metadata import PackageNotFoundError, version
+import importlib
 
-from sb3_dfbt.wrappers import BeliefObservation, DelayedObservation, flatten_delayed_observation
-from sb3_dfbt.zoo.envs import register_delayed_envs
+from sb3_dfbt.version import __version__
+from sb3_dfbt.wrappers import DelayedObservation, flatten_delayed_observation
+from sb3_dfbt.wrappers.registration import register_delayed_envs
 
-register_delayed_envs()  # Pendulum-Delay8-v1, HalfCheetah-DelayU1to32-v5, ... (see sb3_dfbt.zoo.envs)
+register_delayed_envs()  # Pendulum-Delay8-v1, HalfCheetah-DelayU1to32-v5, ... (see sb3_dfbt.wrappers.registration)
 
-try:
-    __version__ = version("sb3-dfbt")
-except PackageNotFoundError:  # running from a source tree that is not installed
-    __version__ = "0.0.0"
-
+# torch loads with the first of these, not at `import sb3_dfbt`.
 _LAZY = {
+    "BeliefObservation": "sb3_dfbt.wrappers.belief",
     "DFBTSAC": "sb3_dfbt.dfbt_sac",
     "BPQL": "sb3_dfbt.bpql",
     "ADRL": "sb3_dfbt.adrl",
@@ -26,8 +24,6 @@ _LAZY = {
 
 def __getattr__(name: str):
     if name in _LAZY:
-        import importlib
-
         return getattr(importlib.import_module(_LAZY[name]), name)
     raise AttributeError(f"module 'sb3_dfbt' has no attribute {name!r}")
 

@@ -9,7 +9,32 @@ import os
 from collections.abc import Sequence
 from pathlib import Path
 
-from sb3_dfbt.data import dataset_name
+import numpy as np
+import torch
+from stable_baselines3 import SAC
+
+from sb3_dfbt.belief import PAPER_CONFIG, belief_class, make_belief, train_belief
+from sb3_dfbt.belief.base import MAX_DIM, check_config
+from sb3_dfbt.belief.checkpoint import read_checkpoint
+from sb3_dfbt.belief.evaluate import evaluate_checkpoints
+from sb3_dfbt.bpql import BPQL
+from sb3_dfbt.data import (
+    NormStats,
+    WindowDataset,
+    check_dataset_absent,
+    check_dataset_id,
+    collect_mixed,
+    collect_random,
+    dataset_name,
+    load_episodes,
+    split_train_val_test,
+    write_minari_dataset,
+)
+from sb3_dfbt.demo import DemoBudget, run_demo
+from sb3_dfbt.dfbt_sac import DFBTSAC
+from sb3_dfbt.evaluation import evaluate_returns, load_references, normalized_return
+from sb3_dfbt.evaluation.methods import method_env
+from sb3_dfbt.wrappers.delay import parse_delay
 
 #: What a command's own work may raise for bad input: printed as a usage error, without a traceback.
 USER_ERRORS = (FileNotFoundError, FileExistsError, IsADirectoryError, NotADirectoryError, ValueError, TypeError)
@@ -42,7 +67,6 @@ fraction = _number(float, 0.0, high=1.0)
 
 
 def dataset_id_arg(text: str) -> str:
-    from sb3_dfbt.data import check_dataset_id
 
     try:
         return check_dataset_id(text)
@@ -72,7 +96,6 @@ THREADS_HELP = "torch CPU threads (default 1: small networks gain little from mo
 
 
 def _set_threads(threads: int) -> None:
-    import torch
 
     torch.set_num_threads(threads)
 
@@ -83,7 +106,6 @@ def _collect_ids(args: argparse.Namespace) -> dict[str, str]:
 
 
 def _check_collect(parser: argparse.ArgumentParser, args: argparse.Namespace) -> None:
-    from sb3_dfbt.data import check_dataset_absent
 
     need = {
         "random": ["random_steps"],
@@ -102,7 +124,6 @@ def _check_collect(parser: argparse.ArgumentParser, args: argparse.Namespace) ->
 
 
 def _collect(args: argparse.Namespace) -> int:
-    from sb3_dfbt.data import collect_mixed, collect_random, write_minari_dataset
 
     _set_threads(args.threads)
     progress = not args.no_progress
@@ -138,15 +159,12 @@ def _collect(args: argparse.Namespace) -> int:
 
 
 def _pretrain_config(args: argparse.Namespace) -> dict:
-    from sb3_dfbt.belief import PAPER_CONFIG
 
     config = parse_config(args.config)
     return {**PAPER_CONFIG, **config} if args.paper_size else config
 
 
 def _check_pretrain(parser: argparse.ArgumentParser, args: argparse.Namespace) -> None:
-    from sb3_dfbt.belief import belief_class
-    from sb3_dfbt.belief.base import MAX_DIM, check_config
 
     if args.updates is None and args.minutes is None:
         args.updates = DEFAULT_UPDATES  # a budget the user gives is the budget: --minutes alone runs for the minutes
@@ -165,10 +183,6 @@ def _check_pretrain(parser: argparse.ArgumentParser, args: argparse.Namespace) -
 
 
 def _pretrain(args: argparse.Namespace) -> int:
-    import torch
-
-    from sb3_dfbt.belief import make_belief, train_belief
-    from sb3_dfbt.data import NormStats, WindowDataset, load_episodes, split_train_val_test
 
     _set_threads(args.threads)
     episodes, meta = load_episodes(args.dataset, root=args.root)
@@ -207,7 +221,6 @@ def _pretrain(args: argparse.Namespace) -> int:
 
 
 def _check_eval_belief(parser: argparse.ArgumentParser, args: argparse.Namespace) -> None:
-    from sb3_dfbt.belief.checkpoint import read_checkpoint
 
     horizons = {}
     for path in args.checkpoints:
@@ -225,7 +238,6 @@ def _check_eval_belief(parser: argparse.ArgumentParser, args: argparse.Namespace
 
 
 def _eval_belief(args: argparse.Namespace) -> int:
-    from sb3_dfbt.belief.evaluate import evaluate_checkpoints
 
     evaluate_checkpoints(
         args.checkpoints,
@@ -241,7 +253,6 @@ def _eval_belief(args: argparse.Namespace) -> int:
 
 def parse_delay_arg(text: str):
     """``8`` -> 8, ``1,8`` or ``1:8`` -> (1, 8), ``0`` -> 0 (no delay); anything else is an ``argparse`` error."""
-    from sb3_dfbt.wrappers.delay import parse_delay
 
     try:
         parts = [int(p) for p in text.replace(":", ",").split(",")]
@@ -257,7 +268,6 @@ def parse_delay_arg(text: str):
 
 def build_eval_env(env_id: str, algo: str, delay, arrival: str = "ordered", belief=None, flatten: bool = False):
     """The env each kind of agent acts in: Dict for BPQL, belief states for DFBT-SAC, flat for A-SAC."""
-    from sb3_dfbt.evaluation.methods import method_env
 
     if delay == 0:
         method = "SAC (no delay)"
@@ -284,11 +294,6 @@ def _check_evaluate(parser: argparse.ArgumentParser, args: argparse.Namespace) -
 
 
 def _evaluate(args: argparse.Namespace) -> int:
-    import numpy as np
-    from stable_baselines3 import SAC
-
-    from sb3_dfbt import BPQL, DFBTSAC
-    from sb3_dfbt.evaluation import evaluate_returns, load_references, normalized_return
 
     algo_cls = {"dfbt_sac": DFBTSAC, "bpql": BPQL, "sac": SAC}[args.algo]
     belief = args.belief
@@ -318,7 +323,6 @@ def _evaluate(args: argparse.Namespace) -> int:
 
 
 def _demo(args: argparse.Namespace) -> int:
-    from sb3_dfbt.demo import DemoBudget, run_demo
 
     _set_threads(args.threads)
     budget = DemoBudget(agent_steps=args.steps, pretrain_seconds=args.pretrain_seconds, episodes=args.episodes)

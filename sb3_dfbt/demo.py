@@ -32,7 +32,16 @@ from queue import Empty
 from typing import Any
 
 import numpy as np
+import torch
+from rich.console import Console
+from rich.table import Table
+from tqdm.auto import tqdm
 
+from sb3_dfbt.belief import make_belief, train_belief
+from sb3_dfbt.belief.evaluate import horizon_errors
+from sb3_dfbt.data import NormStats, WindowDataset, collect_mixed, dataset_name, split_episodes, write_minari_dataset
+from sb3_dfbt.evaluation import machine_description, normalized_return, random_returns
+from sb3_dfbt.evaluation.methods import train_and_evaluate
 from sb3_dfbt.files import save_figure_atomic, write_text_atomic
 
 DEMO_METHODS = ("DFBT-SAC", "SAC on DFBT belief", "BPQL", "A-SAC", "SAC (no delay)")
@@ -78,9 +87,6 @@ def _report(queue, n: int) -> None:
 
 
 def _train_worker(job: dict[str, Any], queue) -> dict[str, Any]:
-    import torch
-
-    from sb3_dfbt.evaluation.methods import train_and_evaluate
 
     torch.set_num_threads(1)
     return train_and_evaluate(**job, on_steps=functools.partial(_report, queue))
@@ -96,21 +102,6 @@ def run_demo(
     progress: bool = True,
 ) -> list[DemoRow]:
     """Run the pipeline; return one row per method (``DEMO_METHODS``) and write table and plots to ``out``."""
-    import torch
-    from rich.console import Console
-    from rich.table import Table
-
-    from sb3_dfbt.belief import make_belief, train_belief
-    from sb3_dfbt.belief.evaluate import horizon_errors
-    from sb3_dfbt.data import (
-        NormStats,
-        WindowDataset,
-        collect_mixed,
-        dataset_name,
-        split_episodes,
-        write_minari_dataset,
-    )
-    from sb3_dfbt.evaluation import normalized_return, random_returns
 
     budget = budget or DemoBudget()
     for name, value in (("delay", delay), ("jobs", jobs)):  # checked before the minutes of data collection
@@ -236,7 +227,6 @@ def run_demo(
 
 def _train_all(job_list: list[dict[str, Any]], jobs: int, progress: bool) -> dict[str, dict[str, Any]]:
     """Run the jobs in ``jobs`` fresh processes (spawned: torch threads do not survive a fork) with one progress bar."""
-    from tqdm.auto import tqdm
 
     ctx = mp.get_context("spawn")
     total = sum(j["steps"] for j in job_list)
@@ -272,8 +262,6 @@ def _write_results(
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-
-    from sb3_dfbt.evaluation import machine_description
 
     buf = io.StringIO()
     writer = csv.writer(buf)

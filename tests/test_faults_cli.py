@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 import sb3_dfbt.belief
-import sb3_dfbt.data
+import sb3_dfbt.cli
 import sb3_dfbt.demo
 from sb3_dfbt.belief import DFBT
 from sb3_dfbt.cli import main
@@ -20,14 +20,9 @@ def no_work(monkeypatch):
     def work(*args, **kwargs):
         raise AssertionError("the command started its work before refusing a bad argument")
 
-    for module, name in [
-        (sb3_dfbt.data, "collect_mixed"),
-        (sb3_dfbt.data, "collect_random"),
-        (sb3_dfbt.data, "load_episodes"),
-        (sb3_dfbt.belief, "train_belief"),
-        (sb3_dfbt.demo, "run_demo"),
-    ]:
-        monkeypatch.setattr(module, name, work)
+    # The CLI imports these names at its top, so they are replaced where it looks them up.
+    for name in ["collect_mixed", "collect_random", "load_episodes", "train_belief", "run_demo"]:
+        monkeypatch.setattr(sb3_dfbt.cli, name, work)
 
 
 @pytest.fixture
@@ -82,7 +77,7 @@ def test_pretrain_minutes_alone_runs_for_the_minutes(tmp_path, monkeypatch):
     seen = {}
     threads = []
     monkeypatch.setattr(
-        sb3_dfbt.belief,
+        sb3_dfbt.cli,
         "train_belief",
         lambda model, *a, **kw: seen.update(kw) or sb3_dfbt.belief.TrainResult(0, 0.0, None, 0, None),
     )
@@ -176,7 +171,7 @@ def test_results_that_would_look_like_success_are_refused_in_the_api_too():
 def test_the_demo_api_checks_its_arguments_before_collecting(tmp_path, monkeypatch):
     from sb3_dfbt.demo import DemoBudget, run_demo
 
-    monkeypatch.setattr(sb3_dfbt.data, "collect_mixed", lambda *a, **k: pytest.fail("collected before checking"))
+    monkeypatch.setattr(sb3_dfbt.demo, "collect_mixed", lambda *a, **k: pytest.fail("collected before checking"))
     with pytest.raises(ValueError, match="delay=0 must be an int >= 1"):
         run_demo(delay=0, out=tmp_path)
     with pytest.raises(ValueError, match="jobs=0 must be an int >= 1"):

@@ -280,7 +280,7 @@ def test_registered_delayed_ids_serialise():
 
     spec = gym.spec("Pendulum-DelayU1to8-v1")
     again = EnvSpec.from_json(spec.to_json())
-    assert json.loads(spec.to_json())["entry_point"] == "sb3_dfbt.zoo.envs:make_delayed_env"
+    assert json.loads(spec.to_json())["entry_point"] == "sb3_dfbt.wrappers.registration:make_delayed_env"
     env = gym.make(again)
     assert isinstance(env.unwrapped, gym.Env) and env.observation_space["actions"].shape == (8, 1)
     assert gym.make("Pendulum-Delay8-v1").spec.to_json()

@@ -13,7 +13,7 @@ import pytest
 import yaml
 
 from sb3_dfbt import DelayedObservation
-from sb3_dfbt.zoo.envs import BASE_ENVS, base_env_id, delayed_env_id, max_delay, register_delayed_envs
+from sb3_dfbt.wrappers.registration import BASE_ENVS, base_env_id, delayed_env_id, max_delay, register_delayed_envs
 
 ROOT = Path(__file__).resolve().parents[1]
 HYPERPARAMS = ROOT / "hyperparams"

@@ -1,4 +1,4 @@
-"""The belief interface every model implements (see DESIGN.md, "Belief models").
+"""The belief interface every model implements, and the checkpoint format its ``save`` writes.
 
 A belief reads the delayed observation x_t (the observed state s_k and the window of actions
 and rewards since) and forecasts s_{k+1}, ..., s_{k+L}. Models work in normalised units:
@@ -13,13 +13,21 @@ import numbers
 import os
 from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Any, ClassVar
+from pathlib import Path
+from typing import Any, ClassVar, TypeVar
 
 import numpy as np
 import torch
 from torch import nn
 
+from sb3_dfbt.belief.layers import masked_mean
 from sb3_dfbt.data.windows import NormStats
+from sb3_dfbt.files import atomic_write
+from sb3_dfbt.version import __version__
+
+#: The checkpoint format: :meth:`BeliefModel.save` writes it, :mod:`sb3_dfbt.belief.checkpoint` reads it.
+FORMAT = "sb3-dfbt-belief"
+FORMAT_VERSION = 1
 
 #: Largest obs_dim, act_dim and horizon a belief may have: a bound that no real env reaches, so a
 #: forged checkpoint or a typo is refused before anything is allocated.
@@ -175,14 +183,55 @@ class BeliefModel(nn.Module):
 
     def forecast_mse(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
         """Mean squared forecast error over valid rows, in normalised units: the common yardstick."""
-        from sb3_dfbt.belief.layers import masked_mean
-
         pred = self.forecast(batch["observation"], batch["actions"], batch["rewards"], batch["mask"])
         err = ((self.normalize_states(pred) - self.normalize_states(batch["targets"])) ** 2).mean(-1)
         return masked_mean(err, batch["mask"])
 
-    def save(self, path: str | os.PathLike, metadata: dict[str, Any] | None = None) -> None:
-        """Write a checkpoint (config, weights, normalisation, versions) atomically."""
-        from sb3_dfbt.belief.checkpoint import save_belief
+    def save(self, path: str | os.PathLike, metadata: dict[str, Any] | None = None) -> Path:
+        """Write a checkpoint (config, weights, normalisation, versions) atomically; returns its path.
 
-        save_belief(self, path, metadata)
+        The temporary file sits in the same folder and is renamed over ``path`` only once it is
+        complete, so a killed save leaves any previous checkpoint as it was.
+        """
+        name = type(self).__name__
+        if CHECKPOINT_CLASSES.get(name) is not type(self):
+            raise TypeError(f"{name} is not a registered belief model ({sorted(CHECKPOINT_CLASSES)})")
+        path = Path(path)
+        state = {k: v.detach().cpu().clone() for k, v in self.state_dict().items()}
+        check_finite_state(state, f"{name} (not saved to {path})")
+        payload = {
+            "format": FORMAT,
+            "format_version": FORMAT_VERSION,
+            "model": name,
+            "obs_dim": self.obs_dim,
+            "act_dim": self.act_dim,
+            "horizon": self.horizon,
+            "config": dict(self.config),
+            "state_dict": state,
+            "versions": {"sb3_dfbt": __version__, "torch": str(torch.__version__)},
+            "metadata": dict(metadata or {}),
+        }
+        with atomic_write(path) as tmp, open(tmp, "wb") as f:
+            torch.save(payload, f)
+        return path
+
+
+def check_finite_state(state: Mapping[str, torch.Tensor], where: str) -> None:
+    """Refuse NaN/inf weights and standard deviations that are not > 0: they would forecast NaN."""
+    for key, tensor in state.items():
+        if tensor.is_floating_point() and not torch.isfinite(tensor).all():
+            raise ValueError(f"{where}: tensor {key!r} holds NaN or inf; retrain the belief on finite data")
+        if key.endswith("_std") and (tensor <= 0).any():
+            raise ValueError(f"{where}: normalisation {key!r} must be > 0, got {tensor.tolist()}")
+
+
+#: The belief classes a checkpoint may name, by class name (see :func:`checkpointable`).
+CHECKPOINT_CLASSES: dict[str, type[BeliefModel]] = {}
+
+ModelT = TypeVar("ModelT", bound=type[BeliefModel])
+
+
+def checkpointable(cls: ModelT) -> ModelT:
+    """Class decorator: checkpoints may name ``cls``, so ``load_belief`` can rebuild it from its config."""
+    CHECKPOINT_CLASSES[cls.__name__] = cls
+    return cls

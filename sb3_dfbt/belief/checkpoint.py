@@ -13,49 +13,30 @@ from typing import Any
 
 import torch
 
-from sb3_dfbt.belief.base import BeliefModel, check_config, check_dims
-from sb3_dfbt.files import atomic_write
+from sb3_dfbt.belief.base import (
+    CHECKPOINT_CLASSES,
+    FORMAT,
+    FORMAT_VERSION,
+    BeliefModel,
+    check_config,
+    check_dims,
+    check_finite_state,
+)
 
-FORMAT = "sb3-dfbt-belief"
-FORMAT_VERSION = 1
+# The models register themselves with @checkpointable when their modules load: importing them
+# here is what guarantees that every class a checkpoint may name is known before one is read.
+from sb3_dfbt.belief.dfbt import DFBT  # noqa: F401
+from sb3_dfbt.belief.recursive import AutoregressiveTransformer, RecurrentBelief, RecursiveMLP  # noqa: F401
 
 
 def belief_classes() -> dict[str, type[BeliefModel]]:
-    from sb3_dfbt.belief.dfbt import DFBT
-    from sb3_dfbt.belief.recursive import AutoregressiveTransformer, RecurrentBelief, RecursiveMLP
-
-    return {cls.__name__: cls for cls in (DFBT, RecursiveMLP, RecurrentBelief, AutoregressiveTransformer)}
-
-
-def _versions() -> dict[str, str]:
-    import sb3_dfbt
-
-    return {"sb3_dfbt": str(sb3_dfbt.__version__), "torch": str(torch.__version__)}
+    """The belief classes a checkpoint may name, by class name."""
+    return dict(CHECKPOINT_CLASSES)
 
 
 def save_belief(model: BeliefModel, path: str | os.PathLike, metadata: dict[str, Any] | None = None) -> Path:
-    """Write ``model`` to ``path`` atomically (temporary file in the same folder, then rename)."""
-    name = type(model).__name__
-    if name not in belief_classes():
-        raise TypeError(f"{name} is not a registered belief model ({sorted(belief_classes())})")
-    path = Path(path)
-    state = {k: v.detach().cpu().clone() for k, v in model.state_dict().items()}
-    _check_finite(state, f"{name} (not saved to {path})")
-    payload = {
-        "format": FORMAT,
-        "format_version": FORMAT_VERSION,
-        "model": name,
-        "obs_dim": model.obs_dim,
-        "act_dim": model.act_dim,
-        "horizon": model.horizon,
-        "config": dict(model.config),
-        "state_dict": state,
-        "versions": _versions(),
-        "metadata": dict(metadata or {}),
-    }
-    with atomic_write(path) as tmp, open(tmp, "wb") as f:
-        torch.save(payload, f)
-    return path
+    """Write ``model`` to ``path`` atomically (see :meth:`BeliefModel.save`)."""
+    return model.save(path, metadata)
 
 
 def read_checkpoint(path: str | os.PathLike) -> dict[str, Any]:
@@ -101,15 +82,6 @@ def read_checkpoint(path: str | os.PathLike) -> dict[str, Any]:
     return payload
 
 
-def _check_finite(state: dict[str, torch.Tensor], where: str) -> None:
-    """Refuse NaN/inf weights and standard deviations that are not > 0: they would forecast NaN."""
-    for key, tensor in state.items():
-        if tensor.is_floating_point() and not torch.isfinite(tensor).all():
-            raise ValueError(f"{where}: tensor {key!r} holds NaN or inf; retrain the belief on finite data")
-        if key.endswith("_std") and (tensor <= 0).any():
-            raise ValueError(f"{where}: normalisation {key!r} must be > 0, got {tensor.tolist()}")
-
-
 def belief_skeleton(where: str, name: Any, obs_dim: Any, act_dim: Any, horizon: Any, config: Any) -> BeliefModel:
     """The belief these (untrusted) values describe, built on torch's ``meta`` device: shapes, no memory.
 
@@ -144,7 +116,7 @@ def _checked_skeleton(path: Path, payload: dict[str, Any]) -> tuple[type[BeliefM
             f"{path}: weights do not match the {name} config stored with them "
             f"(missing {missing[:3]}, unexpected {extra[:3]}, wrong shapes {wrong[:3]})"
         )
-    _check_finite(payload["state_dict"], str(path))
+    check_finite_state(payload["state_dict"], str(path))
     return type(skeleton), dict(skeleton.config)
 
 

@@ -14,13 +14,14 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from sb3_dfbt.belief.base import BeliefModel, ConfigKey
+from sb3_dfbt.belief.base import BeliefModel, ConfigKey, checkpointable
 from sb3_dfbt.belief.layers import CausalBlock, masked_mean
 
 #: The paper's size (Wu et al., appendix): pass as ``DFBT(obs_dim, act_dim, horizon, **PAPER_CONFIG)``.
 PAPER_CONFIG: dict[str, Any] = dict(d_model=256, n_layers=10, n_heads=4, dropout=0.1, action_kernel=1)
 
 
+@checkpointable
 class DFBT(BeliefModel):
     """DFBT(obs_dim, act_dim, horizon, **config): forecasts every ŝ_{k+1..k+L} of a window in one pass.
 

@@ -2,15 +2,19 @@
 
 from __future__ import annotations
 
+import csv
+import io
 import statistics
 import time
 from contextlib import contextmanager
+from pathlib import Path
 
 import numpy as np
 import torch
 
 from sb3_dfbt.belief.base import BeliefModel
-from sb3_dfbt.data.windows import WindowDataset
+from sb3_dfbt.belief.checkpoint import load_belief
+from sb3_dfbt.data import NormStats, WindowDataset, load_episodes, split_train_val_test
 from sb3_dfbt.files import save_figure_atomic, write_text_atomic
 
 #: State-dimension groups for a per-group report (positions vs velocities in MuJoCo's layout).
@@ -88,7 +92,6 @@ def held_out_split(metadata: dict, episodes: list) -> tuple[list, list, str]:
     > 0: episodes neither training nor checkpoint selection saw), else ``"validation"`` (held out
     from training, but used to pick the checkpoint).
     """
-    from sb3_dfbt.data import split_train_val_test
 
     train, val, test = split_train_val_test(
         episodes, metadata.get("val_fraction", 0.1), metadata.get("test_fraction", 0.0), metadata.get("split_seed", 0)
@@ -188,12 +191,6 @@ def evaluate_checkpoints(
     test episodes when it has a test split, else its validation episodes (see
     :func:`held_out_split`). Rows: one per checkpoint plus the "state does not change" guess.
     """
-    import csv
-    import io
-    from pathlib import Path
-
-    from sb3_dfbt.belief.checkpoint import load_belief
-    from sb3_dfbt.data import NormStats, WindowDataset, load_episodes
 
     models = [load_belief(p) for p in checkpoints]
     if not horizons or max(horizons) > max(m.horizon for m in models):

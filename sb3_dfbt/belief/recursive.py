@@ -21,10 +21,11 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from sb3_dfbt.belief.base import BeliefModel, ConfigKey
+from sb3_dfbt.belief.base import BeliefModel, ConfigKey, checkpointable
 from sb3_dfbt.belief.layers import CausalBlock, masked_mean, mlp
 
 
+@checkpointable
 class RecursiveMLP(BeliefModel):
     """DATS-like one-step MLP, ŝ_{j+1} = ŝ_j + f(ŝ_j, a_j), rolled out over the window.
 
@@ -66,6 +67,7 @@ class RecursiveMLP(BeliefModel):
         return masked_mean(((pred - states[:, 1:]) ** 2).mean(-1), batch["mask"])
 
 
+@checkpointable
 class RecurrentBelief(BeliefModel):
     """D-Dreamer-like recurrent state-space model, rolled out open loop with its prior.
 
@@ -141,6 +143,7 @@ class RecurrentBelief(BeliefModel):
         )
 
 
+@checkpointable
 class AutoregressiveTransformer(BeliefModel):
     """D-SAC-like causal transformer over (s_j, a_j) tokens, rolled out on its own predictions.
 

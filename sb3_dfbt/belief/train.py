@@ -15,8 +15,10 @@ from typing import Any
 
 import numpy as np
 import torch
+from tqdm.auto import tqdm
 
 from sb3_dfbt.belief.base import BeliefModel
+from sb3_dfbt.belief.checkpoint import belief_classes
 from sb3_dfbt.data.windows import NormStats, WindowDataset
 from sb3_dfbt.files import remove_stale_temporaries, temp_path
 
@@ -31,8 +33,6 @@ MODEL_NAMES = {
 
 def belief_class(name: str) -> type[BeliefModel]:
     """The belief class for a short name (``dfbt``, ``mlp``, ``rnn``, ``ar``) or a class name."""
-    from sb3_dfbt.belief.checkpoint import belief_classes
-
     classes = belief_classes()
     cls_name = MODEL_NAMES.get(name, name)
     if cls_name not in classes:
@@ -179,8 +179,6 @@ def train_belief(
         from torch.utils.tensorboard import SummaryWriter
 
         writer = SummaryWriter(str(log_dir))
-
-    from tqdm.auto import tqdm
 
     bar = tqdm(
         total=max_updates if time_budget_s is None else round(time_budget_s),

@@ -13,6 +13,8 @@ from typing import Any
 
 import gymnasium as gym
 import numpy as np
+from stable_baselines3 import SAC
+from tqdm.auto import tqdm
 
 from sb3_dfbt.data.episodes import Episode
 
@@ -62,7 +64,6 @@ class EpisodeRecorder(gym.Wrapper):
 
 
 def _progress(total: int, desc: str, enabled: bool):
-    from tqdm.auto import tqdm
 
     return tqdm(total=total, desc=desc, disable=not enabled, unit="step")
 
@@ -95,7 +96,6 @@ def collect_random(env_id: str, steps: int, seed: int = 0, progress: bool = True
 
 def train_sac_and_record(env_id: str, steps: int, seed: int = 0, progress: bool = True, **sac_kwargs: Any):
     """Train SB3 SAC for ``steps`` steps; return its replay data as episodes and the trained model."""
-    from stable_baselines3 import SAC
 
     env = EpisodeRecorder(gym.make(env_id))
     model = SAC("MlpPolicy", env, seed=seed, verbose=0, **sac_kwargs)

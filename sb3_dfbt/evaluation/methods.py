@@ -32,6 +32,7 @@ from __future__ import annotations
 import io
 import json
 import os
+import shutil
 import time
 from collections.abc import Callable, Mapping
 from pathlib import Path
@@ -39,6 +40,17 @@ from typing import Any
 
 import gymnasium as gym
 import numpy as np
+from stable_baselines3 import SAC
+from stable_baselines3.common.callbacks import BaseCallback
+
+from sb3_dfbt.adrl import ADRL
+from sb3_dfbt.bpql import BPQL
+from sb3_dfbt.common.delay_free import DelayFreeCriticSAC
+from sb3_dfbt.dfbt_sac import DFBTSAC
+from sb3_dfbt.evaluation import EVAL_SEED_OFFSET, evaluate_returns
+from sb3_dfbt.files import atomic_write, write_bytes_atomic, write_text_atomic
+from sb3_dfbt.wrappers.belief import BeliefObservation
+from sb3_dfbt.wrappers.delay import DelayedObservation
 
 METHODS = (
     "DFBT-SAC",
@@ -88,8 +100,6 @@ def method_env(
     """The env ``method`` learns and is scored in; ``beliefs`` maps the kinds of ``NEEDS_BELIEF``
     (``"dfbt"``, ``"recursive"``, ``"rnn"``, ``"ar"``) to checkpoints (run on ``device``).
     ``horizon`` is the delay window's length (default: the largest delay; see ``DelayedObservation``)."""
-    from sb3_dfbt import BeliefObservation, DelayedObservation
-
     if method not in METHODS:
         raise ValueError(f"unknown method {method!r}; choose from {METHODS}")
     base = gym.make(env_id)
@@ -115,10 +125,6 @@ def method_model(method: str, env: gym.Env, seed: int, **sac_kwargs: Any):
 
 def method_class(method: str) -> type:
     """The SB3 class of ``method``'s agent (what loads its saved ``.zip``)."""
-    from stable_baselines3 import SAC
-
-    from sb3_dfbt import ADRL, BPQL, DFBTSAC
-
     if method not in METHODS:
         raise ValueError(f"unknown method {method!r}; choose from {METHODS}")
     return DFBTSAC if method in DFBT_SAC_KWARGS else {"BPQL": BPQL, "ADRL": ADRL}.get(method, SAC)
@@ -126,9 +132,6 @@ def method_class(method: str) -> type:
 
 def _save_buffer(model, path: Path) -> None:
     """The replay buffer as plain arrays (never a pickle): our algorithms' own format, or SB3's ReplayBuffer rows."""
-    from sb3_dfbt.common.delay_free import DelayFreeCriticSAC
-    from sb3_dfbt.files import write_bytes_atomic
-
     if isinstance(model, DelayFreeCriticSAC):
         model.save_replay_buffer(path)
         return
@@ -141,8 +144,6 @@ def _save_buffer(model, path: Path) -> None:
 
 
 def _load_buffer(model, path: Path) -> None:
-    from sb3_dfbt.common.delay_free import DelayFreeCriticSAC
-
     if isinstance(model, DelayFreeCriticSAC):
         model.load_replay_buffer(path)
         return
@@ -192,11 +193,6 @@ def train_and_evaluate(
     lost, as in any SB3 resume. In one process, segments change nothing: ``learn()`` simply
     goes on where it stopped.
     """
-    from stable_baselines3.common.callbacks import BaseCallback
-
-    from sb3_dfbt.evaluation import EVAL_SEED_OFFSET, evaluate_returns
-    from sb3_dfbt.files import atomic_write, write_text_atomic
-
     if segment is not None and (not isinstance(segment, int) or segment < 1):
         raise ValueError(f"segment={segment!r} must be an int >= 1 (env steps between saved segments)")
     folder = None if resume_dir is None else Path(resume_dir)
@@ -273,8 +269,6 @@ def train_and_evaluate(
     n_transitions = getattr(model, "n_transitions", None)
     per_step = None if n_transitions is None or not model.num_timesteps else int(n_transitions) / model.num_timesteps
     if folder is not None:
-        import shutil
-
         shutil.rmtree(folder, ignore_errors=True)  # finished: the segments are not needed any more
     return dict(
         env_id=env_id,

@@ -1,17 +1,19 @@
 """Gymnasium wrappers: delayed observations, and beliefs over them.
 
-``VecBeliefObservation`` (an SB3 VecEnv wrapper) loads on first use, keeping this import light.
+``BeliefObservation`` and ``VecBeliefObservation`` forecast with a torch belief model: they load
+on first use, so importing the delay wrapper stays light (numpy and gymnasium only).
 """
 
-from sb3_dfbt.wrappers.belief import BeliefObservation
+import importlib
+
 from sb3_dfbt.wrappers.delay import DelayedObservation, flatten_delayed_observation, parse_delay
+
+_LAZY = {"BeliefObservation": "sb3_dfbt.wrappers.belief", "VecBeliefObservation": "sb3_dfbt.wrappers.vec_belief"}
 
 
 def __getattr__(name: str):
-    if name == "VecBeliefObservation":
-        from sb3_dfbt.wrappers.vec_belief import VecBeliefObservation
-
-        return VecBeliefObservation
+    if name in _LAZY:
+        return getattr(importlib.import_module(_LAZY[name]), name)
     raise AttributeError(f"module 'sb3_dfbt.wrappers' has no attribute {name!r}")
 
 

@@ -1,4 +1,9 @@
-"""Act on a belief: replace the delayed observation by the forecast of the present state."""
+"""Act on a belief: replace the delayed observation by the forecast of the present state.
+
+This wrapper forecasts with a belief model, so it sits above :mod:`sb3_dfbt.belief` in the
+layering (the delay wrapper sits below everything); ``sb3_dfbt.BeliefObservation`` loads it,
+and torch with it, on first use.
+"""
 
 from __future__ import annotations
 
@@ -7,8 +12,13 @@ from typing import Any
 
 import gymnasium as gym
 import numpy as np
+import torch
 
+from sb3_dfbt.belief.base import BeliefModel
+from sb3_dfbt.belief.checkpoint import load_belief
+from sb3_dfbt.data import dataset_name
 from sb3_dfbt.wrappers.delay import DelayedObservation
+from sb3_dfbt.wrappers.registration import base_env_id
 
 __all__ = ["BeliefObservation"]
 
@@ -27,8 +37,6 @@ def _find_delay_wrapper(env: gym.Env) -> DelayedObservation:
 
 def pretrain_commands(env_id: str, horizon: int, out: str | os.PathLike) -> str:
     """The two shell commands that make a DFBT checkpoint for ``env_id`` (collect data, pretrain)."""
-    from sb3_dfbt.data import dataset_name
-
     return (
         f"sb3-dfbt collect --env {env_id} --kind mixed\n"
         f"sb3-dfbt pretrain --dataset {dataset_name(env_id, 'mixed')} --model dfbt --horizon {horizon} --out {out}"
@@ -43,11 +51,6 @@ def resolve_belief(
     Returns ``(model in eval mode on its device, device, checkpoint path or None)``. A missing
     checkpoint raises ``FileNotFoundError`` with the commands that make it (for ``env_id``).
     """
-    import torch
-
-    from sb3_dfbt.belief import load_belief
-    from sb3_dfbt.belief.base import BeliefModel
-
     device = torch.device(("cuda" if torch.cuda.is_available() else "cpu") if device == "auto" else device)
     path = str(belief) if isinstance(belief, (str, os.PathLike)) else None
     if path is not None:
@@ -78,8 +81,6 @@ def forecast_batch(belief, x: dict[str, np.ndarray], device) -> tuple[np.ndarray
     Forecast i of a causal belief does not depend on later rows, so the batch is forecast once
     at its longest delay and row i keeps its first d_i rows. With d_i = 0 the state is s_t itself.
     """
-    import torch
-
     delays = np.rint(np.asarray(x["delay"])[:, 0]).astype(int)
     states = np.asarray(x["observation"], dtype=np.float32).copy()
     forecasts = [np.zeros((0, belief.obs_dim), np.float32) for _ in delays]
@@ -138,8 +139,6 @@ class BeliefObservation(gym.Wrapper, gym.utils.RecordConstructorArgs):
         if len(base_space.shape) != 1:
             raise TypeError(f"beliefs forecast flat state vectors; the observation space has shape {base_space.shape}")
         #: belief_path: the checkpoint the belief came from (None when a model object was given).
-        from sb3_dfbt.zoo.envs import base_env_id
-
         self.belief, self.device, self.belief_path = resolve_belief(
             belief, base_space.shape[0], delayed.act_dim, delayed.horizon, device, env_id=base_env_id(env)
         )

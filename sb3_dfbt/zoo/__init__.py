@@ -5,7 +5,7 @@ as ``sb3_dfbt_zoo.pth``) calls these functions right after the rl-zoo3 module th
 has executed, so ``python -m rl_zoo3.train --algo dfbt_sac ...`` needs no extra flag:
 
 - ``rl_zoo3.utils``: :func:`register_algos` adds the algorithms to ``ALGOS`` (and registers
-  the delayed env ids of :mod:`sb3_dfbt.zoo.envs`);
+  the delayed env ids of :mod:`sb3_dfbt.wrappers.registration`);
 - ``rl_zoo3.hyperparams_opt``: :func:`register_samplers` adds the Optuna samplers;
 - ``rl_zoo3.exp_manager``: :func:`patch_experiment_manager` makes sb3-dfbt's own
   ``hyperparams/<algo>.yml`` the default ``--conf-file`` of its algorithms, and lets the
@@ -22,15 +22,22 @@ import inspect
 from pathlib import Path
 from types import ModuleType
 
+from sb3_dfbt.adrl import ADRL
+from sb3_dfbt.bpql import BPQL
+from sb3_dfbt.dfbt_sac import DFBTSAC
+from sb3_dfbt.wrappers.registration import max_delay, register_delayed_envs
+from sb3_dfbt.zoo.samplers import (
+    MAX_N_STEPS_ATTR,
+    N_STEPS_CAP,
+    convert_dfbt_sac_params,
+    sample_dfbt_sac_params,
+)
+
 ALGO_NAMES = ("dfbt_sac", "bpql", "adrl")
+PATCHED = "_sb3_dfbt"  # marks rl-zoo3's patched objective, so patching twice is a no-op
 
 
 def register_algos(utils: ModuleType) -> None:
-    from sb3_dfbt.adrl import ADRL
-    from sb3_dfbt.bpql import BPQL
-    from sb3_dfbt.dfbt_sac import DFBTSAC
-    from sb3_dfbt.zoo.envs import register_delayed_envs
-
     utils.ALGOS.setdefault("dfbt_sac", DFBTSAC)
     utils.ALGOS.setdefault("bpql", BPQL)
     utils.ALGOS.setdefault("adrl", ADRL)
@@ -38,8 +45,6 @@ def register_algos(utils: ModuleType) -> None:
 
 
 def register_samplers(hyperparams_opt: ModuleType) -> None:
-    from sb3_dfbt.zoo.samplers import convert_dfbt_sac_params, sample_dfbt_sac_params
-
     hyperparams_opt.HYPERPARAMS_SAMPLER.setdefault("dfbt_sac", sample_dfbt_sac_params)
     hyperparams_opt.HYPERPARAMS_CONVERTER.setdefault("dfbt_sac", convert_dfbt_sac_params)
     # BPQL and ADRL tune what SAC tunes.
@@ -59,12 +64,9 @@ def default_config(algo: str) -> Path | None:
 def patch_experiment_manager(exp_manager: ModuleType) -> None:
     """Default ``--conf-file`` for our algorithms, and min(Δ, 16) recorded on each ``dfbt_sac`` trial
     before rl-zoo3 samples it (samplers see no env)."""
-    from sb3_dfbt.zoo.envs import max_delay
-    from sb3_dfbt.zoo.samplers import MAX_N_STEPS_ATTR, N_STEPS_CAP
-
     manager = exp_manager.ExperimentManager
     objective = manager.objective
-    if getattr(objective, "_sb3_dfbt", False):
+    if getattr(objective, PATCHED, False):
         return
     init = manager.__init__
     signature = inspect.signature(init)
@@ -85,13 +87,15 @@ def patch_experiment_manager(exp_manager: ModuleType) -> None:
             trial.set_user_attr(MAX_N_STEPS_ATTR, min(delay or N_STEPS_CAP, N_STEPS_CAP))
         return objective(self, trial)
 
-    objective_with_delay._sb3_dfbt = True
+    setattr(objective_with_delay, PATCHED, True)
     manager.objective = objective_with_delay
     manager.__init__ = init_with_our_config
 
 
 def register() -> None:
     """Do what the start-up hook does, by hand (imports rl-zoo3)."""
+    # Lazy on purpose: the start-up hook imports this module while rl-zoo3 is still loading, so
+    # rl-zoo3 must not be imported at the top of it.
     import rl_zoo3.exp_manager
     import rl_zoo3.hyperparams_opt
     import rl_zoo3.utils

@@ -16,6 +16,7 @@ def sample_dfbt_sac_params(trial, n_actions: int, n_envs: int, additional_args: 
     n = min(N, d_t) per transition, so N above the env's largest delay Δ changes nothing: the
     range stops at Δ, which the experiment manager records on the trial before sampling.
     """
+    # Lazy on purpose: this module loads while rl_zoo3.hyperparams_opt itself is loading (start-up hook).
     from rl_zoo3.hyperparams_opt import sample_sac_params
 
     params = sample_sac_params(trial, n_actions, n_envs, additional_args)
@@ -28,6 +29,7 @@ def sample_dfbt_sac_params(trial, n_actions: int, n_envs: int, additional_args: 
 
 def convert_dfbt_sac_params(sampled: dict[str, Any]) -> dict[str, Any]:
     """A trial's raw parameters as DFBTSAC arguments (``n_steps`` and ``policy_delay`` pass through)."""
+    # Lazy on purpose, as above.
     from rl_zoo3.hyperparams_opt import convert_offpolicy_params
 
     sampled = dict(sampled)

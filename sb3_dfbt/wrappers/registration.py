@@ -22,6 +22,8 @@ from typing import Any
 
 import gymnasium as gym
 
+from sb3_dfbt.wrappers.delay import DelayedObservation, parse_delay
+
 BASE_ENVS = ("Pendulum-v1", "HalfCheetah-v5", "Hopper-v5", "Walker2d-v5")
 CONSTANT_DELAYS = (4, 8, 16, 32, 64, 128)
 RANGE_HIGHS = (8, 32, 128)  # U(1, K), the paper's stochastic settings
@@ -48,8 +50,6 @@ def make_delayed_env(
 
     ``flatten=True`` gives the flat augmented state of A-SAC; other keyword arguments go to the base env.
     """
-    from sb3_dfbt.wrappers import DelayedObservation
-
     if isinstance(delay, list):
         delay = tuple(delay)
     return DelayedObservation(
@@ -74,8 +74,6 @@ def register_delayed_envs() -> list[str]:
 
 def max_delay(env_id: str) -> int | None:
     """The largest delay H of a registered delayed id, or None for any other env."""
-    from sb3_dfbt.wrappers.delay import parse_delay
-
     try:
         delay = gym.spec(env_id).kwargs.get("delay")
     except gym.error.Error:
