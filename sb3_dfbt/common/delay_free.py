@@ -464,6 +464,7 @@ class DelayFreeCriticSAC(SAC):
         """Called after each actor update, on the same batch: for algorithms with more than one actor (ADRL)."""
 
     def train(self, gradient_steps: int, batch_size: int = 64) -> None:
+        """SAC's update on delay-free batches: per batch α and the actor (every ``policy_delay``), the critic, Q̄."""
         buffer = self._delay_free_buffer()
         if buffer.size() == 0:
             return  # nothing delivered yet: early steps of a long delay
