@@ -86,7 +86,8 @@ def check_config(cls: type[BeliefModel], config: Mapping[str, Any]) -> dict[str,
 
 def check_dims(owner: str, **dims: Any) -> None:
     for name, value in dims.items():
-        if not isinstance(value, numbers.Integral) or isinstance(value, (bool, np.bool_)) or not 1 <= value <= MAX_DIM:
+        is_int = isinstance(value, numbers.Integral) and not isinstance(value, (bool, np.bool_))
+        if not is_int or not 1 <= int(value) <= MAX_DIM:
             raise ValueError(f"{owner}: {name}={value!r} must be an int in 1..{MAX_DIM}")
 
 
@@ -102,6 +103,16 @@ class BeliefModel(nn.Module):
     #: Peak learning rate ``train_belief`` uses unless told otherwise.
     default_lr: ClassVar[float] = 1e-3
 
+    # Normalisation buffers (registered in __init__, so they travel with the weights).
+    obs_mean: torch.Tensor
+    obs_std: torch.Tensor
+    act_mean: torch.Tensor
+    act_std: torch.Tensor
+    rew_mean: torch.Tensor
+    rew_std: torch.Tensor
+    #: The ``metadata`` of the checkpoint the model was loaded from (empty for a new model).
+    checkpoint_metadata: dict[str, Any]
+
     def __init__(self, obs_dim: int, act_dim: int, horizon: int, **config: Any):
         super().__init__()
         check_dims(type(self).__name__, obs_dim=obs_dim, act_dim=act_dim, horizon=horizon)
@@ -113,6 +124,7 @@ class BeliefModel(nn.Module):
         self.register_buffer("act_std", torch.ones(act_dim))
         self.register_buffer("rew_mean", torch.zeros(()))
         self.register_buffer("rew_std", torch.ones(()))
+        self.checkpoint_metadata = {}
 
     # -- normalisation ------------------------------------------------------------------------
     @classmethod

@@ -47,8 +47,10 @@ class RecursiveMLP(BeliefModel):
         super().__init__(obs_dim, act_dim, horizon, **config)
         c = self.config
         self.net = mlp([obs_dim + act_dim] + [c["hidden"]] * c["n_layers"] + [obs_dim])
-        nn.init.zeros_(self.net[-1].weight)  # start at "the state does not change"
-        nn.init.zeros_(self.net[-1].bias)
+        last = self.net[-1]
+        assert isinstance(last, nn.Linear)
+        nn.init.zeros_(last.weight)  # start at "the state does not change"
+        nn.init.zeros_(last.bias)
 
     def step(self, s: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
         return s + self.net(torch.cat([s, a], dim=-1))  # ŝ_{j+1} = ŝ_j + f(ŝ_j, a_j)

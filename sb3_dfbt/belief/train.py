@@ -63,12 +63,12 @@ def check_budget(max_updates: Any, time_budget_s: Any, batch_size: Any = 64, lr:
     if time_budget_s is not None and (
         isinstance(time_budget_s, bool)
         or not isinstance(time_budget_s, numbers.Real)
-        or not 0 < time_budget_s < math.inf
+        or not 0 < float(time_budget_s) < math.inf
     ):
         raise ValueError(f"time_budget_s={time_budget_s!r} must be a number of seconds > 0 (or None with max_updates)")
     if not _is_int(batch_size) or batch_size < 1:
         raise ValueError(f"batch_size={batch_size!r} must be an int >= 1")
-    if isinstance(lr, bool) or not isinstance(lr, numbers.Real) or not 0 < lr < math.inf:
+    if isinstance(lr, bool) or not isinstance(lr, numbers.Real) or not 0 < float(lr) < math.inf:
         raise ValueError(f"lr={lr!r} must be a number > 0")
 
 
@@ -110,6 +110,145 @@ class TrainResult:
     history: list[dict[str, float]] = field(default_factory=list)
 
 
+@dataclass(frozen=True)
+class Schedule:
+    """When training stops and how the learning rate moves: a budget in updates, seconds or both."""
+
+    max_updates: int | None
+    time_budget_s: float | None
+    warmup_updates: int
+
+    def fraction_done(self, updates: int, seconds: float) -> float:
+        """How much of the budget is spent: the larger of the two fractions (whichever ends first)."""
+        parts = []
+        if self.max_updates is not None:
+            parts.append(updates / self.max_updates)
+        if self.time_budget_s is not None:
+            parts.append(seconds / self.time_budget_s)
+        return max(parts)
+
+    def lr_scale(self, updates: int, seconds: float) -> float:
+        """Linear warm-up, then cosine decay over the budget (in updates or in seconds)."""
+        frac = self.fraction_done(updates, seconds)
+        return min(1.0, (updates + 1) / self.warmup_updates) * 0.5 * (1.0 + math.cos(math.pi * frac))
+
+
+def window_lengths(
+    model: BeliefModel, train: WindowDataset, window_length: int | None, random_lengths: bool | str
+) -> tuple[list[int], np.ndarray]:
+    """The window lengths training draws from, and how often each is drawn.
+
+    Random lengths: windows of L = 8, 16, ... up to the training length, each batch holding the
+    same number of tokens, so short horizons see many more windows for the same compute.
+    "uniform" draws each L equally often; "proportional" draws L with probability ∝ L, which
+    keeps more of the budget on the long horizons.
+    """
+    if random_lengths not in (False, True, "uniform", "proportional"):
+        raise ValueError(f"random_lengths={random_lengths!r}: use False, True, 'uniform' or 'proportional'")
+    length = min(window_length or model.train_length or model.horizon, model.horizon, train.horizon)
+    lengths = (
+        sorted({min(length, 2**j) for j in range(3, max(3, length.bit_length()) + 1)}) if random_lengths else [length]
+    )
+    weights = np.array(lengths, float) if random_lengths == "proportional" else np.ones(len(lengths))
+    return lengths, weights / weights.sum()
+
+
+def update_step(
+    model: BeliefModel, opt: torch.optim.Optimizer, batch: dict[str, torch.Tensor], grad_clip: float
+) -> float:
+    """One gradient step on the model's own objective; returns the loss (refused when not finite)."""
+    loss = model.loss(batch)
+    opt.zero_grad(set_to_none=True)
+    loss.backward()
+    torch.nn.utils.clip_grad_norm_(model.parameters(), grad_clip)
+    opt.step()
+    return loss.item()
+
+
+class BestKeeper:
+    """Validate now and then, keep the best weights, and write them beside the target checkpoint.
+
+    The running best goes to a hidden file next to ``target``; :meth:`finish` renames it over
+    ``target`` in one step, so a run that is killed or fails leaves the previous checkpoint as it was.
+    """
+
+    def __init__(
+        self,
+        model: BeliefModel,
+        val: WindowDataset | None,
+        *,
+        val_windows: int,
+        seed: int,
+        target: Path | None,
+        metadata: dict[str, Any] | None,
+    ) -> None:
+        self.model, self.val, self.target, self.metadata = model, val, target, metadata
+        self.starts = val.fixed_starts(val_windows, seed) if val is not None and len(val) else None
+        self.baseline = no_change_mse(model, val, self.starts) if val is not None and self.starts is not None else None
+        self.running = None if target is None else temp_path(target, "running")
+        self.best_state: dict[str, torch.Tensor] | None = None
+        self.result = TrainResult(0, 0.0, None, 0, self.baseline)
+
+    def validate(self, updates: int, seconds: float, loss: float) -> float | None:
+        """Forecast MSE on the validation windows (None without them); keeps and writes a new best."""
+        if self.val is None or self.starts is None:
+            return None
+        val_mse = validation_mse(self.model, self.val, self.starts)
+        self.result.history.append(dict(update=updates, seconds=seconds, train_loss=loss, val_mse=val_mse))
+        if self.result.best_val_mse is None or val_mse < self.result.best_val_mse:
+            self.result.best_val_mse, self.result.best_update = val_mse, updates
+            self.best_state = copy.deepcopy(self.model.state_dict())
+            if self.running is not None:
+                self.model.save(self.running, _metadata(self.metadata, updates, seconds, val_mse, self.baseline))
+        return val_mse
+
+    def finish(self, updates: int, seconds: float) -> TrainResult:
+        """Load the best weights back and swap the checkpoint in."""
+        self.result.updates, self.result.train_seconds = updates, seconds
+        if self.best_state is not None:
+            self.model.load_state_dict(self.best_state)
+        elif self.running is not None:  # never validated: the final weights are the checkpoint
+            self.model.save(self.running, _metadata(self.metadata, updates, seconds, None, self.baseline))
+        if self.running is not None and self.target is not None:
+            os.replace(self.running, self.target)  # the finished run's best checkpoint, in one rename
+        self.model.eval()
+        return self.result
+
+    def abandon(self) -> None:
+        if self.running is not None:
+            self.running.unlink(missing_ok=True)
+
+
+def _checkpoint_target(checkpoint_path: str | os.PathLike | None) -> Path | None:
+    if checkpoint_path is None:
+        return None
+    target = Path(checkpoint_path)
+    if target.is_dir():
+        raise IsADirectoryError(f"checkpoint_path {target} is a folder; give a file name, e.g. {target / 'belief.pt'}")
+    target.parent.mkdir(parents=True, exist_ok=True)
+    remove_stale_temporaries(target)
+    return target
+
+
+def _tensorboard(log_dir: str | os.PathLike) -> Any:
+    # Lazy on purpose: tensorboard is optional, needed only with log_dir.
+    from torch.utils.tensorboard import SummaryWriter
+
+    return SummaryWriter(str(log_dir))
+
+
+def _progress_bar(model: BeliefModel, schedule: Schedule, progress: bool) -> tqdm:
+    by_time = schedule.time_budget_s is not None
+    return tqdm(
+        total=round(schedule.time_budget_s) if schedule.time_budget_s is not None else schedule.max_updates,
+        unit="s" if by_time else "upd",
+        desc=f"pretrain {type(model).__name__}",
+        disable=not progress,
+        # seconds advance in fractions: show them rounded
+        bar_format="{l_bar}{bar}| {n:.0f}/{total:.0f} s [{elapsed}<{remaining}{postfix}]" if by_time else None,
+    )
+
+
 def train_belief(
     model: BeliefModel,
     train: WindowDataset,
@@ -136,136 +275,68 @@ def train_belief(
 
     The time budget counts training only: validation pauses the clock, so a model whose
     forecasts are slow to evaluate is not charged for it. The best weights on validation
-    (forecast MSE over the full horizon) are kept and loaded back at the end. With
-    ``checkpoint_path`` they are also written, each time they improve, to a hidden file beside
-    it, which replaces ``checkpoint_path`` in one rename only when the run finishes: a run
-    that is killed or fails leaves the previous checkpoint as it was.
+    (forecast MSE over the full horizon, ``evaluations`` times over the budget) are kept and
+    loaded back at the end. With ``checkpoint_path`` they are also written, each time they
+    improve, to a hidden file beside it, which replaces ``checkpoint_path`` in one rename only
+    when the run finishes (see :class:`BestKeeper`).
     """
     lr = model.default_lr if lr is None else lr
-    random_lengths = model.random_lengths if random_lengths is None else random_lengths
     check_budget(max_updates, time_budget_s, batch_size, lr)
     for name, value in (("evaluations", evaluations), ("val_windows", val_windows), ("warmup_updates", warmup_updates)):
         if not _is_int(value) or value < 1:
             raise ValueError(f"{name}={value!r} must be an int >= 1")
-    target = None if checkpoint_path is None else Path(checkpoint_path)
-    if target is not None:
-        if target.is_dir():
-            raise IsADirectoryError(
-                f"checkpoint_path {target} is a folder; give a file name, e.g. {target / 'belief.pt'}"
-            )
-        target.parent.mkdir(parents=True, exist_ok=True)
-        remove_stale_temporaries(target)
+    lengths, weights = window_lengths(
+        model, train, window_length, model.random_lengths if random_lengths is None else random_lengths
+    )
+    target = _checkpoint_target(checkpoint_path)
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
-    if max_updates is not None:
-        warmup_updates = max(1, min(warmup_updates, max_updates // 10))
-    length = min(window_length or model.train_length or model.horizon, model.horizon, train.horizon)
-    # Random lengths: windows of L = 8, 16, ... up to ``length``, each batch holding the same
-    # number of tokens, so short horizons see many more windows for the same compute.
-    # "uniform" draws each L equally often; "proportional" draws L with probability ∝ L, which
-    # keeps more of the budget on the long horizons.
-    if random_lengths not in (False, True, "uniform", "proportional"):
-        raise ValueError(f"random_lengths={random_lengths!r}: use False, True, 'uniform' or 'proportional'")
-    lengths = (
-        sorted({min(length, 2**j) for j in range(3, max(3, length.bit_length()) + 1)}) if random_lengths else [length]
-    )
-    weights = np.array(lengths, float) if random_lengths == "proportional" else np.ones(len(lengths))
-    weights /= weights.sum()
+    warmup = warmup_updates if max_updates is None else max(1, min(warmup_updates, max_updates // 10))
+    schedule = Schedule(max_updates, time_budget_s, warmup)
     opt = torch.optim.AdamW(model.parameters(), lr=lr, weight_decay=weight_decay, betas=(0.9, 0.999))
-    val_starts = val.fixed_starts(val_windows, seed) if val is not None and len(val) else None
-    baseline = no_change_mse(model, val, val_starts) if val_starts is not None else None
-    writer = None
-    if log_dir is not None:
-        from torch.utils.tensorboard import SummaryWriter
-
-        writer = SummaryWriter(str(log_dir))
-
-    bar = tqdm(
-        total=max_updates if time_budget_s is None else round(time_budget_s),
-        unit="upd" if time_budget_s is None else "s",
-        desc=f"pretrain {type(model).__name__}",
-        disable=not progress,
-        # seconds advance in fractions: show them rounded
-        bar_format=None
-        if time_budget_s is None
-        else "{l_bar}{bar}| {n:.0f}/{total:.0f} s [{elapsed}<{remaining}{postfix}]",
-    )
-
-    def fraction_done(updates: int, seconds: float) -> float:
-        parts = []
-        if max_updates is not None:
-            parts.append(updates / max_updates)
-        if time_budget_s is not None:
-            parts.append(seconds / time_budget_s)
-        return max(parts)
-
-    result = TrainResult(0, 0.0, None, 0, baseline)
-    best_state = None
-    running = None if target is None else temp_path(target, "running")
+    keeper = BestKeeper(model, val, val_windows=val_windows, seed=seed, target=target, metadata=metadata)
+    writer = None if log_dir is None else _tensorboard(log_dir)
+    bar = _progress_bar(model, schedule, progress)
     try:
         next_eval, updates, train_seconds = 1.0 / evaluations, 0, 0.0
         model.train()
-        while fraction_done(updates, train_seconds) < 1.0:
+        while schedule.fraction_done(updates, train_seconds) < 1.0:
             start = time.perf_counter()
-            frac = fraction_done(updates, train_seconds)
-            # Linear warm-up, then cosine decay over the budget (in updates or in seconds).
-            scale = min(1.0, (updates + 1) / warmup_updates) * 0.5 * (1.0 + math.cos(math.pi * frac))
+            scale = schedule.lr_scale(updates, train_seconds)
             for group in opt.param_groups:
                 group["lr"] = lr * scale
-            L = lengths[rng.choice(len(lengths), p=weights)] if len(lengths) > 1 else length
-            loss = model.loss(to_tensors(train.sample(max(1, batch_size * length // L), rng, L)))
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            torch.nn.utils.clip_grad_norm_(model.parameters(), grad_clip)
-            opt.step()
-            loss_value = loss.item()
-            if not math.isfinite(loss_value):
+            L = lengths[rng.choice(len(lengths), p=weights)] if len(lengths) > 1 else lengths[0]
+            batch = to_tensors(train.sample(max(1, batch_size * lengths[-1] // L), rng, L))
+            loss = update_step(model, opt, batch, grad_clip)
+            if not math.isfinite(loss):
                 raise FloatingPointError(
-                    f"the {type(model).__name__} training loss became {loss_value} at update {updates + 1}; "
+                    f"the {type(model).__name__} training loss became {loss} at update {updates + 1}; "
                     f"lower the learning rate (now {lr}) or check the data for extreme values"
                     + ("" if target is None else f" ({target} was left as it was)")
                 )
             updates += 1
             elapsed = time.perf_counter() - start
             train_seconds += elapsed
-            bar.update(
-                1 if time_budget_s is None else max(0.0, min(elapsed, bar.total - bar.n))
-            )  # the last update overshoots
+            bar.update(1 if time_budget_s is None else max(0.0, min(elapsed, bar.total - bar.n)))  # no overshoot
             if writer is not None and updates % 20 == 0:
-                writer.add_scalar("train/loss", loss_value, updates)
+                writer.add_scalar("train/loss", loss, updates)
                 writer.add_scalar("train/lr", lr * scale, updates)
-            frac = fraction_done(updates, train_seconds)
-            if val_starts is not None and (frac >= next_eval or frac >= 1.0):
+            frac = schedule.fraction_done(updates, train_seconds)
+            if frac >= next_eval or frac >= 1.0:
                 next_eval += 1.0 / evaluations
-                val_mse = validation_mse(model, val, val_starts)
-                result.history.append(
-                    dict(update=updates, seconds=train_seconds, train_loss=loss_value, val_mse=val_mse)
-                )
-                if writer is not None:
-                    writer.add_scalar("val/forecast_mse", val_mse, updates)
-                bar.set_postfix(loss=f"{loss_value:.4f}", val=f"{val_mse:.4f}", refresh=False)
-                if result.best_val_mse is None or val_mse < result.best_val_mse:
-                    result.best_val_mse, result.best_update = val_mse, updates
-                    best_state = copy.deepcopy(model.state_dict())
-                    if checkpoint_path is not None:
-                        model.save(running, _metadata(metadata, updates, train_seconds, val_mse, baseline))
+                val_mse = keeper.validate(updates, train_seconds, loss)
+                if val_mse is not None:
+                    bar.set_postfix(loss=f"{loss:.4f}", val=f"{val_mse:.4f}", refresh=False)
+                    if writer is not None:
+                        writer.add_scalar("val/forecast_mse", val_mse, updates)
+        return keeper.finish(updates, train_seconds)
+    except BaseException:
+        keeper.abandon()
+        raise
+    finally:
         bar.close()
         if writer is not None:
             writer.close()
-        result.updates, result.train_seconds = updates, train_seconds
-        if best_state is not None:
-            model.load_state_dict(best_state)
-        elif running is not None:
-            model.save(running, _metadata(metadata, updates, train_seconds, None, baseline))
-        if running is not None:
-            os.replace(running, target)  # the finished run's best checkpoint, in one rename
-        model.eval()
-        return result
-    except BaseException:
-        if running is not None:
-            running.unlink(missing_ok=True)
-        bar.close()
-        raise
 
 
 def _metadata(
