@@ -40,7 +40,7 @@ def temp_path(path: Path, kind: str = "tmp") -> Path:
 
 def remove_stale_temporaries(path: Path) -> list[Path]:
     """Delete the temporary siblings of ``path`` left by processes that no longer run; returns them."""
-    removed = []
+    removed: list[Path] = []
     if not path.parent.is_dir():
         return removed
     # ".<name>.<pid>.<random>.tmp[.sfx]", and the temporaries of those (".<that>.<pid>.<random>.tmp[.sfx]")

@@ -48,7 +48,8 @@ def split_episodes(
         return list(episodes), []
     order = np.random.default_rng(seed).permutation(len(episodes))
     target = val_fraction * sum(len(e) for e in episodes)
-    val_ids, held = [], 0
+    val_ids: list[int] = []
+    held = 0
     for i in order:
         if held >= target and val_ids:
             break
