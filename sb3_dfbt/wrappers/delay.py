@@ -7,15 +7,18 @@ the agent observes ``s_{t-d_t}`` together with the ``d_t`` actions and rewards t
 from __future__ import annotations
 
 import numbers
-from typing import Any, Literal
+from typing import Any, Literal, cast
 
 import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-__all__ = ["DelayedObservation", "flatten_delayed_observation", "parse_delay"]
+__all__ = ["Arrival", "DelaySpec", "DelayedObservation", "flatten_delayed_observation", "parse_delay"]
 
+#: How delayed states reach the agent (see :class:`DelayedObservation`'s ``arrival``).
 Arrival = Literal["ordered", "independent"]
+#: What ``delay=`` accepts: ``Δ`` (constant), or ``(low, high)`` as a tuple or list (checked by :func:`parse_delay`).
+DelaySpec = int | tuple[int, ...] | list[int]
 WINDOW_KEYS = ("observation", "actions", "rewards", "mask", "delay")
 # Delays are drawn in blocks: one generator call per step would dominate the wrapper's cost.
 _DRAW_BLOCK = 512
@@ -24,11 +27,11 @@ _DRAW_BLOCK = 512
 MAX_DELAY = 100_000
 
 
-def _is_int(value: Any) -> bool:
+def _is_int(value: object) -> bool:
     return isinstance(value, numbers.Integral) and not isinstance(value, bool)
 
 
-def parse_delay(delay: int | tuple[int, int] | list[int]) -> tuple[int, int]:
+def parse_delay(delay: DelaySpec) -> tuple[int, int]:
     """Return ``(low, high)`` for a constant delay ``Δ`` or a range ``(low, high)``.
 
     Raises ``TypeError``/``ValueError`` with the accepted forms when ``delay`` is not one.
@@ -37,10 +40,6 @@ def parse_delay(delay: int | tuple[int, int] | list[int]) -> tuple[int, int]:
         f"use an int in 1..{MAX_DELAY} (constant delay) or a pair (low, high) with 0 <= low <= high, 1 <= "
         f"high <= {MAX_DELAY}"
     )
-    if _is_int(delay):
-        if not 1 <= delay <= MAX_DELAY:
-            raise ValueError(f"delay={delay!r} is not a delay this wrapper can hold: {usage}.")
-        return int(delay), int(delay)
     if isinstance(delay, (tuple, list)):
         if len(delay) != 2 or not all(_is_int(v) for v in delay):
             raise TypeError(f"delay={delay!r} must hold exactly two ints: {usage}.")
@@ -48,6 +47,11 @@ def parse_delay(delay: int | tuple[int, int] | list[int]) -> tuple[int, int]:
         if low < 0 or low > high or not 1 <= high <= MAX_DELAY:
             raise ValueError(f"delay={delay!r} is not a valid range: {usage}.")
         return low, high
+    if _is_int(delay):
+        value = int(delay)
+        if not 1 <= value <= MAX_DELAY:
+            raise ValueError(f"delay={delay!r} is not a delay this wrapper can hold: {usage}.")
+        return value, value
     raise TypeError(f"delay={delay!r} has type {type(delay).__name__}: {usage}.")
 
 
@@ -65,9 +69,62 @@ def flatten_delayed_observation(obs: dict[str, np.ndarray]) -> np.ndarray:
 
 def flat_observation_space(dict_space: spaces.Dict) -> spaces.Box:
     """The Box that :func:`flatten_delayed_observation` maps ``dict_space`` into (bounds flattened alike)."""
-    lows = flatten_delayed_observation({k: s.low for k, s in dict_space.items()})
-    highs = flatten_delayed_observation({k: s.high for k, s in dict_space.items()})
+    boxes: dict[str, spaces.Box] = {}
+    for key, space in dict_space.items():
+        # Every entry of a DelayedObservation window is a Box (see _window_space).
+        assert isinstance(space, spaces.Box), f"window entry {key!r} is {space}, not a Box"
+        boxes[key] = space
+    lows = flatten_delayed_observation({k: s.low for k, s in boxes.items()})
+    highs = flatten_delayed_observation({k: s.high for k, s in boxes.items()})
     return spaces.Box(lows, highs, dtype=np.float32)
+
+
+def _check_horizon(horizon: int | None, delay_high: int) -> int:
+    """The window's length H: ``horizon``, or the largest delay when it is None."""
+    if horizon is None:
+        return delay_high
+    if not _is_int(horizon) or not delay_high <= horizon <= MAX_DELAY:
+        raise ValueError(
+            f"horizon={horizon!r}: the window must hold the largest delay, so give an int in "
+            f"{delay_high}..{MAX_DELAY} (or None)"
+        )
+    return int(horizon)
+
+
+def _check_arrival(arrival: str) -> Arrival:
+    """``arrival`` itself, refused unless it is one of the two :data:`Arrival` modes (env kwargs come untyped)."""
+    if arrival not in ("ordered", "independent"):
+        raise ValueError(f"arrival={arrival!r}: use 'ordered' (network-like) or 'independent' (redrawn each step).")
+    return cast(Arrival, arrival)  # checked just above
+
+
+def _box_space(name: str, space: spaces.Space) -> spaces.Box:
+    """``space`` itself, refused unless it is a ``Box`` (``name`` says which of the env's spaces)."""
+    if not isinstance(space, spaces.Box):
+        raise TypeError(
+            f"DelayedObservation supports Box {name} spaces only, got {space}. "
+            f"Wrap the env first, e.g. with gymnasium.wrappers.FlattenObservation or a discretising wrapper."
+        )
+    return space
+
+
+def _window_space(base_obs: spaces.Box, act: spaces.Box, horizon: int) -> spaces.Dict:
+    """The Dict space of a window of ``horizon`` steps over an env with these observation and action spaces.
+
+    Action bounds are widened to include 0, the value of the rows past the delay.
+    """
+    H = horizon
+    act_low = np.minimum(act.low.reshape(-1), 0.0).astype(np.float32)
+    act_high = np.maximum(act.high.reshape(-1), 0.0).astype(np.float32)
+    return spaces.Dict(
+        {
+            "observation": base_obs,
+            "actions": spaces.Box(np.tile(act_low, (H, 1)), np.tile(act_high, (H, 1)), dtype=np.float32),
+            "rewards": spaces.Box(-np.inf, np.inf, (H,), np.float32),
+            "mask": spaces.Box(0.0, 1.0, (H,), np.float32),
+            "delay": spaces.Box(0.0, float(H), (1,), np.float32),
+        }
+    )
 
 
 class DelayedObservation(gym.Wrapper, gym.utils.RecordConstructorArgs):
@@ -121,7 +178,7 @@ class DelayedObservation(gym.Wrapper, gym.utils.RecordConstructorArgs):
     def __init__(
         self,
         env: gym.Env,
-        delay: int | tuple[int, int] | list[int],
+        delay: DelaySpec,
         *,
         arrival: Arrival = "ordered",
         flatten: bool = False,
@@ -132,40 +189,17 @@ class DelayedObservation(gym.Wrapper, gym.utils.RecordConstructorArgs):
             self, delay=delay, arrival=arrival, flatten=flatten, privileged_info=privileged_info, horizon=horizon
         )
         gym.Wrapper.__init__(self, env)
+        # Argument checks, in this order: delay, horizon, arrival, then the env's two spaces.
         self.delay_low, self.delay_high = parse_delay(delay)
-        if horizon is not None and (not _is_int(horizon) or not self.delay_high <= horizon <= MAX_DELAY):
-            raise ValueError(
-                f"horizon={horizon!r}: the window must hold the largest delay, so give an int in "
-                f"{self.delay_high}..{MAX_DELAY} (or None)"
-            )
-        if arrival not in ("ordered", "independent"):
-            raise ValueError(f"arrival={arrival!r}: use 'ordered' (network-like) or 'independent' (redrawn each step).")
-        for name, space in (("observation", env.observation_space), ("action", env.action_space)):
-            if not isinstance(space, spaces.Box):
-                raise TypeError(
-                    f"DelayedObservation supports Box {name} spaces only, got {space}. "
-                    f"Wrap the env first, e.g. with gymnasium.wrappers.FlattenObservation or a discretising wrapper."
-                )
-        self.arrival: Arrival = arrival
+        self.horizon = H = _check_horizon(horizon, self.delay_high)
+        self.arrival: Arrival = _check_arrival(arrival)
+        self._base_obs_space = base_obs = _box_space("observation", env.observation_space)
+        self._base_action_space = act = _box_space("action", env.action_space)
         self.flatten = bool(flatten)
         self.privileged_info = bool(privileged_info)
-        self.horizon = self.delay_high if horizon is None else int(horizon)
-        self.act_dim = int(np.prod(env.action_space.shape))
+        self.act_dim = int(np.prod(act.shape))
 
-        base_obs: spaces.Box = env.observation_space
-        act: spaces.Box = env.action_space
-        H = self.horizon
-        act_low = np.minimum(act.low.reshape(-1), 0.0).astype(np.float32)
-        act_high = np.maximum(act.high.reshape(-1), 0.0).astype(np.float32)
-        self.dict_observation_space = spaces.Dict(
-            {
-                "observation": base_obs,
-                "actions": spaces.Box(np.tile(act_low, (H, 1)), np.tile(act_high, (H, 1)), dtype=np.float32),
-                "rewards": spaces.Box(-np.inf, np.inf, (H,), np.float32),
-                "mask": spaces.Box(0.0, 1.0, (H,), np.float32),
-                "delay": spaces.Box(0.0, float(H), (1,), np.float32),
-            }
-        )
+        self.dict_observation_space = _window_space(base_obs, act, H)
         self.observation_space = (
             flat_observation_space(self.dict_observation_space) if self.flatten else self.dict_observation_space
         )
@@ -195,7 +229,7 @@ class DelayedObservation(gym.Wrapper, gym.utils.RecordConstructorArgs):
 
     # -- gymnasium API ------------------------------------------------------------------------
     def _checked_action(self, action) -> np.ndarray:
-        space: spaces.Box = self.env.action_space
+        space = self._base_action_space
         flat = np.asarray(action, dtype=np.float32).reshape(-1)
         if flat.size != self.act_dim:
             raise ValueError(
@@ -268,9 +302,8 @@ class DelayedObservation(gym.Wrapper, gym.utils.RecordConstructorArgs):
 
     # -- helpers ------------------------------------------------------------------------------
     def _stack(self, rows: list[np.ndarray]) -> np.ndarray:
-        shape = self.env.observation_space.shape
         if not rows:
-            return np.zeros((0, *shape), dtype=self.env.observation_space.dtype)
+            return np.zeros((0, *self._base_obs_space.shape), dtype=self._base_obs_space.dtype)
         return np.stack([np.asarray(r) for r in rows])
 
     def _info(self, info: dict[str, Any], obs: Any, arrived: tuple[np.ndarray, np.ndarray]) -> dict[str, Any]:
