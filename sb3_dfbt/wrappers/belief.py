@@ -45,13 +45,13 @@ def pretrain_commands(env_id: str, horizon: int, out: str | os.PathLike) -> str:
 
 def resolve_belief(
     belief: Any, obs_dim: int, act_dim: int, horizon: int, device: str = "auto", env_id: str | None = None
-):
+) -> tuple[BeliefModel, torch.device, str | None]:
     """The belief model for an env, from a model or a checkpoint path, checked to fit it.
 
     Returns ``(model in eval mode on its device, device, checkpoint path or None)``. A missing
     checkpoint raises ``FileNotFoundError`` with the commands that make it (for ``env_id``).
     """
-    device = torch.device(("cuda" if torch.cuda.is_available() else "cpu") if device == "auto" else device)
+    torch_device = torch.device(("cuda" if torch.cuda.is_available() else "cpu") if device == "auto" else device)
     path = str(belief) if isinstance(belief, (str, os.PathLike)) else None
     if path is not None:
         if not os.path.isfile(path):
@@ -59,7 +59,7 @@ def resolve_belief(
                 f"no belief checkpoint at {path}. Make it (a few minutes on a CPU) with:\n"
                 + pretrain_commands(env_id or "<base env id>", horizon, path)
             )
-        belief = load_belief(path, obs_dim=obs_dim, act_dim=act_dim, min_horizon=horizon, device=device)
+        belief = load_belief(path, obs_dim=obs_dim, act_dim=act_dim, min_horizon=horizon, device=torch_device)
     elif not isinstance(belief, BeliefModel):
         raise TypeError(f"belief must be a sb3_dfbt belief model or a checkpoint path, got {type(belief).__name__}")
     if (belief.obs_dim, belief.act_dim) != (obs_dim, act_dim):
@@ -72,10 +72,12 @@ def resolve_belief(
             f"the belief's horizon {belief.horizon} is shorter than the env's largest delay {horizon}: "
             f"pretrain one with --horizon {horizon} or more"
         )
-    return belief.to(device).eval(), device, path
+    return belief.to(torch_device).eval(), torch_device, path
 
 
-def forecast_batch(belief, x: dict[str, np.ndarray], device) -> tuple[np.ndarray, list[np.ndarray]]:
+def forecast_batch(
+    belief: BeliefModel, x: dict[str, np.ndarray], device: torch.device | str
+) -> tuple[np.ndarray, list[np.ndarray]]:
     """Belief states and forecasts 1..d_i for a batch of delayed observations (leading dim B).
 
     Forecast i of a causal belief does not depend on later rows, so the batch is forecast once
@@ -136,6 +138,7 @@ class BeliefObservation(gym.Wrapper, gym.utils.RecordConstructorArgs):
         if not isinstance(env.observation_space, gym.spaces.Dict) or delayed.flatten:
             raise TypeError("BeliefObservation needs the Dict observation: build DelayedObservation with flatten=False")
         base_space = delayed.dict_observation_space["observation"]
+        assert isinstance(base_space, gym.spaces.Box)  # DelayedObservation accepts only Box observation spaces
         if len(base_space.shape) != 1:
             raise TypeError(f"beliefs forecast flat state vectors; the observation space has shape {base_space.shape}")
         #: belief_path: the checkpoint the belief came from (None when a model object was given).

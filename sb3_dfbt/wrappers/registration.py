@@ -22,7 +22,7 @@ from typing import Any
 
 import gymnasium as gym
 
-from sb3_dfbt.wrappers.delay import DelayedObservation, parse_delay
+from sb3_dfbt.wrappers.delay import Arrival, DelayedObservation, DelaySpec, parse_delay
 
 BASE_ENVS = ("Pendulum-v1", "HalfCheetah-v5", "Hopper-v5", "Walker2d-v5")
 CONSTANT_DELAYS = (4, 8, 16, 32, 64, 128)
@@ -40,8 +40,8 @@ def delayed_env_id(base_id: str, delay: int | tuple[int, int]) -> str:
 
 def make_delayed_env(
     base_id: str,
-    delay: int | tuple[int, int] | list[int],
-    arrival: str = "ordered",
+    delay: DelaySpec,
+    arrival: Arrival = "ordered",
     flatten: bool = False,
     privileged_info: bool = False,
     **base_kwargs: Any,
@@ -60,8 +60,9 @@ def make_delayed_env(
 def register_delayed_envs() -> list[str]:
     """Register every delayed id (idempotent); returns the ids."""
     ids = []
+    delays: list[int | tuple[int, int]] = [*CONSTANT_DELAYS, *((1, k) for k in RANGE_HIGHS)]
     for base_id in BASE_ENVS:
-        for delay in [*CONSTANT_DELAYS, *((1, k) for k in RANGE_HIGHS)]:
+        for delay in delays:
             env_id = delayed_env_id(base_id, delay)
             if env_id not in gym.registry:
                 # A string entry point keeps the spec serialisable (spec.to_json()), like any Gymnasium id.
