@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 import torch
 from stable_baselines3 import SAC
+from stable_baselines3.common.base_class import BaseAlgorithm
 
 from sb3_dfbt.belief import PAPER_CONFIG, belief_class, make_belief, train_belief
 from sb3_dfbt.belief.base import MAX_DIM, check_config
@@ -256,9 +257,9 @@ def parse_delay_arg(text: str):
 
     try:
         parts = [int(p) for p in text.replace(":", ",").split(",")]
+        if parts != [0]:
+            parse_delay(parts[0] if len(parts) == 1 else parts)
         value = parts[0] if len(parts) == 1 else tuple(parts)
-        if value != 0:
-            parse_delay(value)
     except (TypeError, ValueError) as err:
         raise argparse.ArgumentTypeError(
             f"{text!r}: give a delay like 8, a range like 1,8 (or 1:8), or 0 for none ({err})"
@@ -295,7 +296,8 @@ def _check_evaluate(parser: argparse.ArgumentParser, args: argparse.Namespace) -
 
 def _evaluate(args: argparse.Namespace) -> int:
 
-    algo_cls = {"dfbt_sac": DFBTSAC, "bpql": BPQL, "sac": SAC}[args.algo]
+    classes: dict[str, type[BaseAlgorithm]] = {"dfbt_sac": DFBTSAC, "bpql": BPQL, "sac": SAC}
+    algo_cls = classes[args.algo]
     belief = args.belief
     if belief is None and args.algo == "dfbt_sac":
         # The belief saved with the agent (fine-tuned weights included), else the checkpoint it was trained with.
@@ -349,10 +351,7 @@ def _demo(args: argparse.Namespace) -> int:
     return 0
 
 
-def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="sb3-dfbt", description="Reinforcement learning with delayed observations.")
-    sub = parser.add_subparsers(dest="command", required=True, metavar="command")
-
+def _add_collect(sub: argparse._SubParsersAction) -> None:
     collect = sub.add_parser("collect", help="collect an offline dataset (Minari format) with no network")
     collect.add_argument("--env", required=True, help="Gymnasium env id, e.g. HalfCheetah-v5")
     collect.add_argument(
@@ -377,6 +376,8 @@ def build_parser() -> argparse.ArgumentParser:
     collect.add_argument("--no-progress", action="store_true")
     collect.set_defaults(func=_collect, check=_check_collect)
 
+
+def _add_pretrain(sub: argparse._SubParsersAction) -> None:
     pre = sub.add_parser("pretrain", help="train a belief model on a Minari dataset and save a checkpoint")
     pre.add_argument("--dataset", required=True, help="Minari dataset id or folder")
     pre.add_argument("--root", type=Path, help="datasets folder for ids")
@@ -416,6 +417,8 @@ def build_parser() -> argparse.ArgumentParser:
     pre.add_argument("--log-dir", type=Path, help="TensorBoard folder")
     pre.set_defaults(func=_pretrain, check=_check_pretrain)
 
+
+def _add_eval_belief(sub: argparse._SubParsersAction) -> None:
     ev = sub.add_parser("eval-belief", help="L1 forecast error per horizon on held-out episodes: table and plot")
     ev.add_argument("checkpoints", nargs="+", type=Path)
     ev.add_argument(
@@ -430,6 +433,8 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--out", type=Path, default=Path("belief_eval"), help="folder for the table, CSV and plot")
     ev.set_defaults(func=_eval_belief, check=_check_eval_belief)
 
+
+def _add_evaluate(sub: argparse._SubParsersAction) -> None:
     ev2 = sub.add_parser("evaluate", help="return (and normalised return) of a trained agent in the delayed env")
     ev2.add_argument("model", type=Path, help="saved SB3 model (.zip)")
     ev2.add_argument("--algo", choices=["dfbt_sac", "bpql", "sac"], required=True)
@@ -445,6 +450,8 @@ def build_parser() -> argparse.ArgumentParser:
     ev2.add_argument("--references", type=Path, help="references JSON (R_random, R_sac) for the normalised return")
     ev2.set_defaults(func=_evaluate, check=_check_evaluate)
 
+
+def _add_demo(sub: argparse._SubParsersAction) -> None:
     demo = sub.add_parser(
         "demo",
         help="the whole pipeline on delayed Pendulum-v1: collect, pretrain DFBT, train DFBT-SAC, BPQL, A-SAC "
@@ -466,6 +473,17 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--threads", type=positive_int, default=1, help=THREADS_HELP + " (the demo's own process)")
     demo.add_argument("--no-progress", action="store_true")
     demo.set_defaults(func=_demo)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="sb3-dfbt", description="Reinforcement learning with delayed observations.")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="command")
+
+    _add_collect(sub)
+    _add_pretrain(sub)
+    _add_eval_belief(sub)
+    _add_evaluate(sub)
+    _add_demo(sub)
     for command_parser in sub.choices.values():
         command_parser.set_defaults(command_parser=command_parser)
     return parser
@@ -475,7 +493,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Parse, check every argument before any work, run; bad input ends as a usage error (exit 2), not a traceback."""
     parser = build_parser()
     args = parser.parse_args(argv)
-    sub = args.command_parser  # the command's own parser, for its usage line
+    sub: argparse.ArgumentParser = args.command_parser  # the command's own parser, for its usage line
     if getattr(args, "check", None) is not None:
         args.check(sub, args)
     try:

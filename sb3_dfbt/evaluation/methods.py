@@ -41,6 +41,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 from stable_baselines3 import SAC
+from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.callbacks import BaseCallback
 
 from sb3_dfbt.adrl import ADRL
@@ -123,11 +124,12 @@ def method_model(method: str, env: gym.Env, seed: int, **sac_kwargs: Any):
     return cls("MlpPolicy", env, seed=seed, **{**DFBT_SAC_KWARGS.get(method, {}), **sac_kwargs})
 
 
-def method_class(method: str) -> type:
+def method_class(method: str) -> type[BaseAlgorithm]:
     """The SB3 class of ``method``'s agent (what loads its saved ``.zip``)."""
     if method not in METHODS:
         raise ValueError(f"unknown method {method!r}; choose from {METHODS}")
-    return DFBTSAC if method in DFBT_SAC_KWARGS else {"BPQL": BPQL, "ADRL": ADRL}.get(method, SAC)
+    classes: dict[str, type[BaseAlgorithm]] = {"BPQL": BPQL, "ADRL": ADRL}
+    return DFBTSAC if method in DFBT_SAC_KWARGS else classes.get(method, SAC)
 
 
 def _save_buffer(model, path: Path) -> None:
@@ -196,13 +198,9 @@ def train_and_evaluate(
     if segment is not None and (not isinstance(segment, int) or segment < 1):
         raise ValueError(f"segment={segment!r} must be an int >= 1 (env steps between saved segments)")
     folder = None if resume_dir is None else Path(resume_dir)
-    state = (
-        json.loads((folder / "state.json").read_text())
-        if folder is not None and (folder / "state.json").is_file()
-        else None
-    )
+    state = read_segment(folder)
     env = method_env(env_id, method, delay, beliefs, arrival)
-    if state is None:
+    if state is None or folder is None:
         model = method_model(method, env, seed, **dict(sac_kwargs or {}))
     else:
         model = method_class(method).load(folder / state["agent"], env=env, device="cpu")
@@ -211,61 +209,23 @@ def train_and_evaluate(
     own_belief = getattr(model, "belief", None)
     eval_beliefs = {**(beliefs or {}), "dfbt": own_belief} if own_belief is not None else beliefs
     eval_env = method_env(env_id, method, delay, eval_beliefs, arrival)
-    curve: list[tuple[int, float]] = [tuple(c) for c in state["curve"]] if state else []
-    seconds = [state["seconds"] if state else 0.0]
-    report_every = max(1, min(eval_every, 500))
-
-    class Curve(BaseCallback):
-        def _on_training_start(self) -> None:
-            self.start = time.perf_counter()
-
-        def _on_step(self) -> bool:
-            if on_steps is not None and self.num_timesteps % report_every == 0:
-                on_steps(report_every)
-            if self.num_timesteps % eval_every == 0 and self.num_timesteps < steps:
-                seconds[0] += time.perf_counter() - self.start
-                curve.append(
-                    (
-                        self.num_timesteps,
-                        float(np.mean(evaluate_returns(model, eval_env, curve_episodes, EVAL_SEED_OFFSET + 500))),
-                    )
-                )
-                self.start = time.perf_counter()
-            return True
-
-        def _on_training_end(self) -> None:
-            seconds[0] += time.perf_counter() - self.start
-            if on_steps is not None and self.num_timesteps >= steps and steps % report_every:
-                on_steps(steps % report_every)
-
+    curve = LearningCurve(
+        eval_env,
+        steps=steps,
+        eval_every=eval_every,
+        episodes=curve_episodes,
+        on_steps=on_steps,
+        points=[(int(s), float(r)) for s, r in state["curve"]] if state else [],
+        seconds=state["seconds"] if state else 0.0,
+    )
     while model.num_timesteps < steps:
-        chunk = min(segment or steps, steps - model.num_timesteps)
-        model.learn(chunk, callback=Curve(), reset_num_timesteps=False)
+        model.learn(min(segment or steps, steps - model.num_timesteps), callback=curve, reset_num_timesteps=False)
         if folder is not None and model.num_timesteps < steps:
-            folder.mkdir(parents=True, exist_ok=True)
-            done = model.num_timesteps
-            with atomic_write(folder / f"agent-{done}.zip") as tmp:
-                model.save(tmp)
-            _save_buffer(model, folder / f"buffer-{done}.pkl")
-            write_text_atomic(
-                folder / "state.json",
-                json.dumps(
-                    dict(
-                        steps_done=done,
-                        agent=f"agent-{done}.zip",
-                        buffer=f"buffer-{done}.pkl",
-                        curve=curve,
-                        seconds=seconds[0],
-                    )
-                ),
-            )
-            for old in folder.glob("*-*.*"):  # earlier segments, now superseded
-                if old.name not in (f"agent-{done}.zip", f"buffer-{done}.pkl"):
-                    old.unlink(missing_ok=True)
+            save_segment(model, folder, curve.points, curve.seconds)
     if save_path is not None:
         model.save(save_path)
     returns = evaluate_returns(model, eval_env, episodes, EVAL_SEED_OFFSET)
-    curve.append((steps, float(np.mean(returns))))
+    curve.points.append((steps, float(np.mean(returns))))
     n_transitions = getattr(model, "n_transitions", None)
     per_step = None if n_transitions is None or not model.num_timesteps else int(n_transitions) / model.num_timesteps
     if folder is not None:
@@ -277,8 +237,73 @@ def train_and_evaluate(
         steps=steps,
         arrival=arrival,
         returns=returns,
-        curve=curve,
-        seconds_per_step=seconds[0] / steps,
+        curve=curve.points,
+        seconds_per_step=curve.seconds / steps,
         transitions_per_step=per_step,
         resumed_from=state["steps_done"] if state else None,
     )
+
+
+class LearningCurve(BaseCallback):
+    """Mean return every ``eval_every`` steps (on evaluation seeds of its own) and the training time.
+
+    One callback serves every ``learn()`` segment of a run: ``points`` and ``seconds`` grow
+    across them (evaluations excluded from the time). ``on_steps(n)`` reports progress.
+    """
+
+    def __init__(
+        self,
+        eval_env: gym.Env,
+        *,
+        steps: int,
+        eval_every: int,
+        episodes: int,
+        on_steps: Callable[[int], None] | None,
+        points: list[tuple[int, float]],
+        seconds: float,
+    ) -> None:
+        super().__init__()
+        self.eval_env, self.steps, self.eval_every, self.episodes = eval_env, steps, eval_every, episodes
+        self.on_steps, self.points, self.seconds = on_steps, points, seconds
+        self.report_every = max(1, min(eval_every, 500))
+        self.start = time.perf_counter()
+
+    def _on_training_start(self) -> None:
+        self.start = time.perf_counter()
+
+    def _on_step(self) -> bool:
+        if self.on_steps is not None and self.num_timesteps % self.report_every == 0:
+            self.on_steps(self.report_every)
+        if self.num_timesteps % self.eval_every == 0 and self.num_timesteps < self.steps:
+            self.seconds += time.perf_counter() - self.start
+            returns = evaluate_returns(self.model, self.eval_env, self.episodes, EVAL_SEED_OFFSET + 500)
+            self.points.append((self.num_timesteps, float(np.mean(returns))))
+            self.start = time.perf_counter()
+        return True
+
+    def _on_training_end(self) -> None:
+        self.seconds += time.perf_counter() - self.start
+        if self.on_steps is not None and self.num_timesteps >= self.steps and self.steps % self.report_every:
+            self.on_steps(self.steps % self.report_every)
+
+
+def read_segment(folder: Path | None) -> dict[str, Any] | None:
+    """The last saved segment of a run (``state.json``), or None when there is none."""
+    if folder is None or not (folder / "state.json").is_file():
+        return None
+    return json.loads((folder / "state.json").read_text())
+
+
+def save_segment(model: BaseAlgorithm, folder: Path, curve: list[tuple[int, float]], seconds: float) -> None:
+    """Save the run so far: the agent, its buffer, then ``state.json`` last (a kill leaves the previous one whole)."""
+    folder.mkdir(parents=True, exist_ok=True)
+    done = model.num_timesteps
+    agent, buffer = f"agent-{done}.zip", f"buffer-{done}.pkl"
+    with atomic_write(folder / agent) as tmp:
+        model.save(tmp)
+    _save_buffer(model, folder / buffer)
+    state = dict(steps_done=done, agent=agent, buffer=buffer, curve=curve, seconds=seconds)
+    write_text_atomic(folder / "state.json", json.dumps(state))
+    for old in folder.glob("*-*.*"):  # earlier segments, now superseded
+        if old.name not in (agent, buffer):
+            old.unlink(missing_ok=True)
