@@ -7,9 +7,14 @@ import re
 import shutil
 import tempfile
 import warnings
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
+import minari
 import numpy as np
+from minari.data_collector import EpisodeBuffer
+from minari.dataset.minari_dataset import DATASET_ID_RE
 
 from sb3_dfbt.data.episodes import Episode
 from sb3_dfbt.files import pid_alive
@@ -26,8 +31,6 @@ def check_dataset_id(dataset_id: str) -> str:
     A Minari id is ``[namespace/]name-vN`` (Minari's own pattern); each part starts with a
     letter or digit and holds only letters, digits, ``_`` and ``-``.
     """
-    from minari.dataset.minari_dataset import DATASET_ID_RE  # lazy: minari is a heavy import, needed only here
-
     parts = dataset_id.split("/") if isinstance(dataset_id, str) else []
     bad_part = any(p in ("", ".", "..") or not _ID_PART.match(p) for p in parts)
     if not parts or bad_part or not DATASET_ID_RE.fullmatch(dataset_id):
@@ -97,19 +100,37 @@ def write_minari_dataset(
     The dataset is built in a temporary folder beside its destination and moved into place in
     one rename, so a crash never leaves a half-written dataset under the real id.
     """
-    import minari
-    from minari.data_collector import EpisodeBuffer
-
     check_dataset_id(dataset_id)
     if not episodes:
         raise ValueError(f"no episodes to write for {dataset_id!r}")
     check_finite_episodes(episodes, f"dataset {dataset_id!r} (not written)")
     root_path = datasets_root(root)
     recover_interrupted_writes(root_path)
-    dest = root_path / dataset_id
     check_dataset_absent(dataset_id, root_path, overwrite)
     root_path.mkdir(parents=True, exist_ok=True)
-    buffers = [
+    buffers = _episode_buffers(episodes)
+    tmp_root = Path(tempfile.mkdtemp(prefix=f".sb3-dfbt-{os.getpid()}-", dir=root_path))
+    try:
+        with _minari_datasets_path(tmp_root):
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", UserWarning)  # Minari nags about optional author metadata
+                minari.create_dataset_from_buffers(
+                    dataset_id,
+                    buffers,
+                    env=env_id,
+                    algorithm_name=algorithm_name,
+                    description=description,
+                    author="sb3-dfbt",
+                    data_format="hdf5",
+                )
+            return _move_into_place(tmp_root, root_path, dataset_id)
+    finally:
+        shutil.rmtree(tmp_root, ignore_errors=True)
+
+
+def _episode_buffers(episodes: list[Episode]) -> list[EpisodeBuffer]:
+    """Minari's in-memory episodes; only an episode's last step can be terminal or truncated."""
+    return [
         EpisodeBuffer(
             id=i,
             observations=ep.observations,
@@ -120,42 +141,40 @@ def write_minari_dataset(
         )
         for i, ep in enumerate(episodes)
     ]
-    tmp_root = Path(tempfile.mkdtemp(prefix=f".sb3-dfbt-{os.getpid()}-", dir=root_path))
+
+
+@contextmanager
+def _minari_datasets_path(path: Path) -> Iterator[None]:
+    """Point ``$MINARI_DATASETS_PATH`` (where Minari creates datasets) at ``path`` for the block."""
     previous = os.environ.get("MINARI_DATASETS_PATH")
     try:
-        os.environ["MINARI_DATASETS_PATH"] = str(tmp_root)
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", UserWarning)  # Minari nags about optional author metadata
-            minari.create_dataset_from_buffers(
-                dataset_id,
-                buffers,
-                env=env_id,
-                algorithm_name=algorithm_name,
-                description=description,
-                author="sb3-dfbt",
-                data_format="hdf5",
-            )
-        dest.parent.mkdir(parents=True, exist_ok=True)
-        built = tmp_root / dataset_id
-        if dest.exists():
-            # Two renames; a kill between them leaves the id to recover_interrupted_writes, which
-            # finds the old dataset and its id here and moves it back.
-            trash = Path(tempfile.mkdtemp(prefix=f".sb3-dfbt-old-{os.getpid()}-", dir=root_path))
-            (trash / "dataset_id").write_text(dataset_id)
-            os.replace(dest, trash / "old")
-            os.replace(built, dest)
-            shutil.rmtree(trash)
-        else:
-            os.replace(built, dest)
-        namespace_meta = tmp_root / Path(dataset_id).parent / "namespace_metadata.json"
-        if namespace_meta.exists() and not (dest.parent / "namespace_metadata.json").exists():
-            os.replace(namespace_meta, dest.parent / "namespace_metadata.json")
+        os.environ["MINARI_DATASETS_PATH"] = str(path)
+        yield
     finally:
         if previous is None:
             os.environ.pop("MINARI_DATASETS_PATH", None)
         else:
             os.environ["MINARI_DATASETS_PATH"] = previous
-        shutil.rmtree(tmp_root, ignore_errors=True)
+
+
+def _move_into_place(tmp_root: Path, root_path: Path, dataset_id: str) -> Path:
+    """Swap the dataset built under ``tmp_root`` in as ``root_path / dataset_id``; returns that folder."""
+    dest = root_path / dataset_id
+    dest.parent.mkdir(parents=True, exist_ok=True)
+    built = tmp_root / dataset_id
+    if dest.exists():
+        # Two renames; a kill between them leaves the id to recover_interrupted_writes, which
+        # finds the old dataset and its id here and moves it back.
+        trash = Path(tempfile.mkdtemp(prefix=f".sb3-dfbt-old-{os.getpid()}-", dir=root_path))
+        (trash / "dataset_id").write_text(dataset_id)
+        os.replace(dest, trash / "old")
+        os.replace(built, dest)
+        shutil.rmtree(trash)
+    else:
+        os.replace(built, dest)
+    namespace_meta = tmp_root / Path(dataset_id).parent / "namespace_metadata.json"
+    if namespace_meta.exists() and not (dest.parent / "namespace_metadata.json").exists():
+        os.replace(namespace_meta, dest.parent / "namespace_metadata.json")
     return dest
 
 
@@ -193,8 +212,6 @@ def load_episodes(dataset: str | os.PathLike, *, root: str | os.PathLike | None 
     Returns the episodes and a small metadata dict (``dataset_id``, ``env_id``, ``path``).
     Only Box observation and action spaces are supported (as for the delay wrapper).
     """
-    import minari
-
     data_path = _data_path(dataset, root)
     ds = minari.MinariDataset(data_path)
     episodes = []
