@@ -1,4 +1,4 @@
-"""DelayedObservation: every timing rule of DESIGN.md, checked exactly on a counter env."""
+"""DelayedObservation: every timing rule of its docstring, checked exactly on a counter env."""
 
 from __future__ import annotations
 
