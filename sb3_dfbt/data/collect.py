@@ -64,7 +64,6 @@ class EpisodeRecorder(gym.Wrapper):
 
 
 def _progress(total: int, desc: str, enabled: bool):
-
     return tqdm(total=total, desc=desc, disable=not enabled, unit="step")
 
 
@@ -96,7 +95,6 @@ def collect_random(env_id: str, steps: int, seed: int = 0, progress: bool = True
 
 def train_sac_and_record(env_id: str, steps: int, seed: int = 0, progress: bool = True, **sac_kwargs: Any):
     """Train SB3 SAC for ``steps`` steps; return its replay data as episodes and the trained model."""
-
     env = EpisodeRecorder(gym.make(env_id))
     model = SAC("MlpPolicy", env, seed=seed, verbose=0, **sac_kwargs)
     model.learn(steps, progress_bar=progress)
