@@ -1,6 +1,6 @@
 """Delayed observations with an action/reward window: the agent sees the world late.
 
-Timing (see ``DESIGN.md``): ``t`` counts steps since reset, ``d_t`` is the effective delay,
+Timing (see ``docs/architecture.md``, "The data path"): ``t`` counts steps since reset, ``d_t`` is the effective delay,
 the agent observes ``s_{t-d_t}`` together with the ``d_t`` actions and rewards taken since.
 """
 
