@@ -14,23 +14,18 @@ batch-1 latency at delays 8, 32, 128 (one thread, median of 200 calls, measured 
 training, with nothing else running). Each task ends with the paper's Fig. 2 claim, checked:
 does the recursive beliefs' error compound with the horizon, and is DFBT's L1 at h128 at most
 half the best recursive belief's? Writes ``results/belief_accuracy.md`` and, per task,
-``results/belief_accuracy/<task>/belief_errors.{md,csv,png}``.
+``results/belief_accuracy/<task>/belief_errors.{md,csv,png}`` (``--results`` puts them elsewhere).
 """
 
 from __future__ import annotations
 
 import argparse
-import datetime as dt
-import os
-import sys
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 
-HERE = Path(__file__).resolve().parent
-sys.path.insert(0, str(HERE))
-from _common import machine as _machine  # noqa: E402
+from sb3_dfbt.report import header, machine_description, script_command, slug, write_markdown
 
-from sb3_dfbt.files import write_text_atomic  # noqa: E402
+HERE = Path(__file__).resolve().parent
 
 RESULTS = HERE / "results"
 HORIZON = 128
@@ -48,10 +43,6 @@ DATA_BUDGETS = {  # random, SAC-run (replay), policy-rollout steps
 VAL_FRACTION, TEST_FRACTION = 0.1, 0.1
 EQUAL_UPDATES = "DFBT (as many updates as the MLP)"
 RECURSIVE = ("RecursiveMLP (DATS-like)", "RecurrentBelief (D-Dreamer-like)", "AutoregressiveTransformer (D-SAC-like)")
-
-
-def slug(text: str) -> str:
-    return "".join(c if c.isalnum() else "-" for c in text.lower()).strip("-").replace("--", "-")
 
 
 def ensure_dataset(env_id: str, root: Path, seed: int) -> str:
@@ -147,12 +138,6 @@ def claim_lines(rows: list[dict]) -> list[str]:
     return lines
 
 
-def machine() -> str:
-    import torch
-
-    return _machine(f"torch {torch.__version__}")
-
-
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--tasks", nargs="+", default=["Pendulum-v1", "HalfCheetah-v5", "Hopper-v5"])
@@ -162,6 +147,7 @@ def main() -> None:
     parser.add_argument("--windows", type=int, default=1024, help="held-out windows scored per task")
     parser.add_argument("--data-root", type=Path, default=HERE / "data" / "minari")
     parser.add_argument("--runs", type=Path, default=HERE / "runs" / "belief_accuracy", help="checkpoints")
+    parser.add_argument("--results", type=Path, default=RESULTS, help="where the tables and plots go")
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args()
 
@@ -211,10 +197,10 @@ def main() -> None:
             updates[(env_id, label)] = (n, seconds)
         jobs += equal
 
-    sections = []
+    sections: list[list[str]] = []
     for env_id in args.tasks:
         task_jobs = [j for j in jobs if j[0] == env_id]
-        out_dir = RESULTS / "belief_accuracy" / slug(env_id)
+        out_dir = args.results / "belief_accuracy" / slug(env_id)
         rows = evaluate_checkpoints(
             [j[8] for j in task_jobs],
             labels=[j[3] for j in task_jobs],
@@ -224,32 +210,38 @@ def main() -> None:
             latency_delays=[8, 32, 128],
             quiet=True,
         )
-        table = (out_dir / "belief_errors.md").read_text()
+        table = (out_dir / "belief_errors.md").read_text().rstrip("\n").split("\n")
         minutes = task_jobs[0][6]
+        got = ", ".join(f"{r['belief']} {r['updates']}" for r in rows if r.get("updates") is not None)
         sections.append(
-            f"## {env_id}\n\nDataset `{datasets[env_id]}` (mixed: random + SAC replay + policy rollouts); "
-            f"{minutes:g} min of training per belief (and {EQUAL_UPDATES}); updates each got: "
-            + ", ".join(f"{r['belief']} {r['updates']}" for r in rows if r.get("updates") is not None)
-            + f".\n\n{table}\n![{env_id}](belief_accuracy/{slug(env_id)}/belief_errors.png)\n\n"
-            + "\n".join(claim_lines(rows))
-            + "\n"
+            [
+                f"## {env_id}",
+                "",
+                f"Dataset `{datasets[env_id]}` (mixed: random + SAC replay + policy rollouts); "
+                f"{minutes:g} min of training per belief (and {EQUAL_UPDATES}); updates each got: {got}.",
+                "",
+                *table,
+                "",
+                f"![{env_id}](belief_accuracy/{slug(env_id)}/belief_errors.png)",
+                "",
+                *claim_lines(rows),
+            ]
         )
 
-    command = "python " + " ".join([os.path.relpath(__file__)] + sys.argv[1:])
-    header = [
-        "# Belief accuracy and latency",
-        "",
-        f"- command: `{command}`",
-        f"- machine: {machine()}",
-        f"- date: {dt.datetime.now(dt.UTC).strftime('%Y-%m-%d %H:%M UTC')}",
-        f"- horizon {HORIZON} for every belief; same data, split, seed and wall-clock budget; {args.jobs} trained at once, one thread each",
-        f"- split by whole episodes: {TEST_FRACTION:.0%} test (scored here, never seen by training or checkpoint selection), "
-        f"{VAL_FRACTION:.0%} validation (checkpoint selection), the rest training",
-        "- L1 at horizon h: mean absolute error of the forecast of s_{k+h} over held-out windows that reach that far in their episode",
-        "",
-    ]
-    path = RESULTS / "belief_accuracy.md"
-    write_text_atomic(path, "\n".join(header) + "\n".join(sections))
+    lines = header(
+        "Belief accuracy and latency",
+        f"horizon {HORIZON} for every belief; same data, split, seed and wall-clock budget; "
+        f"{args.jobs} trained at once, one thread each",
+        f"split by whole episodes: {TEST_FRACTION:.0%} test (scored here, never seen by training or checkpoint "
+        f"selection), {VAL_FRACTION:.0%} validation (checkpoint selection), the rest training",
+        "L1 at horizon h: mean absolute error of the forecast of s_{k+h} over held-out windows that reach that far "
+        "in their episode",
+        command=script_command(__file__),
+        machine=machine_description(versions=["torch"]),
+    )
+    for i, section in enumerate(sections):
+        lines += ([""] if i else []) + section
+    path = write_markdown(args.results / "belief_accuracy.md", lines)
     print(path.read_text())
 
 

@@ -21,21 +21,24 @@ matrix's delay-free SAC and uniform-random returns, with the same evaluation see
 from __future__ import annotations
 
 import argparse
-import datetime as dt
 import json
-import os
-import sys
 from pathlib import Path
 
 import numpy as np
+from paper_matrix import (  # a sibling script: Python puts benchmarks/ on sys.path to run one
+    AGENTS,
+    PHASE1_METHODS,
+    REFERENCE,
+    RESULTS,
+    Budget,
+    belief_path,
+    phase_runs,
+    saved_results,
+)
 
-HERE = Path(__file__).resolve().parent
-sys.path.insert(0, str(HERE))
-from belief_accuracy import machine, slug  # noqa: E402
-from paper_matrix import AGENTS, PHASE1_METHODS, REFERENCE, RESULTS, Budget, belief_path, phase_runs, saved_results  # noqa: E402
-
-from sb3_dfbt.evaluation.methods import NEEDS_BELIEF, method_class  # noqa: E402
-from sb3_dfbt.files import write_text_atomic  # noqa: E402
+from sb3_dfbt.evaluation.methods import NEEDS_BELIEF, method_class
+from sb3_dfbt.files import write_text_atomic
+from sb3_dfbt.report import header, machine_description, markdown_table, script_command, slug, write_markdown
 
 #: (trained at, [(scored at, arrival)]): delays as paper_matrix writes them.
 SHIFTS = {
@@ -118,27 +121,35 @@ def main() -> None:
                         fits=fits(method, delay),
                     )
                 )
-    fmt = lambda xs: f"{np.mean(xs):.2f} ± {np.std(xs):.2f}" if xs else "–"  # noqa: E731
-    lines = [
-        f"# Delay shift: {args.env}",
-        "",
-        f"- command: `python {' '.join([os.path.relpath(__file__)] + sys.argv[1:])}`",
-        f"- machine: {machine()}; date: {dt.datetime.now(dt.UTC).strftime('%Y-%m-%d %H:%M UTC')}",
-        f"- the final agents of `paper_matrix.py` ({args.steps} steps), each scored on {args.episodes} deterministic episodes "
-        f"(seeds 10000+) at another delay; normalised by the matrix's R_sac = {r_sac:.1f} and R_random = {r_random:.1f}",
-        "- windows keep the trained length (32); n/a: the agent reads the window itself, and 64 steps do not fit in it",
-        "",
-        "| method | trained at | its score there | scored at | runs | normalised |",
-        "|---|---|---|---|---:|---|",
-    ]
-    lines += [
-        f"| {r['method']} | {r['trained']} | {fmt(r['home'])} | {r['scored']} | {r['runs']} | "
-        + (fmt(r["scores"]) if r["fits"] else "n/a")
-        + " |"
-        for r in rows
-    ]
+
+    def fmt(xs: list[float]) -> str | None:
+        return f"{np.mean(xs):.2f} ± {np.std(xs):.2f}" if xs else None
+
+    lines = header(
+        f"Delay shift: {args.env}",
+        f"the final agents of `paper_matrix.py` ({args.steps} steps), each scored on {args.episodes} deterministic "
+        f"episodes (seeds 10000+) at another delay; normalised by the matrix's R_sac = {r_sac:.1f} and "
+        f"R_random = {r_random:.1f}",
+        "windows keep the trained length (32); n/a: the agent reads the window itself, and 64 steps do not fit in it",
+        command=script_command(__file__),
+        machine=machine_description(versions=["torch"]),
+    )
+    lines += markdown_table(
+        [
+            {
+                "method": r["method"],
+                "trained at": r["trained"],
+                "its score there": fmt(r["home"]),
+                "scored at": r["scored"],
+                "runs": r["runs"],
+                "normalised": fmt(r["scores"]) if r["fits"] else "n/a",
+            }
+            for r in rows
+        ],
+        align="llllrl",
+    )
     out = budget.results / f"delay_shift_{slug(args.env)}"
-    write_text_atomic(out.with_suffix(".md"), "\n".join(lines) + "\n")
+    write_markdown(out.with_suffix(".md"), lines)
     write_text_atomic(
         out.with_suffix(".json"), json.dumps(dict(r_sac=r_sac, r_random=r_random, rows=rows), indent=1) + "\n"
     )

@@ -1,6 +1,6 @@
 """Delayed control: DFBT-SAC against the baselines, normalised by delay-free SAC.
 
-    python benchmarks/delayed_control.py                          # Pendulum-v1: Δ8, Δ16, U(1,16) ordered and independent
+    python benchmarks/delayed_control.py                          # Pendulum-v1: Δ8, Δ16, U(1,16) both arrivals
     python benchmarks/delayed_control.py --steps 2000 --seeds 0   # quick look
     python benchmarks/delayed_control.py --env HalfCheetah-v5 --delays 32 1:32 --steps 20000 --pretrain-updates 10000
 
@@ -40,27 +40,33 @@ and the references ``results/references.json``.
 from __future__ import annotations
 
 import argparse
-import csv
-import datetime as dt
-import io
 import json
-import os
-import sys
 import time
 from collections import deque
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from pathlib import Path
 
 import numpy as np
+from belief_accuracy import ensure_dataset  # a sibling script: Python puts benchmarks/ on sys.path to run one
+
+from sb3_dfbt.cli import parse_delay_arg
+from sb3_dfbt.evaluation.methods import METHODS as ALL_METHODS
+from sb3_dfbt.evaluation.methods import NEEDS_BELIEF
+from sb3_dfbt.files import write_text_atomic
+from sb3_dfbt.report import (
+    header,
+    learning_curve_figure,
+    machine_description,
+    markdown_table,
+    save_figure,
+    script_command,
+    slug,
+    utc_date,
+    write_csv,
+    write_markdown,
+)
 
 HERE = Path(__file__).resolve().parent
-sys.path.insert(0, str(HERE))
-from belief_accuracy import ensure_dataset, machine, slug  # noqa: E402
-
-from sb3_dfbt.cli import parse_delay_arg  # noqa: E402
-from sb3_dfbt.evaluation.methods import METHODS as ALL_METHODS  # noqa: E402
-from sb3_dfbt.evaluation.methods import NEEDS_BELIEF  # noqa: E402
-from sb3_dfbt.files import write_text_atomic  # noqa: E402
 
 RESULTS = HERE / "results"
 #: The compared methods (the table needs all of them): the methods of sb3_dfbt.evaluation.methods but
@@ -191,8 +197,8 @@ def pretrain(
                     test_fraction=TEST_FRACTION,
                     wall_seconds=round(seconds, 1),
                     command="sb3-dfbt " + " ".join(argv),
-                    machine=machine(),
-                    date=dt.datetime.now(dt.UTC).strftime("%Y-%m-%d %H:%M UTC"),
+                    machine=machine_description(versions=["torch"]),
+                    date=utc_date(),
                 ),
                 indent=1,
             )
@@ -202,7 +208,10 @@ def pretrain(
 
 
 def check_belief(path: str, horizon: int) -> dict:
-    """Score a checkpoint against the no-change guess at horizons 1..horizon on its held-out episodes; stop if it loses."""
+    """Score a checkpoint against the no-change guess at horizons 1..horizon on its held-out episodes.
+
+    Stops the script if it loses at any of them.
+    """
     from sb3_dfbt.belief import load_belief
     from sb3_dfbt.belief.evaluate import check_beats_no_change, held_out_split
     from sb3_dfbt.data import WindowDataset, load_episodes
@@ -248,14 +257,7 @@ def shown_horizons(horizon: int) -> list[int]:
 
 def belief_section(checks: dict[str, dict], horizon: int) -> list[str]:
     hs = shown_horizons(horizon)
-    lines = [
-        f'Beliefs: before any agent used them, each beat the "state does not change" guess on L1 at every horizon 1..{horizon} '
-        "on held-out whole episodes (L1: mean absolute forecast error over state dims, raw units):",
-        "",
-        "| belief | checkpoint | pretraining | held-out episodes | " + " | ".join(f"L1@{h}" for h in hs) + " |",
-        "|---|---|---|---|" + "---:|" * len(hs),
-    ]
-    guessed = set()
+    rows, guessed = [], set()
     for kind, c in checks.items():
         name = BELIEF_MODELS[kind][1] if kind in BELIEF_MODELS else kind
         held = f"{c['episodes']} ({c['split']} split of `{c['dataset']}`" + (
@@ -263,23 +265,39 @@ def belief_section(checks: dict[str, dict], horizon: int) -> list[str]:
         )
         if c["split_key"] not in guessed:
             guessed.add(c["split_key"])
-            lines.append(
-                f"| state does not change | – | – | {held} | "
-                + " | ".join(f"{c['errors'][h]['no_change']:.3f}" for h in hs)
-                + " |"
+            rows.append(
+                {
+                    "belief": "state does not change",
+                    "checkpoint": None,
+                    "pretraining": None,
+                    "held-out episodes": held,
+                    **{f"L1@{h}": c["errors"][h]["no_change"] for h in hs},
+                }
             )
         info = c["info"]
         if info:
             threads = f"{info['threads']} thread" + ("s" if info["threads"] != 1 else "")
-            how = f"{info['updates']} updates in {info['wall_seconds']:.0f} s ({threads}), best at update {c['best_update']}"
+            how = (
+                f"{info['updates']} updates in {info['wall_seconds']:.0f} s ({threads}), "
+                f"best at update {c['best_update']}"
+            )
         else:
             how = "given" + (f", best at update {c['best_update']}" if c["best_update"] is not None else "")
-        lines.append(
-            f"| {name} | `{Path(c['path']).name}` | {how} | {held} | "
-            + " | ".join(f"{c['errors'][h]['model']:.3f}" for h in hs)
-            + " |"
+        rows.append(
+            {
+                "belief": name,
+                "checkpoint": f"`{Path(c['path']).name}`",
+                "pretraining": how,
+                "held-out episodes": held,
+                **{f"L1@{h}": c["errors"][h]["model"] for h in hs},
+            }
         )
-    return lines
+    return [
+        'Beliefs: before any agent used them, each beat the "state does not change" guess on L1 at every horizon '
+        f"1..{horizon} on held-out whole episodes (L1: mean absolute forecast error over state dims, raw units):",
+        "",
+        *markdown_table(rows, align="llll" + "r" * len(hs)),
+    ]
 
 
 def overlap(a: dict, b: dict) -> float | None:
@@ -454,7 +472,8 @@ def main() -> None:
                 bar.update(1)
     if not set(METHODS) <= set(args.methods):
         print(
-            f"runs saved in {runs / 'agents'}; run again with all of {METHODS} (the default --methods) to build the tables"
+            f"runs saved in {runs / 'agents'}; run again with all of {METHODS} (the default --methods) "
+            "to build the tables"
         )
         return
     shown = METHODS + [m for m in args.methods if m not in METHODS]
@@ -469,7 +488,8 @@ def main() -> None:
     r_sac = float(np.mean([np.mean(r["returns"]) for r in sac]))
     rand = random_returns(args.env, args.episodes)
     r_random = float(np.mean(rand))
-    command = "python " + " ".join([os.path.relpath(__file__)] + sys.argv[1:])
+    command = script_command(__file__)
+    machine = machine_description(versions=["torch"])
     save_references(
         results_dir / "references.json",
         args.env,
@@ -482,7 +502,7 @@ def main() -> None:
             episodes=args.episodes,
             protocol="deterministic actions, seeds 10000+",
             sac="SB3 SAC defaults",
-            machine=machine(),
+            machine=machine,
         ),
     )
 
@@ -505,40 +525,38 @@ def main() -> None:
                 )
             )
     stem = results_dir / f"delayed_control_{slug(args.env)}"
-    buf = io.StringIO()
-    writer = csv.DictWriter(buf, fieldnames=list(rows[0]))
-    writer.writeheader()
-    writer.writerows(
-        {**r, "transitions_per_step": "" if r["transitions_per_step"] is None else r["transitions_per_step"]}
-        for r in rows
-    )
-    write_text_atomic(stem.with_suffix(".csv"), buf.getvalue())
+    write_csv(stem.with_suffix(".csv"), rows)
 
-    lines = [
-        f"# Delayed control on {args.env}",
-        "",
-        f"- command: `{command}`",
-        f"- machine: {machine()}",
-        f"- date: {dt.datetime.now(dt.UTC).strftime('%Y-%m-%d %H:%M UTC')}",
-        f"- {args.steps} env steps per run, SB3 SAC defaults for every method, seeds {args.seeds}; runs at once: {args.jobs} (one thread each)",
-        "- delays: Δ constant, or U(low,high) with ordered arrival (each state its own latency, the freshest arrived state is seen) "
-        "or independent arrival (the paper's protocol: a fresh d_t each step); the two are different tasks",
-        f"- final score: {args.episodes} deterministic episodes on seeds 10000+; R_random = {r_random:.1f} (uniform actions), "
-        f"R_sac = {r_sac:.1f} (delay-free SAC, same budget and seeds)",
-        "- ms/step: training wall time per env step (gradient step included), mean over seeds; transitions/step: replay transitions "
-        "stored per env step by the delay-free critic (DFBT-SAC, BPQL), mean over seeds",
-        "",
-        *belief_section(checks, horizon),
-        "",
-        "| delay | method | normalised return (mean ± std over seeds) | return | ms/step | transitions/step |",
-        "|---|---|---|---:|---:|---:|",
-    ]
-    lines += [
-        f"| {r['delay']} | {r['method']} | {r['norm_mean']:.2f} ± {r['norm_std']:.2f} | {r['return_mean']:.1f} | {r['ms_per_step']:.1f} | "
-        + ("–" if r["transitions_per_step"] is None else f"{r['transitions_per_step']:.2f}")
-        + " |"
-        for r in rows
-    ]
+    lines = header(
+        f"Delayed control on {args.env}",
+        f"{args.steps} env steps per run, SB3 SAC defaults for every method, seeds {args.seeds}; "
+        f"runs at once: {args.jobs} (one thread each)",
+        "delays: Δ constant, or U(low,high) with ordered arrival (each state its own latency, the freshest arrived "
+        "state is seen) or independent arrival (the paper's protocol: a fresh d_t each step); the two are different "
+        "tasks",
+        f"final score: {args.episodes} deterministic episodes on seeds 10000+; R_random = {r_random:.1f} (uniform "
+        f"actions), R_sac = {r_sac:.1f} (delay-free SAC, same budget and seeds)",
+        "ms/step: training wall time per env step (gradient step included), mean over seeds; transitions/step: replay "
+        "transitions stored per env step by the delay-free critic (DFBT-SAC, BPQL), mean over seeds",
+        command=command,
+        machine=machine,
+    )
+    lines += [*belief_section(checks, horizon), ""]
+    lines += markdown_table(
+        [
+            {
+                "delay": r["delay"],
+                "method": r["method"],
+                "normalised return (mean ± std over seeds)": f"{r['norm_mean']:.2f} ± {r['norm_std']:.2f}",
+                "return": r["return_mean"],
+                "ms/step": r["ms_per_step"],
+                "transitions/step": r["transitions_per_step"],
+            }
+            for r in rows
+        ],
+        align="lllrrr",
+        formats={"return": ".1f", "ms/step": ".1f", "transitions/step": ".2f"},
+    )
     ms = {(r["delay"], r["method"]): r["ms_per_step"] for r in rows}
     together = (
         "were started together, so they ran side by side"
@@ -571,30 +589,18 @@ def main() -> None:
             )
             + side
         )
-    write_text_atomic(stem.with_suffix(".md"), "\n".join(lines) + "\n")
-
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    from sb3_dfbt.files import save_figure_atomic
-
-    fig, axes = plt.subplots(1, len(labels), figsize=(5 * len(labels), 3.8), squeeze=False)
-    for ax, label in zip(axes[0], labels, strict=True):
-        for m in shown + ["SAC (no delay)"]:
-            rs = runs_of(m, label)
-            xs = [x for x, _ in rs[0]["curve"]]
-            ys = np.array([[y for _, y in r["curve"]] for r in rs])
-            ax.plot(xs, ys.mean(0), label=m, linestyle="--" if m.startswith("SAC (no") else "-")
-            ax.fill_between(xs, ys.min(0), ys.max(0), alpha=0.15)
-        ax.set_title(f"{args.env}, delay {label}")
-        ax.set_xlabel("env steps")
-        ax.set_ylabel("return (3 eval episodes)")
-        ax.grid(alpha=0.3)
-    axes[0][0].legend(fontsize=7)
-    fig.tight_layout()
-    save_figure_atomic(fig, stem.with_suffix(".png"))
+    write_markdown(stem.with_suffix(".md"), lines)
+    fig = learning_curve_figure(
+        {
+            f"{args.env}, delay {label}": {
+                m: [r["curve"] for r in runs_of(m, label)] for m in shown + ["SAC (no delay)"]
+            }
+            for label in labels
+        },
+        reference="SAC (no delay)",
+        ylabel="return (3 eval episodes)",
+    )
+    save_figure(fig, stem.with_suffix(".png"))
     print("\n".join(lines))
 
 

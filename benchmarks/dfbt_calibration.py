@@ -6,25 +6,29 @@
 Each variant is trained on the same mixed dataset as ``belief_accuracy.py`` (collected
 there), with the same seed and wall-clock budget, two at a time on one thread each, and
 scored on the same held-out windows. The recursive MLP is the reference to beat. Writes
-``results/dfbt_calibration.{md,csv,png}``.
+``results/dfbt_calibration.{md,csv,png}`` (``--results`` puts them elsewhere).
 """
 
 from __future__ import annotations
 
 import argparse
-import csv
-import datetime as dt
-import io
-import os
-import sys
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
-HERE = Path(__file__).resolve().parent
-sys.path.insert(0, str(HERE))
-from belief_accuracy import HORIZON, ensure_dataset, machine  # noqa: E402
+from belief_accuracy import HORIZON, ensure_dataset  # a sibling script: Python puts benchmarks/ on sys.path to run one
 
-from sb3_dfbt.files import write_text_atomic  # noqa: E402
+from sb3_dfbt.report import (
+    header,
+    machine_description,
+    markdown_table,
+    new_figure,
+    save_figure,
+    script_command,
+    write_csv,
+    write_markdown,
+)
+
+HERE = Path(__file__).resolve().parent
 
 HORIZONS = [1, 8, 32, 64, 128]
 BASE = dict(d_model=64, n_layers=2)
@@ -119,6 +123,7 @@ def main() -> None:
     parser.add_argument("--windows", type=int, default=1024)
     parser.add_argument("--data-root", type=Path, default=HERE / "data" / "minari")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--results", type=Path, default=HERE / "results", help="where the table and plot go")
     args = parser.parse_args()
     from tqdm.auto import tqdm
 
@@ -141,38 +146,22 @@ def main() -> None:
         ]
         rows = [f.result() for f in tqdm(futures, desc="variants")]
 
-    RESULTS = HERE / "results"
-    RESULTS.mkdir(exist_ok=True)
-    buf = io.StringIO()
-    writer = csv.DictWriter(buf, fieldnames=list(rows[0]))
-    writer.writeheader()
-    writer.writerows(rows)
-    write_text_atomic(RESULTS / "dfbt_calibration.csv", buf.getvalue())
-    command = "python " + " ".join([os.path.relpath(__file__)] + sys.argv[1:])
+    stem = args.results / "dfbt_calibration"
+    write_csv(stem.with_suffix(".csv"), rows)
     cols = [f"L1@{h}" for h in HORIZONS] + [f"L1norm@{h}" for h in HORIZONS]
-    lines = [
-        f"# DFBT calibration on {args.env}",
-        "",
-        f"- command: `{command}`",
-        f"- machine: {machine()}",
-        f"- date: {dt.datetime.now(dt.UTC).strftime('%Y-%m-%d %H:%M UTC')}",
-        f"- dataset `{dataset_id}`, horizon {HORIZON}, {args.minutes:g} min of training per variant, {args.jobs} at once, one thread each, seed {args.seed}",
-        "- L1: mean absolute error over state dims (raw units); L1norm: each dim divided by the training data's std",
-        "",
-        "| variant | updates | " + " | ".join(cols) + " |",
-        "|---|---:|" + "---:|" * len(cols),
-    ]
-    lines += [f"| {r['variant']} | {r['updates']} | " + " | ".join(f"{r[c]:.3f}" for c in cols) + " |" for r in rows]
-    write_text_atomic(RESULTS / "dfbt_calibration.md", "\n".join(lines) + "\n")
+    lines = header(
+        f"DFBT calibration on {args.env}",
+        f"dataset `{dataset_id}`, horizon {HORIZON}, {args.minutes:g} min of training per variant, {args.jobs} at "
+        f"once, one thread each, seed {args.seed}",
+        "L1: mean absolute error over state dims (raw units); L1norm: each dim divided by the training data's std",
+        command=script_command(__file__),
+        machine=machine_description(versions=["torch"]),
+    )
+    lines += markdown_table(rows, ["variant", "updates", *cols], align="lr" + "r" * len(cols))
+    write_markdown(stem.with_suffix(".md"), lines)
 
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    from sb3_dfbt.files import save_figure_atomic
-
-    fig, ax = plt.subplots(figsize=(7.5, 4.2))
+    fig = new_figure((7.5, 4.2))
+    ax = fig.subplots()
     for r in rows:
         ax.plot(
             HORIZONS,
@@ -188,7 +177,7 @@ def main() -> None:
     ax.legend(fontsize=7)
     ax.grid(alpha=0.3)
     fig.tight_layout()
-    save_figure_atomic(fig, RESULTS / "dfbt_calibration.png")
+    save_figure(fig, stem.with_suffix(".png"))
     print("\n".join(lines))
 
 

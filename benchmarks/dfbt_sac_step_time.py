@@ -15,20 +15,21 @@ weights do not change its cost. Writes ``results/dfbt_sac_step_time.{md,csv,png}
 from __future__ import annotations
 
 import argparse
-import csv
-import datetime as dt
-import io
-import os
 import statistics
-import sys
 import time
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import machine  # noqa: E402
-
-from sb3_dfbt.files import save_figure_atomic, write_text_atomic  # noqa: E402
+from sb3_dfbt.report import (
+    header,
+    machine_description,
+    markdown_table,
+    new_figure,
+    save_figure,
+    script_command,
+    write_csv,
+    write_markdown,
+)
 
 RESULTS = Path(__file__).resolve().parent / "results"
 
@@ -118,42 +119,40 @@ def main() -> None:
             )
 
     stem = args.results / "dfbt_sac_step_time"
-    buf = io.StringIO()
-    writer = csv.DictWriter(buf, fieldnames=list(rows[0]))
-    writer.writeheader()
-    writer.writerows(rows)
-    write_text_atomic(stem.with_suffix(".csv"), buf.getvalue())
-    command = "python " + " ".join([os.path.relpath(__file__)] + sys.argv[1:])
-    lines = [
-        f"# DFBT-SAC training time per env step against A-SAC, {args.env}, U(1,{args.high})",
-        "",
-        f"- command: `{command}`",
-        f"- machine: {machine()}",
-        f"- date: {dt.datetime.now(dt.UTC).strftime('%Y-%m-%d %H:%M UTC')}",
-        f"- {args.steps} env steps per run, timed after {args.learning_starts} (one gradient step per env step, SB3 SAC defaults), "
-        f"{args.rounds} rounds; each DFBT-SAC run runs at the same time as an A-SAC run (2 processes, one thread each)",
-        "- belief: untrained DFBT, default config, horizon 32, on the CPU",
-        "",
-        "| arrival | method | DFBT-SAC ms/step (median) | A-SAC ms/step (median) | ratio (median of rounds) | transitions/step |",
-        "|---|---|---:|---:|---:|---:|",
-    ]
-    summary = []
+    write_csv(stem.with_suffix(".csv"), rows)
+    lines = header(
+        f"DFBT-SAC training time per env step against A-SAC, {args.env}, U(1,{args.high})",
+        f"{args.steps} env steps per run, timed after {args.learning_starts} (one gradient step per env step, SB3 SAC "
+        f"defaults), {args.rounds} rounds; each DFBT-SAC run runs at the same time as an A-SAC run (2 processes, one "
+        "thread each)",
+        "belief: untrained DFBT, default config, horizon 32, on the CPU",
+        command=script_command(__file__),
+        machine=machine_description(),
+    )
+    summary, table = [], []
     for arrival, mode in pairs:
         rs = [r for r in rows if r["arrival"] == arrival and r["method"] == f"DFBT-SAC ({mode})"]
         ratio = statistics.median(r["ratio"] for r in rs)
         summary.append((f"{arrival}\n{mode}", ratio))
-        lines.append(
-            f"| {arrival} | DFBT-SAC ({mode}) | {statistics.median(r['dfbt_ms'] for r in rs):.1f} | "
-            f"{statistics.median(r['asac_ms'] for r in rs):.1f} | {ratio:.2f}× | {statistics.mean(r['transitions_per_step'] for r in rs):.2f} |"
+        table.append(
+            {
+                "arrival": arrival,
+                "method": f"DFBT-SAC ({mode})",
+                "DFBT-SAC ms/step (median)": statistics.median(r["dfbt_ms"] for r in rs),
+                "A-SAC ms/step (median)": statistics.median(r["asac_ms"] for r in rs),
+                "ratio (median of rounds)": f"{ratio:.2f}×",
+                "transitions/step": statistics.mean(r["transitions_per_step"] for r in rs),
+            }
         )
-    write_text_atomic(stem.with_suffix(".md"), "\n".join(lines) + "\n")
+    lines += markdown_table(
+        table,
+        align="llrrrr",
+        formats={"DFBT-SAC ms/step (median)": ".1f", "A-SAC ms/step (median)": ".1f", "transitions/step": ".2f"},
+    )
+    write_markdown(stem.with_suffix(".md"), lines)
 
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(6, 3.5))
+    fig = new_figure((6, 3.5))
+    ax = fig.subplots()
     ax.bar([s[0] for s in summary], [s[1] for s in summary], color="tab:blue")
     ax.axhline(1.0, color="k", lw=0.8)
     ax.axhline(1.3, color="tab:red", ls="--", lw=0.8, label="1.3× budget")
@@ -161,7 +160,7 @@ def main() -> None:
     ax.set_title(f"{args.env}, U(1,{args.high}), side by side")
     ax.legend()
     fig.tight_layout()
-    save_figure_atomic(fig, stem.with_suffix(".png"))
+    save_figure(fig, stem.with_suffix(".png"))
     print("\n".join(lines))
 
 

@@ -57,7 +57,6 @@ delay-free SAC at the same budget), the raw return, and the paper's number for t
 from __future__ import annotations
 
 import argparse
-import datetime as dt
 import json
 import multiprocessing as mp
 import os
@@ -70,13 +69,25 @@ from pathlib import Path
 
 import numpy as np
 
-HERE = Path(__file__).resolve().parent
-sys.path.insert(0, str(HERE))
-from belief_accuracy import ensure_dataset, machine, slug  # noqa: E402
-from delayed_control import BELIEF_MODELS, belief_section, check_belief, delay_label, pretrain, setting_label  # noqa: E402
+from sb3_dfbt.evaluation.methods import NEEDS_BELIEF
+from sb3_dfbt.files import write_text_atomic
+from sb3_dfbt.report import (
+    header,
+    learning_curve_figure,
+    machine_description,
+    markdown_table,
+    save_figure,
+    script_command,
+    slug,
+    write_markdown,
+)
 
-from sb3_dfbt.evaluation.methods import NEEDS_BELIEF  # noqa: E402
-from sb3_dfbt.files import write_text_atomic  # noqa: E402
+HERE = Path(__file__).resolve().parent
+# For the sibling scripts below. Run as a script, Python puts benchmarks/ on sys.path itself; this line is for
+# loading this file by its path (tests/test_distributed.py does), where nothing else would.
+sys.path.insert(0, str(HERE))
+from belief_accuracy import ensure_dataset  # noqa: E402
+from delayed_control import BELIEF_MODELS, belief_section, check_belief, delay_label, pretrain, setting_label  # noqa: E402
 
 RESULTS = HERE / "results" / "paper_matrix"
 AGENTS = HERE / "runs" / "paper_matrix"  # trained agents (zip): large, kept out of git
@@ -105,6 +116,7 @@ PHASE1_METHODS = (
     "A-SAC",
 )
 REFERENCE = "SAC (no delay)"
+TABLE_COLUMNS = ("delay", "method", "runs", "normalised (mean ± std)", "return (mean ± std)", "paper")
 
 
 @dataclass(frozen=True)
@@ -217,7 +229,8 @@ def train_one(run: Run, budget: Budget, beliefs: dict[str, str]) -> str:
     started = time.time()
     agent = budget.agents / slug(run.env_id) / f"{run.name(budget)}.zip"
     agent.parent.mkdir(parents=True, exist_ok=True)
-    # Saved every eval_every steps: a run cut short (a session's end, a loan's limit, a kill) goes on from there next time.
+    # Saved every eval_every steps: a run cut short (a session's end, a loan's limit, a kill) goes on from there
+    # next time.
     result = train_and_evaluate(
         run.env_id,
         run.method,
@@ -243,7 +256,7 @@ def train_one(run: Run, budget: Budget, beliefs: dict[str, str]) -> str:
         agent=agent.name,
         started_at=started,
         finished_at=time.time(),
-        machine=machine(),
+        machine=machine_description(versions=["torch"]),
     )
     write_text_atomic(run.result_path(budget), json.dumps(result, indent=1) + "\n")
     return run.name(budget)
@@ -411,13 +424,7 @@ def saved_results(planned: list[Run], budget: Budget) -> dict[Run, dict]:
 def build_tables(
     planned: list[Run], budget: Budget, results: dict[Run, dict], checks: dict[Path, dict], command: str
 ) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     from sb3_dfbt.evaluation import normalized_return, random_returns
-    from sb3_dfbt.files import save_figure_atomic
 
     for env_id in dict.fromkeys(r.env_id for r in planned):
         mine = [r for r in planned if r.env_id == env_id]
@@ -427,36 +434,32 @@ def build_tables(
         r_sac = float(np.mean(sac)) if sac else None
         settings = list(dict.fromkeys(r.setting for r in mine if r.method != REFERENCE))
         methods = list(dict.fromkeys(r.method for r in mine if r.method != REFERENCE))
-        lines = [
-            f"# Paper-protocol matrix: {env_id}",
-            "",
-            f"- command: `{command}`",
-            f"- machine: {machine()}; one torch thread per run",
-            f"- date: {dt.datetime.now(dt.UTC).strftime('%Y-%m-%d %H:%M UTC')}",
-            f"- {budget.steps} env steps per run, seeds {list(SEEDS)}, the same SB3 SAC settings for every method "
-            f"(SB3 defaults with learning_starts={SAC_KWARGS['learning_starts']}); final score: {budget.episodes} deterministic episodes "
-            f"on seeds 10000+; learning curves every {budget.eval_every} steps (3 episodes, other seeds)",
-            "- U(1,K) independent: a fresh d_t each step (the paper's protocol); U(1,K) ordered: each state its own latency "
-            "(a different task, with rows of its own)",
-            f"- normalised = (R − R_random) / (R_sac − R_random); R_random = {r_random:.1f} (uniform actions), R_sac = "
+        lines = header(
+            f"Paper-protocol matrix: {env_id}",
+            f"{budget.steps} env steps per run, seeds {list(SEEDS)}, the same SB3 SAC settings for every method "
+            f"(SB3 defaults with learning_starts={SAC_KWARGS['learning_starts']}); final score: {budget.episodes} "
+            f"deterministic episodes on seeds 10000+; learning curves every {budget.eval_every} steps (3 episodes, "
+            "other seeds)",
+            "U(1,K) independent: a fresh d_t each step (the paper's protocol); U(1,K) ordered: each state its own "
+            "latency (a different task, with rows of its own)",
+            f"normalised = (R − R_random) / (R_sac − R_random); R_random = {r_random:.1f} (uniform actions), R_sac = "
             + (
                 f"{r_sac:.1f} (delay-free SAC, {len(sac)} of {len(SEEDS)} seeds, same budget)"
                 if sac
                 else "not run yet (raw returns only)"
             ),
-            f"- runs: {len(done)} of {len(mine)} planned; a cell shows how many of its {len(SEEDS)} seeds are done",
-            "- paper: the DFBT paper's normalised return for the same cell (1M steps, 5 seeds, D4RL data): a ceiling for this budget",
-            "",
-        ]
+            f"runs: {len(done)} of {len(mine)} planned; a cell shows how many of its {len(SEEDS)} seeds are done",
+            "paper: the DFBT paper's normalised return for the same cell (1M steps, 5 seeds, D4RL data): a ceiling "
+            "for this budget",
+            command=command,
+            machine=f"{machine_description(versions=['torch'])}; one torch thread per run",
+        )
         env_checks = {p: c for p, c in checks.items() if slug(env_id) in str(p)}
         for horizon in sorted({int(p.stem.split("-h")[1].split("-")[0]) for p in env_checks}):
             lines += belief_section(
                 {c["kind"]: c for p, c in env_checks.items() if f"-h{horizon}-" in p.name}, horizon
             ) + [""]
-        lines += [
-            "| delay | method | runs | normalised (mean ± std) | return (mean ± std) | paper |",
-            "|---|---|---:|---|---:|---|",
-        ]
+        rows = []
         for setting in settings:
             for method in methods:
                 cell = [r for r in mine if r.setting == setting and r.method == method]
@@ -464,41 +467,49 @@ def build_tables(
                     continue
                 rets = [float(np.mean(done[r]["returns"])) for r in cell if r in done]
                 norm = [normalized_return(x, r_random, r_sac) for x in rets] if r_sac is not None else []
-                shown_norm = f"{np.mean(norm):.2f} ± {np.std(norm):.2f}" if norm else "–"
-                shown_ret = f"{np.mean(rets):.1f} ± {np.std(rets):.1f}" if rets else "–"
-                lines.append(
-                    f"| {setting} | {method} | {len(rets)}/{len(cell)} | {shown_norm} | {shown_ret} | "
-                    f"{paper_value(env_id, method, setting)} |"
+                rows.append(
+                    {
+                        "delay": setting,
+                        "method": method,
+                        "runs": f"{len(rets)}/{len(cell)}",
+                        "normalised (mean ± std)": f"{np.mean(norm):.2f} ± {np.std(norm):.2f}" if norm else None,
+                        "return (mean ± std)": f"{np.mean(rets):.1f} ± {np.std(rets):.1f}" if rets else None,
+                        "paper": paper_value(env_id, method, setting),
+                    }
                 )
         if sac:
-            lines.append(
-                f"| none | {REFERENCE} | {len(sac)}/{len(SEEDS)} | 1.00 | {np.mean(sac):.1f} ± {np.std(sac):.1f} | 1.00 |"
+            rows.append(
+                {
+                    "delay": "none",
+                    "method": REFERENCE,
+                    "runs": f"{len(sac)}/{len(SEEDS)}",
+                    "normalised (mean ± std)": "1.00",
+                    "return (mean ± std)": f"{np.mean(sac):.1f} ± {np.std(sac):.1f}",
+                    "paper": "1.00",
+                }
             )
+        lines += markdown_table(rows, list(TABLE_COLUMNS), align="llrlrl")
         stem = budget.results / f"{slug(env_id)}"
-        write_text_atomic(stem.with_suffix(".md"), "\n".join(lines) + "\n")
+        write_markdown(stem.with_suffix(".md"), lines)
 
-        fig, axes = plt.subplots(1, max(1, len(settings)), figsize=(5 * max(1, len(settings)), 3.8), squeeze=False)
-        for ax, setting in zip(axes[0], settings, strict=True):
-            for method in methods + [REFERENCE]:
-                rs = [
-                    done[r]
-                    for r in mine
-                    if r in done and r.method == method and (r.setting == setting or method == REFERENCE)
-                ]
-                if not rs:
-                    continue
-                xs = [x for x, _ in rs[0]["curve"]]
-                ys = np.array([[y for _, y in r["curve"]] for r in rs])
-                ax.plot(xs, ys.mean(0), label=f"{method} ({len(rs)})", linestyle="--" if method == REFERENCE else "-")
-                ax.fill_between(xs, ys.min(0), ys.max(0), alpha=0.12)
-            ax.set_title(f"{env_id}, delay {setting}")
-            ax.set_xlabel("env steps")
-            ax.set_ylabel("return (3 eval episodes)")
-            ax.grid(alpha=0.3)
-        axes[0][0].legend(fontsize=7)
-        fig.tight_layout()
-        save_figure_atomic(fig, stem.with_suffix(".png"))
-        plt.close(fig)
+        if settings:  # one panel per delay; the delay-free reference is drawn in each
+            fig = learning_curve_figure(
+                {
+                    f"{env_id}, delay {setting}": {
+                        method: [
+                            done[r]["curve"]
+                            for r in mine
+                            if r in done and r.method == method and (r.setting == setting or method == REFERENCE)
+                        ]
+                        for method in methods + [REFERENCE]
+                    }
+                    for setting in settings
+                },
+                reference=REFERENCE,
+                counts=True,
+                ylabel="return (3 eval episodes)",
+            )
+            save_figure(fig, stem.with_suffix(".png"))
         print("\n".join(lines))
 
 
@@ -558,7 +569,7 @@ def main() -> None:
     if train:
         pretrain_beliefs(pending, budget, args.data_root, args.pretrain_threads)
     checks = check_beliefs(planned, budget)  # once each, before any run uses it
-    command = "python " + " ".join([os.path.relpath(__file__)] + sys.argv[1:])
+    command = script_command(__file__)
     if args.storage:
         if train:
             study_worker(selected, budget, args.storage, args.study, args.heartbeat, args.stop_after)

@@ -6,18 +6,13 @@
 The configurations run interleaved, round after round, on the same pre-drawn actions, so
 drift on a shared machine hits them alike; each round gives each wrapped configuration a
 ratio to the bare env of the same round, and the table reports medians. Writes
-``results/wrapper_overhead.{md,csv,png}`` next to this script.
+``results/wrapper_overhead.{md,csv,png}`` next to this script (``--results`` puts them elsewhere).
 """
 
 from __future__ import annotations
 
 import argparse
-import csv
-import datetime as dt
-import io
-import os
 import statistics
-import sys
 import time
 from pathlib import Path
 
@@ -26,10 +21,16 @@ import numpy as np
 from tqdm import tqdm
 
 from sb3_dfbt import DelayedObservation
-from sb3_dfbt.files import save_figure_atomic, write_text_atomic
-
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import machine  # noqa: E402
+from sb3_dfbt.report import (
+    header,
+    machine_description,
+    markdown_table,
+    new_figure,
+    save_figure,
+    script_command,
+    write_csv,
+    write_markdown,
+)
 
 RESULTS = Path(__file__).resolve().parent / "results"
 CONFIGS: list[tuple[str, dict | None]] = [
@@ -61,6 +62,7 @@ def main() -> None:
     parser.add_argument("--env", default="HalfCheetah-v5")
     parser.add_argument("--rounds", type=int, default=7)
     parser.add_argument("--steps", type=int, default=5000, help="env steps per configuration per round")
+    parser.add_argument("--results", type=Path, default=RESULTS, help="where the table and plot go")
     args = parser.parse_args()
 
     envs = {name: make(args.env, kwargs) for name, kwargs in CONFIGS}
@@ -89,37 +91,32 @@ def main() -> None:
             )
         )
 
-    RESULTS.mkdir(parents=True, exist_ok=True)
-    stem = RESULTS / "wrapper_overhead"
-    command = "python " + " ".join([os.path.relpath(__file__)] + sys.argv[1:])
-    lines = [
-        f"# DelayedObservation overhead on {args.env}",
-        "",
-        f"- command: `{command}`",
-        f"- machine: {machine(f'gymnasium {gym.__version__}')}",
-        f"- date: {dt.datetime.now(dt.UTC).strftime('%Y-%m-%d %H:%M UTC')}",
-        f"- {args.rounds} interleaved rounds of {args.steps} steps with the same uniform-random actions; medians over rounds",
-        "",
-        "| configuration | steps/s | ratio to bare env | overhead (µs/step) |",
-        "|---|---:|---:|---:|",
-    ]
-    lines += [
-        f"| {r['config']} | {r['steps_per_s']:,.0f} | {r['ratio_to_bare']:.3f} | {r['overhead_us_per_step']:.1f} |"
-        for r in rows
-    ]
-    write_text_atomic(stem.with_suffix(".md"), "\n".join(lines) + "\n")
-    buf = io.StringIO()
-    writer = csv.DictWriter(buf, fieldnames=list(rows[0]))
-    writer.writeheader()
-    writer.writerows(rows)
-    write_text_atomic(stem.with_suffix(".csv"), buf.getvalue())
+    stem = args.results / "wrapper_overhead"
+    lines = header(
+        f"DelayedObservation overhead on {args.env}",
+        f"{args.rounds} interleaved rounds of {args.steps} steps with the same uniform-random actions; medians over "
+        "rounds",
+        command=script_command(__file__),
+        machine=machine_description(versions=["gymnasium"]),
+    )
+    lines += markdown_table(
+        [
+            {
+                "configuration": r["config"],
+                "steps/s": r["steps_per_s"],
+                "ratio to bare env": r["ratio_to_bare"],
+                "overhead (µs/step)": r["overhead_us_per_step"],
+            }
+            for r in rows
+        ],
+        align="lrrr",
+        formats={"steps/s": ",.0f", "ratio to bare env": ".3f", "overhead (µs/step)": ".1f"},
+    )
+    write_markdown(stem.with_suffix(".md"), lines)
+    write_csv(stem.with_suffix(".csv"), rows)
 
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(7, 3.5))
+    fig = new_figure((7, 3.5))
+    ax = fig.subplots()
     names = [r["config"] for r in rows]
     ax.barh(names, [r["steps_per_s"] for r in rows], color=["grey"] + ["tab:blue"] * (len(rows) - 1))
     for i, r in enumerate(rows):
@@ -128,7 +125,7 @@ def main() -> None:
     ax.set_xlabel("env steps per second (median over rounds)")
     ax.set_title(f"DelayedObservation overhead, {args.env}")
     fig.tight_layout()
-    save_figure_atomic(fig, stem.with_suffix(".png"))
+    save_figure(fig, stem.with_suffix(".png"))
     print("\n".join(lines))
 
 
