@@ -15,10 +15,11 @@ $(STAMP): pyproject.toml
 	$(PY) -m pip install -e ".[test,lint]"
 	@touch $@
 
-# ruff on the package: the lint rules are pinned in pyproject.toml, and so is ruff itself (the lint extra).
+# ruff and mypy on the package: the rules are pinned in pyproject.toml, and so are both tools (the lint extra).
 lint: $(STAMP)
 	$(PY) -m ruff check sb3_dfbt
 	$(PY) -m ruff format --check sb3_dfbt
+	$(PY) -m mypy
 
 # pytest exits 5 when it collects no tests: that is not a failure of the set-up.
 test: $(STAMP)

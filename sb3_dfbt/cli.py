@@ -9,6 +9,7 @@ import os
 from collections.abc import Sequence
 from pathlib import Path
 
+import gymnasium as gym
 import numpy as np
 import torch
 from stable_baselines3 import SAC
@@ -35,7 +36,7 @@ from sb3_dfbt.demo import DemoBudget, run_demo
 from sb3_dfbt.dfbt_sac import DFBTSAC
 from sb3_dfbt.evaluation import evaluate_returns, load_references, normalized_return
 from sb3_dfbt.evaluation.methods import method_env
-from sb3_dfbt.wrappers.delay import parse_delay
+from sb3_dfbt.wrappers.delay import Arrival, DelaySpec, parse_delay
 
 #: What a command's own work may raise for bad input: printed as a usage error, without a traceback.
 USER_ERRORS = (FileNotFoundError, FileExistsError, IsADirectoryError, NotADirectoryError, ValueError, TypeError)
@@ -267,7 +268,14 @@ def parse_delay_arg(text: str):
     return value
 
 
-def build_eval_env(env_id: str, algo: str, delay, arrival: str = "ordered", belief=None, flatten: bool = False):
+def build_eval_env(
+    env_id: str,
+    algo: str,
+    delay: DelaySpec,
+    arrival: Arrival = "ordered",
+    belief: str | None = None,
+    flatten: bool = False,
+) -> gym.Env:
     """The env each kind of agent acts in: Dict for BPQL, belief states for DFBT-SAC, flat for A-SAC."""
 
     if delay == 0:

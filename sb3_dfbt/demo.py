@@ -17,13 +17,9 @@ budget that fits 10 minutes on 2 cores. At Δ = 8 DFBT-SAC, BPQL and delay-free 
 
 from __future__ import annotations
 
-import csv
-import datetime as dt
 import functools
-import io
 import multiprocessing as mp
 import os
-import sys
 import time
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
@@ -33,16 +29,35 @@ from typing import Any
 
 import numpy as np
 import torch
+from matplotlib.figure import Figure
 from rich.console import Console
 from rich.table import Table
 from tqdm.auto import tqdm
 
 from sb3_dfbt.belief import make_belief, train_belief
 from sb3_dfbt.belief.evaluate import horizon_errors
-from sb3_dfbt.data import NormStats, WindowDataset, collect_mixed, dataset_name, split_episodes, write_minari_dataset
-from sb3_dfbt.evaluation import machine_description, normalized_return, random_returns
+from sb3_dfbt.data import (
+    Episode,
+    NormStats,
+    WindowDataset,
+    collect_mixed,
+    dataset_name,
+    split_episodes,
+    write_minari_dataset,
+)
+from sb3_dfbt.evaluation import normalized_return, random_returns
 from sb3_dfbt.evaluation.methods import train_and_evaluate
-from sb3_dfbt.files import save_figure_atomic, write_text_atomic
+from sb3_dfbt.report import (
+    command_line,
+    header,
+    machine_description,
+    markdown_table,
+    new_figure,
+    plot_learning_curves,
+    save_figure,
+    write_csv,
+    write_markdown,
+)
 
 DEMO_METHODS = ("DFBT-SAC", "SAC on DFBT belief", "BPQL", "A-SAC", "SAC (no delay)")
 
@@ -115,6 +130,48 @@ def run_demo(
 
     console.rule(f"[1/4] offline data: {env_id}")
     t0 = time.perf_counter()
+    dataset_id, episodes = _collect_data(env_id, budget, seed, out, progress)
+    stage_seconds["collect"] = time.perf_counter() - t0
+    console.print(
+        f"{dataset_id}: {len(episodes)} episodes, {sum(len(e) for e in episodes)} steps -> {out / 'datasets'}"
+    )
+
+    console.rule(f"[2/4] pretrain DFBT, horizon {delay}")
+    t0 = time.perf_counter()
+    checkpoint, forecast = _pretrain_dfbt(env_id, dataset_id, episodes, delay, budget, seed, out, progress)
+    stage_seconds["pretrain"] = time.perf_counter() - t0
+    console.print(
+        "forecast L1 by horizon (DFBT vs 'the state does not change'): "
+        + ", ".join(f"h{h}: {forecast.dfbt[h]['l1']:.3f} vs {forecast.guess[h]['l1']:.3f}" for h in forecast.horizons)
+    )
+
+    console.rule(f"[3/4] train {', '.join(DEMO_METHODS)}: Δ = {delay}, {budget.agent_steps} steps each")
+    t0 = time.perf_counter()
+    results = _train_all(_agent_jobs(env_id, delay, seed, budget, checkpoint, out), jobs, progress)
+    stage_seconds["agents"] = time.perf_counter() - t0
+
+    console.rule("[4/4] evaluate")
+    rows, r_random, r_sac = _score(env_id, budget, results)
+    total = time.perf_counter() - started
+    _print_table(console, env_id, delay, budget, rows, r_random, r_sac)
+    timing = ", ".join(f"{k} {v:.0f} s" for k, v in stage_seconds.items())
+    console.print(f"wall time {total:.0f} s ({timing}); results in {out}/")
+
+    _write_results(out, env_id, delay, budget, rows, r_random, r_sac, forecast, total, stage_seconds)
+    return rows
+
+
+@dataclass
+class ForecastCheck:
+    """The pretrained belief's L1 error per horizon, beside the "state does not change" guess."""
+
+    horizons: list[int]
+    dfbt: dict[int, dict[str, float]]
+    guess: dict[int, dict[str, float]]
+
+
+def _collect_data(env_id: str, budget: DemoBudget, seed: int, out: Path, progress: bool) -> tuple[str, list[Episode]]:
+    """Random, SAC-replay and policy data, written as one Minari dataset under ``out/datasets``."""
     threads = torch.get_num_threads()
     torch.set_num_threads(1)  # SAC's small networks gain nothing from more, and lose much when a core is busy
     mixed = collect_mixed(
@@ -125,14 +182,20 @@ def run_demo(
     write_minari_dataset(
         dataset_id, mixed.mixed, env_id, root=out / "datasets", algorithm_name="sb3-dfbt demo", overwrite=True
     )
-    episodes = mixed.mixed
-    stage_seconds["collect"] = time.perf_counter() - t0
-    console.print(
-        f"{dataset_id}: {len(episodes)} episodes, {sum(len(e) for e in episodes)} steps -> {out / 'datasets'}"
-    )
+    return dataset_id, mixed.mixed
 
-    console.rule(f"[2/4] pretrain DFBT, horizon {delay}")
-    t0 = time.perf_counter()
+
+def _pretrain_dfbt(
+    env_id: str,
+    dataset_id: str,
+    episodes: list[Episode],
+    delay: int,
+    budget: DemoBudget,
+    seed: int,
+    out: Path,
+    progress: bool,
+) -> tuple[Path, ForecastCheck]:
+    """DFBT pretrained for the demo's time budget, saved as ``out/dfbt-h<Δ>.pt``, and its forecast check."""
     torch.manual_seed(seed)
     train_eps, val_eps = split_episodes(episodes, 0.1, seed)
     belief = make_belief(
@@ -158,16 +221,15 @@ def run_demo(
     horizons = sorted({1, max(1, delay // 2), delay})
     errors = horizon_errors(belief, val, horizons, n_windows=1024, seed=seed)
     guess = horizon_errors(None, val, horizons, n_windows=1024, seed=seed)
-    stage_seconds["pretrain"] = time.perf_counter() - t0
-    console.print(
-        "forecast L1 by horizon (DFBT vs 'the state does not change'): "
-        + ", ".join(f"h{h}: {errors[h]['l1']:.3f} vs {guess[h]['l1']:.3f}" for h in horizons)
-    )
+    return checkpoint, ForecastCheck(horizons, errors, guess)
 
-    console.rule(f"[3/4] train {', '.join(DEMO_METHODS)}: Δ = {delay}, {budget.agent_steps} steps each")
-    t0 = time.perf_counter()
+
+def _agent_jobs(
+    env_id: str, delay: int, seed: int, budget: DemoBudget, checkpoint: Path, out: Path
+) -> list[dict[str, Any]]:
+    """One ``train_and_evaluate`` call per method, each saving its agent under ``out/agents``."""
     (out / "agents").mkdir(exist_ok=True)
-    job_list = [
+    return [
         dict(
             env_id=env_id,
             method=m,
@@ -182,10 +244,10 @@ def run_demo(
         )
         for m in DEMO_METHODS
     ]
-    results = _train_all(job_list, jobs, progress)
-    stage_seconds["agents"] = time.perf_counter() - t0
 
-    console.rule("[4/4] evaluate")
+
+def _score(env_id: str, budget: DemoBudget, results: dict[str, dict[str, Any]]) -> tuple[list[DemoRow], float, float]:
+    """One row per method, normalised by uniform actions and delay-free SAC of the same run."""
     r_random = float(np.mean(random_returns(env_id, budget.episodes)))
     r_sac = float(np.mean(results["SAC (no delay)"]["returns"]))
     rows = [
@@ -198,8 +260,12 @@ def run_demo(
         )
         for m in DEMO_METHODS
     ]
-    total = time.perf_counter() - started
+    return rows, r_random, r_sac
 
+
+def _print_table(
+    console: Console, env_id: str, delay: int, budget: DemoBudget, rows: list[DemoRow], r_random: float, r_sac: float
+) -> None:
     table = Table(
         title=f"{env_id}, Δ = {delay}: {budget.agent_steps} steps per agent, {budget.episodes} evaluation "
         "episodes (seeds 10000+)"
@@ -218,11 +284,6 @@ def run_demo(
         f"normalised = (R − R_random) / (R_sac − R_random), R_random = {r_random:.1f} (uniform actions), "
         f"R_sac = {r_sac:.1f} (delay-free SAC, same budget and seed)"
     )
-    timing = ", ".join(f"{k} {v:.0f} s" for k, v in stage_seconds.items())
-    console.print(f"wall time {total:.0f} s ({timing}); results in {out}/")
-
-    _write_results(out, env_id, delay, budget, rows, r_random, r_sac, horizons, errors, guess, total, stage_seconds)
-    return rows
 
 
 def _train_all(job_list: list[dict[str, Any]], jobs: int, progress: bool) -> dict[str, dict[str, Any]]:
@@ -252,75 +313,73 @@ def _write_results(
     rows: list[DemoRow],
     r_random: float,
     r_sac: float,
-    horizons: list[int],
-    errors: dict,
-    guess: dict,
+    forecast: ForecastCheck,
     total: float,
     stage_seconds: dict[str, float],
 ) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    buf = io.StringIO()
-    writer = csv.writer(buf)
-    writer.writerow(["method", "return_mean", "return_std", "normalized", "ms_per_step"])
-    for r in rows:
-        writer.writerow(
-            [
-                r.method,
-                f"{r.mean:.2f}",
-                f"{np.std(r.returns):.2f}",
-                f"{r.normalized:.4f}",
-                f"{1e3 * r.seconds_per_step:.2f}",
-            ]
-        )
-    write_text_atomic(out / "demo.csv", buf.getvalue())
-    lines = [
-        f"# sb3-dfbt demo: {env_id}, Δ = {delay}",
-        "",
-        f"- command: `{' '.join([Path(sys.argv[0]).name, *sys.argv[1:]])}`",
-        f"- date: {dt.datetime.now(dt.UTC).strftime('%Y-%m-%d %H:%M UTC')}; machine: {machine_description()}",
-        f"- data: {budget.random_steps} random + {budget.sac_data_steps} SAC-replay + {budget.policy_steps} "
-        "policy steps; "
-        f"DFBT pretrained {budget.pretrain_seconds:.0f} s",
-        f"- agents: {budget.agent_steps} env steps each, SB3 SAC defaults, {budget.episodes} deterministic "
-        "evaluation episodes",
-        f"- R_random = {r_random:.1f}, R_sac = {r_sac:.1f}; wall time {total:.0f} s "
-        f"({', '.join(f'{k} {v:.0f} s' for k, v in stage_seconds.items())})",
-        "",
-        "| method | return | normalised | ms/step |",
-        "|---|---:|---:|---:|",
-        *[
-            f"| {r.method} | {r.mean:.1f} ± {np.std(r.returns):.1f} | {r.normalized:.2f} | "
-            f"{1e3 * r.seconds_per_step:.1f} |"
+    """``demo.md`` (header and table), ``demo.csv`` and ``demo.png`` (curves, scores, belief error) in ``out``."""
+    write_csv(
+        out / "demo.csv",
+        [
+            dict(
+                method=r.method,
+                return_mean=f"{r.mean:.2f}",
+                return_std=f"{np.std(r.returns):.2f}",
+                normalized=f"{r.normalized:.4f}",
+                ms_per_step=f"{1e3 * r.seconds_per_step:.2f}",
+            )
             for r in rows
         ],
+    )
+    lines = header(
+        f"sb3-dfbt demo: {env_id}, Δ = {delay}",
+        f"data: {budget.random_steps} random + {budget.sac_data_steps} SAC-replay + {budget.policy_steps} policy "
+        f"steps; DFBT pretrained {budget.pretrain_seconds:.0f} s",
+        f"agents: {budget.agent_steps} env steps each, SB3 SAC defaults, {budget.episodes} deterministic "
+        "evaluation episodes",
+        f"R_random = {r_random:.1f}, R_sac = {r_sac:.1f}; wall time {total:.0f} s "
+        f"({', '.join(f'{k} {v:.0f} s' for k, v in stage_seconds.items())})",
+        command=command_line(),
+        machine=machine_description(),
+    )
+    table = [
+        {
+            "method": r.method,
+            "return": f"{r.mean:.1f} ± {np.std(r.returns):.1f}",
+            "normalised": f"{r.normalized:.2f}",
+            "ms/step": f"{1e3 * r.seconds_per_step:.1f}",
+        }
+        for r in rows
+    ]
+    lines += markdown_table(table, align="lrrr")
+    lines += [
         "",
         "DFBT forecast L1 by horizon: "
-        + ", ".join(f"h{h} {errors[h]['l1']:.3f} (no-change guess {guess[h]['l1']:.3f})" for h in horizons),
+        + ", ".join(
+            f"h{h} {forecast.dfbt[h]['l1']:.3f} (no-change guess {forecast.guess[h]['l1']:.3f})"
+            for h in forecast.horizons
+        ),
     ]
-    write_text_atomic(out / "demo.md", "\n".join(lines) + "\n")
+    write_markdown(out / "demo.md", lines)
+    save_figure(_demo_figure(env_id, delay, rows, forecast), out / "demo.png")
 
-    fig, axes = plt.subplots(1, 3, figsize=(15, 3.8))
-    for r in rows:
-        xs, ys = zip(*r.curve, strict=True)
-        axes[0].plot(xs, ys, label=r.method, linestyle="--" if r.method == "SAC (no delay)" else "-")
+
+def _demo_figure(env_id: str, delay: int, rows: list[DemoRow], forecast: ForecastCheck) -> Figure:
+    fig = new_figure((15, 3.8))
+    axes = fig.subplots(1, 3)
+    plot_learning_curves(axes[0], {r.method: [r.curve] for r in rows}, reference="SAC (no delay)")
     axes[0].set(title=f"learning curves, {env_id} Δ = {delay}", xlabel="env steps", ylabel="return")
     axes[0].legend(fontsize=8)
     axes[1].bar([r.method for r in rows], [r.normalized for r in rows], color=[f"C{i}" for i in range(len(rows))])
     axes[1].axhline(1.0, color="k", linewidth=0.8, linestyle=":")
     axes[1].set(title="normalised return", ylabel="(R − R_random) / (R_sac − R_random)")
     axes[1].tick_params(axis="x", labelrotation=20)
-    axes[2].plot(horizons, [errors[h]["l1"] for h in horizons], marker="o", label="DFBT")
-    axes[2].plot(
-        horizons, [guess[h]["l1"] for h in horizons], marker="o", linestyle="--", label="state does not change"
-    )
+    hs = forecast.horizons
+    axes[2].plot(hs, [forecast.dfbt[h]["l1"] for h in hs], marker="o", label="DFBT")
+    axes[2].plot(hs, [forecast.guess[h]["l1"] for h in hs], marker="o", linestyle="--", label="state does not change")
     axes[2].set(title="belief forecast error (held-out episodes)", xlabel="horizon", ylabel="L1")
     axes[2].legend(fontsize=8)
     for ax in axes:
         ax.grid(alpha=0.3)
     fig.tight_layout()
-    save_figure_atomic(fig, out / "demo.png")
-    plt.close(fig)
+    return fig

@@ -28,7 +28,9 @@ made) and :mod:`sb3_dfbt.files`.
 
 from __future__ import annotations
 
+import csv
 import datetime as dt
+import io
 import numbers
 import os
 import platform
@@ -261,9 +263,6 @@ def csv_text(rows: Sequence[Row], columns: Sequence[str] | None = None) -> str:
     a row may lack some of them (empty fields), but may have no other key: the CSV is the
     data itself, so nothing is dropped.
     """
-    import csv
-    import io
-
     fields = _columns(rows, columns, "csv_text")
     for i, row in enumerate(rows):
         extra = [k for k in row if k not in fields]
@@ -297,6 +296,7 @@ def new_figure(figsize: tuple[float, float] = (6.4, 4.8)) -> Figure:
     It belongs to no backend and no window, so making it changes nothing in the program's
     matplotlib state, and it is freed like any object (no ``plt.close``).
     """
+    # Lazy on purpose: matplotlib costs a second to import, and only reports with figures need it.
     from matplotlib.figure import Figure
 
     return Figure(figsize=figsize)

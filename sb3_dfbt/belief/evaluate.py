@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
-import csv
-import io
+import os
 import statistics
 import time
+from collections.abc import Sequence
 from contextlib import contextmanager
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -15,7 +17,7 @@ import torch
 from sb3_dfbt.belief.base import BeliefModel
 from sb3_dfbt.belief.checkpoint import load_belief
 from sb3_dfbt.data import NormStats, WindowDataset, load_episodes, split_train_val_test
-from sb3_dfbt.files import save_figure_atomic, write_text_atomic
+from sb3_dfbt.report import markdown_table, new_figure, save_figure, write_csv, write_markdown
 
 #: State-dimension groups for a per-group report (positions vs velocities in MuJoCo's layout).
 DIM_GROUPS: dict[str, dict[str, slice]] = {
@@ -173,25 +175,37 @@ def forecast_latency_ms(
     return 1e3 * statistics.median(times)
 
 
-def evaluate_checkpoints(
-    checkpoints,
+@dataclass
+class HeldOutScores:
+    """What :func:`score_checkpoints` measured: one row per belief, and the data it was measured on."""
+
+    rows: list[dict[str, Any]]
+    dataset: str
+    env_id: str | None
+    split_kind: str
+    episodes: int
+    steps: int
+    horizons: list[int]
+    groups: list[str]
+    latency_delays: list[int]
+
+
+def score_checkpoints(
+    checkpoints: Sequence[str | os.PathLike],
     *,
-    dataset=None,
-    root=None,
-    horizons=(1, 8, 32, 64, 128),
+    dataset: str | None = None,
+    root: str | os.PathLike | None = None,
+    horizons: Sequence[int] = (1, 8, 32, 64, 128),
     n_windows: int = 2048,
-    out_dir="belief_eval",
-    latency_delays=(8, 32, 128),
-    labels=None,
-    quiet: bool = False,
-) -> list[dict]:
-    """Score belief checkpoints on the held-out episodes of their dataset; write table, CSV and plot.
+    latency_delays: Sequence[int] = (8, 32, 128),
+    labels: Sequence[str] | None = None,
+) -> HeldOutScores:
+    """L1 per horizon (raw and normalised, per group of state dims) and batch-1 latency of each checkpoint.
 
     The held-out split is the one the first checkpoint was pretrained with (its metadata): its
     test episodes when it has a test split, else its validation episodes (see
-    :func:`held_out_split`). Rows: one per checkpoint plus the "state does not change" guess.
+    :func:`held_out_split`). Rows: the "state does not change" guess first, then one per checkpoint.
     """
-
     models = [load_belief(p) for p in checkpoints]
     if not horizons or max(horizons) > max(m.horizon for m in models):
         raise ValueError(
@@ -202,90 +216,119 @@ def evaluate_checkpoints(
     dataset = dataset or meta.get("dataset")
     if dataset is None:
         raise ValueError(f"{checkpoints[0]}: no dataset recorded in the checkpoint; pass --dataset")
-    root = root if root is not None else meta.get("dataset_root")
-    episodes, ds_meta = load_episodes(dataset, root=root)
+    episodes, ds_meta = load_episodes(dataset, root=root if root is not None else meta.get("dataset_root"))
     train_eps, val_eps, split_kind = held_out_split(meta, episodes)
     if not val_eps:
         raise ValueError(f"{dataset}: no held-out episodes (val_fraction=0); pretrain with --val-fraction > 0")
-    horizons = sorted(set(int(h) for h in horizons))
-    data = WindowDataset(val_eps, max(horizons))
+    hs = sorted(set(int(h) for h in horizons))
+    data = WindowDataset(val_eps, max(hs))
     std = NormStats.from_episodes(train_eps).obs_std
     groups = dim_groups(ds_meta.get("env_id"), data.obs_dim)
-    labels = list(labels) if labels is not None else [Path(p).stem for p in checkpoints]
+    names = list(labels) if labels is not None else [Path(p).stem for p in checkpoints]
+    entries: list[tuple[str, BeliefModel | None]] = [("state does not change", None)]
+    entries += list(zip(names, models, strict=True))
+    rows = [_score_row(label, model, data, hs, groups, std, n_windows, latency_delays) for label, model in entries]
+    return HeldOutScores(
+        rows,
+        dataset,
+        ds_meta.get("env_id"),
+        split_kind,
+        len(val_eps),
+        sum(len(e) for e in val_eps),
+        hs,
+        list(groups),
+        list(latency_delays),
+    )
 
-    rows = []
-    entries = [("state does not change", None)] + list(zip(labels, models, strict=True))
-    for label, model in entries:
-        usable = [h for h in horizons if model is None or h <= model.horizon]
-        errors = horizon_errors(model, data, usable, n_windows=n_windows, groups=groups, norm_std=std)
-        row = {"belief": label, "model": "-" if model is None else type(model).__name__}
-        if model is not None:
-            row["updates"] = model.checkpoint_metadata.get("updates")
-        for h in horizons:
-            e = errors.get(h)
-            row[f"L1@{h}"] = None if e is None else e["l1"]
-            row[f"L1norm@{h}"] = None if e is None else e["l1_norm"]
-            for g in groups:
-                row[f"L1norm[{g}]@{h}"] = None if e is None else e[f"l1_norm[{g}]"]
-        for d in latency_delays:
-            usable_delay = model is not None and d <= model.horizon
-            row[f"ms@{d}"] = forecast_latency_ms(model, d) if usable_delay else None
-        rows.append(row)
 
+def _score_row(
+    label: str,
+    model: BeliefModel | None,
+    data: WindowDataset,
+    horizons: list[int],
+    groups: dict[str, slice],
+    std: np.ndarray,
+    n_windows: int,
+    latency_delays: Sequence[int],
+) -> dict[str, Any]:
+    usable = [h for h in horizons if model is None or h <= model.horizon]
+    errors = horizon_errors(model, data, usable, n_windows=n_windows, groups=groups, norm_std=std)
+    row: dict[str, Any] = {"belief": label, "model": "-" if model is None else type(model).__name__}
+    if model is not None:
+        row["updates"] = model.checkpoint_metadata.get("updates")
+    for h in horizons:
+        e = errors.get(h)
+        row[f"L1@{h}"] = None if e is None else e["l1"]
+        row[f"L1norm@{h}"] = None if e is None else e["l1_norm"]
+        for g in groups:
+            row[f"L1norm[{g}]@{h}"] = None if e is None else e[f"l1_norm[{g}]"]
+    for d in latency_delays:
+        row[f"ms@{d}"] = forecast_latency_ms(model, d) if model is not None and d <= model.horizon else None
+    return row
+
+
+def write_belief_report(scores: HeldOutScores, out_dir: str | os.PathLike) -> list[str]:
+    """``belief_errors.md``, ``.csv`` and ``.png`` in ``out_dir``; returns the Markdown lines."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    keys = list(dict.fromkeys(k for r in rows for k in r))
-    buf = io.StringIO()
-    writer = csv.DictWriter(buf, fieldnames=keys)
-    writer.writeheader()
-    writer.writerows(rows)
-    write_text_atomic(out / "belief_errors.csv", buf.getvalue())
-
-    def fmt(v):
-        return "–" if v is None else (f"{v:.3f}" if isinstance(v, float) else str(v))
-
-    shown = ["belief", "updates"] + [f"L1@{h}" for h in horizons] + [f"ms@{d}" for d in latency_delays]
+    rows, hs = scores.rows, scores.horizons
+    write_csv(out / "belief_errors.csv", rows, columns=list(dict.fromkeys(k for r in rows for k in r)))
+    shown = ["belief", "updates"] + [f"L1@{h}" for h in hs] + [f"ms@{d}" for d in scores.latency_delays]
     md = [
-        f"Held-out episodes of `{dataset}` ({split_kind} split"
-        + ("" if split_kind == "test" else ", also used to pick the checkpoint")
-        + f"): {len(val_eps)} episodes, {sum(len(e) for e in val_eps)} steps; "
+        f"Held-out episodes of `{scores.dataset}` ({scores.split_kind} split"
+        + ("" if scores.split_kind == "test" else ", also used to pick the checkpoint")
+        + f"): {scores.episodes} episodes, {scores.steps} steps; "
         f"L1 = mean absolute error over state dims, raw units; ms = batch-1 forecast latency, one thread.",
         "",
-        "| " + " | ".join(shown) + " |",
-        "|" + "---|" * len(shown),
+        *markdown_table(rows, shown),
     ]
-    md += ["| " + " | ".join(fmt(r.get(k)) for k in shown) + " |" for r in rows]
-    norm_cols = [f"L1norm@{h}" for h in horizons] + [f"L1norm[{g}]@{h}" for g in groups for h in horizons if h >= 8]
+    norm_cols = [f"L1norm@{h}" for h in hs] + [f"L1norm[{g}]@{h}" for g in scores.groups for h in hs if h >= 8]
     md += ["", "Normalised L1 (each dim divided by the training data's std):", ""]
-    md += ["| belief | " + " | ".join(norm_cols) + " |", "|---|" + "---|" * len(norm_cols)]
-    md += ["| " + r["belief"] + " | " + " | ".join(fmt(r.get(k)) for k in norm_cols) + " |" for r in rows]
-    write_text_atomic(out / "belief_errors.md", "\n".join(md) + "\n")
-
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(6.5, 4))
+    md += markdown_table(rows, ["belief", *norm_cols])
+    write_markdown(out / "belief_errors.md", md)
+    fig = new_figure((6.5, 4))
+    ax = fig.subplots()
     for r in rows:
-        hs = [h for h in horizons if r[f"L1norm@{h}"] is not None]
-        ax.plot(
-            hs,
-            [r[f"L1norm@{h}"] for h in hs],
-            marker="o",
-            label=r["belief"],
-            linestyle="--" if r["model"] == "-" else "-",
-        )
+        h_ok = [h for h in hs if r[f"L1norm@{h}"] is not None]
+        style = "--" if r["model"] == "-" else "-"
+        ax.plot(h_ok, [r[f"L1norm@{h}"] for h in h_ok], marker="o", label=r["belief"], linestyle=style)
     ax.set_xscale("log", base=2)
-    ax.set_xlabel("forecast horizon (steps)")
-    ax.set_ylabel("normalised L1 error")
-    ax.set_title(f"Belief error vs horizon: {ds_meta.get('env_id') or dataset}")
+    ax.set(xlabel="forecast horizon (steps)", ylabel="normalised L1 error")
+    ax.set_title(f"Belief error vs horizon: {scores.env_id or scores.dataset}")
     ax.legend(fontsize=8)
     ax.grid(alpha=0.3)
     fig.tight_layout()
-    save_figure_atomic(fig, out / "belief_errors.png")
-    plt.close(fig)
+    save_figure(fig, out / "belief_errors.png")
+    return md
+
+
+def evaluate_checkpoints(
+    checkpoints: Sequence[str | os.PathLike],
+    *,
+    dataset: str | None = None,
+    root: str | os.PathLike | None = None,
+    horizons: Sequence[int] = (1, 8, 32, 64, 128),
+    n_windows: int = 2048,
+    out_dir: str | os.PathLike = "belief_eval",
+    latency_delays: Sequence[int] = (8, 32, 128),
+    labels: Sequence[str] | None = None,
+    quiet: bool = False,
+) -> list[dict[str, Any]]:
+    """Score belief checkpoints on the held-out episodes of their dataset; write table, CSV and plot.
+
+    See :func:`score_checkpoints` (the rows) and :func:`write_belief_report` (the files).
+    """
+    scores = score_checkpoints(
+        checkpoints,
+        dataset=dataset,
+        root=root,
+        horizons=horizons,
+        n_windows=n_windows,
+        latency_delays=latency_delays,
+        labels=labels,
+    )
+    md = write_belief_report(scores, out_dir)
     if not quiet:
         print("\n".join(md))
-        print(f"\nwritten: {out / 'belief_errors.md'}, .csv, .png")
-    return rows
+        print(f"\nwritten: {Path(out_dir) / 'belief_errors.md'}, .csv, .png")
+    return scores.rows

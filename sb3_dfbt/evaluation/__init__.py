@@ -95,16 +95,3 @@ def load_references(path: str | os.PathLike, env_id: str) -> dict[str, Any]:
     if env_id not in data:
         raise KeyError(f"{path} has no references for {env_id} (it has {sorted(data)})")
     return data[env_id]
-
-
-def machine_description(*extra: str) -> str:
-    """CPU model, core count, Python version and the given strings, for a results table's header."""
-    import platform
-
-    cpu = platform.processor() or platform.machine()
-    try:
-        with open("/proc/cpuinfo") as f:
-            cpu = next(line.split(":", 1)[1].strip() for line in f if line.startswith("model name"))
-    except (OSError, StopIteration):
-        pass
-    return ", ".join([cpu, f"{os.cpu_count()} cores", f"Python {platform.python_version()}", *extra])

@@ -51,7 +51,7 @@ from sb3_dfbt.dfbt_sac import DFBTSAC
 from sb3_dfbt.evaluation import EVAL_SEED_OFFSET, evaluate_returns
 from sb3_dfbt.files import atomic_write, write_bytes_atomic, write_text_atomic
 from sb3_dfbt.wrappers.belief import BeliefObservation
-from sb3_dfbt.wrappers.delay import DelayedObservation
+from sb3_dfbt.wrappers.delay import Arrival, DelayedObservation
 
 METHODS = (
     "DFBT-SAC",
@@ -94,7 +94,7 @@ def method_env(
     method: str,
     delay,
     beliefs: Mapping[str, Any] | None = None,
-    arrival: str = "ordered",
+    arrival: Arrival = "ordered",
     device: str = "cpu",
     horizon: int | None = None,
 ) -> gym.Env:
@@ -168,7 +168,7 @@ def train_and_evaluate(
     steps: int,
     *,
     beliefs: Mapping[str, str] | None = None,
-    arrival: str = "ordered",
+    arrival: Arrival = "ordered",
     eval_every: int = 2_000,
     curve_episodes: int = 3,
     episodes: int = 10,

@@ -1,0 +1,187 @@
+"""The package's structure, read from its source: layers without circles, imports at the top, short functions.
+
+docs/architecture.md draws the layers; this test is what keeps the code and the picture the same.
+"""
+
+from __future__ import annotations
+
+import ast
+from pathlib import Path
+
+import pytest
+
+PACKAGE = Path(__file__).resolve().parents[1] / "sb3_dfbt"
+
+#: Lowest first. A module imports only modules of its own layer or a lower one, and never the
+#: package root (``sb3_dfbt/__init__.py``, the public face at the very top). The belief wrappers
+#: forecast with a belief model, so they sit above ``belief``; the delay wrapper sits below all.
+LAYERS: list[tuple[str, ...]] = [
+    ("sb3_dfbt.files", "sb3_dfbt.version", "sb3_dfbt.report"),
+    ("sb3_dfbt.wrappers", "sb3_dfbt.wrappers.delay", "sb3_dfbt.wrappers.registration"),
+    ("sb3_dfbt.data",),
+    ("sb3_dfbt.belief",),
+    ("sb3_dfbt.wrappers.belief", "sb3_dfbt.wrappers.vec_belief"),
+    ("sb3_dfbt.common",),
+    ("sb3_dfbt.dfbt_sac", "sb3_dfbt.bpql", "sb3_dfbt.adrl"),
+    ("sb3_dfbt.evaluation",),
+    ("sb3_dfbt.zoo",),
+    ("sb3_dfbt.cli", "sb3_dfbt.demo", "sb3_dfbt.__main__"),
+]
+MAX_FUNCTION_LINES = 60  # body lines after the docstring
+
+
+def module_name(path: Path) -> str:
+    parts = path.relative_to(PACKAGE.parent).with_suffix("").parts
+    return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
+
+
+MODULES = {module_name(p): p for p in sorted(PACKAGE.rglob("*.py"))}
+
+
+def layer_of(module: str) -> int:
+    """The layer of ``module``: that of the longest prefix listed in LAYERS."""
+    best, depth = None, -1
+    for i, prefixes in enumerate(LAYERS):
+        for prefix in prefixes:
+            if (module == prefix or module.startswith(prefix + ".")) and prefix.count(".") > depth:
+                best, depth = i, prefix.count(".")
+    if best is None:
+        raise AssertionError(f"{module} is in no layer: add it to LAYERS (and to docs/architecture.md)")
+    return best
+
+
+def imported_modules(module: str, node: ast.Import | ast.ImportFrom) -> list[str]:
+    """The sb3_dfbt modules an import statement loads (``from pkg import sub`` names the submodule)."""
+    if isinstance(node, ast.Import):
+        return [a.name for a in node.names if a.name.split(".")[0] == "sb3_dfbt"]
+    if node.level:  # relative
+        package = module if MODULES[module].name == "__init__.py" else module.rpartition(".")[0]
+        base = package.split(".")[: len(package.split(".")) - node.level + 1]
+        target = ".".join(base + ([node.module] if node.module else []))
+    else:
+        target = node.module or ""
+    if target.split(".")[0] != "sb3_dfbt":
+        return []
+    return [f"{target}.{a.name}" if f"{target}.{a.name}" in MODULES else target for a in node.names]
+
+
+def module_imports() -> dict[str, list[tuple[str, ast.stmt, bool]]]:
+    """module -> [(imported module, statement, at module level)]."""
+    out: dict[str, list[tuple[str, ast.stmt, bool]]] = {}
+    for module, path in MODULES.items():
+        tree = ast.parse(path.read_text())
+        top = {id(n) for n in tree.body}
+        found = []
+        for node in ast.walk(tree):
+            if isinstance(node, (ast.Import, ast.ImportFrom)):
+                found += [(t, node, id(node) in top) for t in imported_modules(module, node)]
+        out[module] = found
+    return out
+
+
+IMPORTS = module_imports()
+
+
+def test_every_module_has_a_layer():
+    for module in MODULES:
+        if module != "sb3_dfbt":
+            layer_of(module)
+
+
+def test_no_module_imports_a_higher_layer_or_the_package_root():
+    wrong = []
+    for module, imports in IMPORTS.items():
+        if module == "sb3_dfbt":  # the root re-exports the public names
+            continue
+        for target, node, _ in imports:
+            if target == "sb3_dfbt":
+                wrong.append(f"{module}:{node.lineno} imports the package root")
+            elif layer_of(target) > layer_of(module):
+                wrong.append(f"{module}:{node.lineno} imports {target}, a higher layer")
+    assert not wrong, "\n".join(wrong)
+
+
+def test_no_import_circles():
+    graph = {m: {t for t, _, _ in imps if t in MODULES and not t.startswith(m + ".")} for m, imps in IMPORTS.items()}
+    # A package's __init__ importing its own submodules is how packages export; the rest must be a DAG.
+    state: dict[str, int] = {}
+    cycle: list[str] = []
+
+    def visit(node: str, path: list[str]) -> bool:
+        state[node] = 1
+        for nxt in graph.get(node, ()):
+            if state.get(nxt) == 1:
+                cycle.extend(path[path.index(nxt) :] + [node, nxt] if nxt in path else [node, nxt])
+                return True
+            if state.get(nxt) is None and visit(nxt, path + [node]):
+                return True
+        state[node] = 2
+        return False
+
+    for module in graph:
+        if state.get(module) is None and visit(module, []):
+            break
+    assert not cycle, " -> ".join(cycle)
+
+
+def test_internal_imports_sit_at_the_top_of_the_module():
+    hidden = [
+        f"{module}:{node.lineno} imports {target} inside a function"
+        for module, imports in IMPORTS.items()
+        for target, node, at_top in imports
+        if not at_top and module not in ("sb3_dfbt", "sb3_dfbt.wrappers")  # the lazy public names
+    ]
+    assert not hidden, "\n".join(hidden)
+
+
+def test_every_lazy_import_says_why():
+    """An import inside a function (a third-party one: internal ones are refused above) carries a comment."""
+    unexplained = []
+    for module, path in MODULES.items():
+        lines = path.read_text().splitlines()
+        tree = ast.parse(path.read_text())
+        for fn in ast.walk(tree):
+            if not isinstance(fn, (ast.FunctionDef, ast.AsyncFunctionDef)) or module in (
+                "sb3_dfbt",
+                "sb3_dfbt.wrappers",
+            ):
+                continue
+            imports = [n for n in ast.walk(fn) if isinstance(n, (ast.Import, ast.ImportFrom))]
+            if not imports:
+                continue
+            first = min(n.lineno for n in imports)
+            context = " ".join(lines[max(0, first - 4) : first + len(imports)])
+            if "#" not in context or "lazy" not in context.lower():
+                unexplained.append(f"{module}:{first} ({fn.name})")
+    assert not unexplained, "imports inside functions need a '# Lazy ...: why' comment: " + ", ".join(unexplained)
+
+
+def _body_lines(fn: ast.FunctionDef | ast.AsyncFunctionDef) -> int:
+    body = fn.body
+    has_doc = (
+        isinstance(body[0], ast.Expr)
+        and isinstance(body[0].value, ast.Constant)
+        and isinstance(body[0].value.value, str)
+    )
+    first = body[1].lineno if has_doc and len(body) > 1 else body[0].lineno
+    return 0 if has_doc and len(body) == 1 else fn.end_lineno - first + 1
+
+
+@pytest.mark.parametrize("module", sorted(MODULES))
+def test_functions_are_short(module):
+    long = [
+        f"{fn.name} ({_body_lines(fn)} lines)"
+        for fn in ast.walk(ast.parse(MODULES[module].read_text()))
+        if isinstance(fn, (ast.FunctionDef, ast.AsyncFunctionDef)) and _body_lines(fn) > MAX_FUNCTION_LINES
+    ]
+    assert not long, f"{module}: split {', '.join(long)} (at most {MAX_FUNCTION_LINES} lines after the docstring)"
+
+
+def test_the_checker_sees_a_violation():
+    """The rules above are not vacuous: a higher-layer import and a long function are caught."""
+    assert layer_of("sb3_dfbt.belief.dfbt") < layer_of("sb3_dfbt.zoo")
+    assert imported_modules("sb3_dfbt.belief.base", ast.parse("from sb3_dfbt.zoo import register").body[0]) == [
+        "sb3_dfbt.zoo"
+    ]
+    long_fn = ast.parse("def f():\n    '''doc'''\n" + "    x = 1\n" * (MAX_FUNCTION_LINES + 1)).body[0]
+    assert _body_lines(long_fn) == MAX_FUNCTION_LINES + 1
