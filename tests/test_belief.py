@@ -282,3 +282,14 @@ def test_check_beats_no_change():
     assert list(check_beats_no_change(_Integrator(6, bias=0.55), data, horizons=[2, 4])) == [2, 4]
     with pytest.raises(ValueError, match="reaches horizon"):
         check_beats_no_change(_Integrator(40), WindowDataset(episodes, 40), horizons=[31, 32], name="long.pt")
+
+
+@pytest.mark.parametrize("cls", [DFBT, RecursiveMLP, RecurrentBelief, AutoregressiveTransformer])
+def test_every_config_key_is_documented_in_the_class_docstring(cls):
+    """help(Model) lists each key with its type, default, accepted values and meaning (read from config_spec)."""
+    doc = cls.__doc__
+    assert ">>>" in doc  # a runnable example
+    for name, key in cls.config_spec.items():
+        line = next((ln for ln in doc.splitlines() if ln.strip().startswith(f"- ``{name}``")), None)
+        assert line is not None, f"{cls.__name__}: {name} is not documented"
+        assert f"default {key.default!r}" in line and key.doc in line

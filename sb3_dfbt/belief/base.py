@@ -244,6 +244,26 @@ ModelT = TypeVar("ModelT", bound=type[BeliefModel])
 
 
 def checkpointable(cls: ModelT) -> ModelT:
-    """Class decorator: checkpoints may name ``cls``, so ``load_belief`` can rebuild it from its config."""
+    """Class decorator: checkpoints may name ``cls``, so ``load_belief`` can rebuild it from its config.
+
+    It also appends the class's config keys, read from its ``config_spec``, to its docstring:
+    the documentation of every key is the spec that checks it.
+    """
     CHECKPOINT_CLASSES[cls.__name__] = cls
+    cls.__doc__ = (cls.__doc__ or "").rstrip() + "\n\n" + config_doc(cls) + "\n"
     return cls
+
+
+def config_doc(cls: type[BeliefModel]) -> str:
+    """The config keys of ``cls`` as a docstring section: name, type, default, accepted values, meaning."""
+    lines = ["    Config keys (``Model(obs_dim, act_dim, horizon, **config)``; a checkpoint stores them):", ""]
+    for name, key in cls.config_spec.items():
+        kind = type(key.default).__name__
+        if key.choices:
+            accepted = "one of " + ", ".join(repr(c) for c in key.choices)
+        elif kind in ("int", "float"):
+            accepted = f"{key.low:g}..{key.high:g}"
+        else:
+            accepted = "true or false"
+        lines.append(f"    - ``{name}`` ({kind}, default {key.default!r}, {accepted}): {key.doc}")
+    return "\n".join(lines)

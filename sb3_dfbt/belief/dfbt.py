@@ -25,10 +25,8 @@ PAPER_CONFIG: dict[str, Any] = dict(d_model=256, n_layers=10, n_heads=4, dropout
 class DFBT(BeliefModel):
     """DFBT(obs_dim, act_dim, horizon, **config): forecasts every ŝ_{k+1..k+L} of a window in one pass.
 
-    Config keys (see :attr:`config_spec` for ranges): ``d_model``, ``n_layers``, ``n_heads``,
-    ``ff_mult``, ``dropout``, ``use_rewards``, ``head``, ``predict_delta``, ``action_kernel``,
-    ``state_hidden``. The defaults are CPU-sized (a calibration on HalfCheetah-v5, see
-    benchmarks/README.md); :data:`PAPER_CONFIG` is the paper's size.
+    The config keys are listed below. The defaults are CPU-sized (a calibration on
+    HalfCheetah-v5, see benchmarks/README.md); :data:`PAPER_CONFIG` is the paper's size.
 
     Example:
         >>> import torch

@@ -8,7 +8,7 @@ and torch with it, on first use.
 from __future__ import annotations
 
 import os
-from typing import Any
+from typing import Any, SupportsFloat
 
 import gymnasium as gym
 import numpy as np
@@ -17,7 +17,7 @@ import torch
 from sb3_dfbt.belief.base import BeliefModel
 from sb3_dfbt.belief.checkpoint import load_belief
 from sb3_dfbt.data import dataset_name
-from sb3_dfbt.wrappers.delay import DelayedObservation
+from sb3_dfbt.wrappers.delay import DelayedObs, DelayedObservation
 from sb3_dfbt.wrappers.registration import base_env_id
 
 __all__ = ["BeliefObservation"]
@@ -105,7 +105,7 @@ def forecast_batch(
     return states, forecasts
 
 
-class BeliefObservation(gym.Wrapper, gym.utils.RecordConstructorArgs):
+class BeliefObservation(gym.Wrapper[np.ndarray, np.ndarray, DelayedObs, np.ndarray], gym.utils.RecordConstructorArgs):
     """Observe ŝ_t, the belief's forecast of the current state, instead of the delayed Dict x_t.
 
     ŝ_t is forecast number d_t from x_t (and s_t itself when d_t = 0), so the observation space
@@ -163,10 +163,14 @@ class BeliefObservation(gym.Wrapper, gym.utils.RecordConstructorArgs):
         state = forecasts[-1] if len(forecasts) else x["observation"]
         return np.asarray(state, dtype=self.observation_space.dtype)
 
-    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[np.ndarray, dict[str, Any]]:
         x, info = self.env.reset(seed=seed, options=options)
+        assert isinstance(x, dict)  # checked in __init__: the delay wrapper is not flattened
         return self._belief_state(x, info), info
 
-    def step(self, action):
+    def step(self, action: np.ndarray) -> tuple[np.ndarray, SupportsFloat, bool, bool, dict[str, Any]]:
         x, reward, terminated, truncated, info = self.env.step(action)
+        assert isinstance(x, dict)
         return self._belief_state(x, info), reward, terminated, truncated, info

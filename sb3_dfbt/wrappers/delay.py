@@ -7,7 +7,7 @@ the agent observes ``s_{t-d_t}`` together with the ``d_t`` actions and rewards t
 from __future__ import annotations
 
 import numbers
-from typing import Any, Literal, cast
+from typing import Any, Literal, SupportsFloat, cast
 
 import gymnasium as gym
 import numpy as np
@@ -127,7 +127,11 @@ def _window_space(base_obs: spaces.Box, act: spaces.Box, horizon: int) -> spaces
     )
 
 
-class DelayedObservation(gym.Wrapper, gym.utils.RecordConstructorArgs):
+#: What :class:`DelayedObservation` returns: the Dict x_t, or its flat form with ``flatten=True``.
+DelayedObs = dict[str, np.ndarray] | np.ndarray
+
+
+class DelayedObservation(gym.Wrapper[DelayedObs, np.ndarray, np.ndarray, np.ndarray], gym.utils.RecordConstructorArgs):
     """Observe the state ``d_t`` steps late, with the actions and rewards taken since.
 
     Each step returns a Dict with ``"observation"`` = ``s_{t-d_t}``, ``"actions"`` (H, act_dim)
@@ -200,9 +204,8 @@ class DelayedObservation(gym.Wrapper, gym.utils.RecordConstructorArgs):
         self.act_dim = int(np.prod(act.shape))
 
         self.dict_observation_space = _window_space(base_obs, act, H)
-        self.observation_space = (
-            flat_observation_space(self.dict_observation_space) if self.flatten else self.dict_observation_space
-        )
+        space = flat_observation_space(self.dict_observation_space) if self.flatten else self.dict_observation_space
+        self.observation_space = cast(spaces.Space[DelayedObs], space)
 
         self._rng: np.random.Generator | None = None
         self._draws = np.empty(0, dtype=np.int64)
@@ -246,7 +249,9 @@ class DelayedObservation(gym.Wrapper, gym.utils.RecordConstructorArgs):
         if reward is not None and not np.isfinite(reward):
             raise ValueError(f"{self.env} returned a non-finite reward {reward} at {where}")
 
-    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[DelayedObs, dict[str, Any]]:
         obs, info = self.env.reset(seed=seed, options=options)
         self._t = 0
         self._check_finite(obs)
@@ -256,14 +261,14 @@ class DelayedObservation(gym.Wrapper, gym.utils.RecordConstructorArgs):
             self._rng = np.random.default_rng(entropy)
             self._draw_pos = len(self._draws)
         self._observed = 0
-        self._states[0] = obs
+        self._states[0] = np.asarray(obs)  # the base env's Box observation (gymnasium types it as ours)
         self._undelivered: dict[int, np.ndarray] = {}
         self._arrivals: dict[int, list[int]] = {}  # arrival time -> state indices (ordered mode)
         self._needs_reset = False
         arrived = (np.zeros(1, dtype=np.int64), np.asarray(obs)[None].copy())
         return self._observation(), self._info(info, obs, arrived)
 
-    def step(self, action):
+    def step(self, action: np.ndarray) -> tuple[DelayedObs, SupportsFloat, bool, bool, dict[str, Any]]:
         if self._needs_reset:
             raise RuntimeError(
                 "DelayedObservation.step() called before reset() or after the episode ended; call reset() first."
@@ -277,7 +282,7 @@ class DelayedObservation(gym.Wrapper, gym.utils.RecordConstructorArgs):
         flat_action = np.asarray(action, dtype=np.float32).reshape(-1)
         self._actions[slot] = self._actions[slot + H] = flat_action
         self._rewards[slot] = self._rewards[slot + H] = float(reward)
-        self._states[t % (H + 1)] = obs
+        self._states[t % (H + 1)] = np.asarray(obs)
 
         self._undelivered[t] = np.array(obs)
         if self.arrival == "ordered":
