@@ -212,13 +212,15 @@ def main() -> None:
         )
         table = (out_dir / "belief_errors.md").read_text().rstrip("\n").split("\n")
         minutes = task_jobs[0][6]
-        got = ", ".join(f"{r['belief']} {r['updates']}" for r in rows if r.get("updates") is not None)
+        # Training's own count: the table's "updates" column is where the kept (best-validation) checkpoint was.
+        got = ", ".join(f"{label} {n}" for (task, label), (n, _) in updates.items() if task == env_id)
         sections.append(
             [
                 f"## {env_id}",
                 "",
                 f"Dataset `{datasets[env_id]}` (mixed: random + SAC replay + policy rollouts); "
-                f"{minutes:g} min of training per belief (and {EQUAL_UPDATES}); updates each got: {got}.",
+                f"{minutes:g} min of training per belief (and {EQUAL_UPDATES}); updates each trained for: {got} "
+                "(the table's `updates` column is the update of the checkpoint kept, the best on validation).",
                 "",
                 *table,
                 "",
