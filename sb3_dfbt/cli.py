@@ -290,7 +290,8 @@ def build_eval_env(
         raise SystemExit("plain SAC in a delayed env needs --flatten (A-SAC) or --belief (SAC on a belief)")
     else:
         method = "A-SAC"
-    return method_env(env_id, method, delay, {"dfbt": belief, "recursive": belief}, arrival, device="auto")
+    beliefs = {"dfbt": belief, "recursive": belief}
+    return method_env(env_id, method, delay, beliefs=beliefs, arrival=arrival, device="auto")
 
 
 def _check_evaluate(parser: argparse.ArgumentParser, args: argparse.Namespace) -> None:
@@ -311,7 +312,7 @@ def _evaluate(args: argparse.Namespace) -> int:
         # The belief saved with the agent (fine-tuned weights included), else the checkpoint it was trained with.
         agent = DFBTSAC.load(args.model)
         belief = agent.belief if agent.belief is not None else agent.belief_checkpoint
-    env = build_eval_env(args.env, args.algo, args.delay, args.arrival, belief, args.flatten)
+    env = build_eval_env(args.env, args.algo, args.delay, arrival=args.arrival, belief=belief, flatten=args.flatten)
     # An explicit --belief is what the user asked for: loading with the env would put the agent's own belief into it.
     with_env = args.algo == "bpql" or (args.algo == "dfbt_sac" and args.belief is None)
     model = algo_cls.load(args.model, env=env if with_env else None)

@@ -130,7 +130,7 @@ def run_demo(
 
     console.rule(f"[1/4] offline data: {env_id}")
     t0 = time.perf_counter()
-    dataset_id, episodes = _collect_data(env_id, budget, seed, out, progress)
+    dataset_id, episodes = _collect_data(env_id, budget=budget, seed=seed, out=out, progress=progress)
     stage_seconds["collect"] = time.perf_counter() - t0
     console.print(
         f"{dataset_id}: {len(episodes)} episodes, {sum(len(e) for e in episodes)} steps -> {out / 'datasets'}"
@@ -138,7 +138,9 @@ def run_demo(
 
     console.rule(f"[2/4] pretrain DFBT, horizon {delay}")
     t0 = time.perf_counter()
-    checkpoint, forecast = _pretrain_dfbt(env_id, dataset_id, episodes, delay, budget, seed, out, progress)
+    checkpoint, forecast = _pretrain_dfbt(
+        env_id, dataset_id, episodes, delay=delay, budget=budget, seed=seed, out=out, progress=progress
+    )
     stage_seconds["pretrain"] = time.perf_counter() - t0
     console.print(
         "forecast L1 by horizon (DFBT vs 'the state does not change'): "
@@ -147,17 +149,29 @@ def run_demo(
 
     console.rule(f"[3/4] train {', '.join(DEMO_METHODS)}: Δ = {delay}, {budget.agent_steps} steps each")
     t0 = time.perf_counter()
-    results = _train_all(_agent_jobs(env_id, delay, seed, budget, checkpoint, out), jobs, progress)
+    job_list = _agent_jobs(env_id, delay=delay, seed=seed, budget=budget, checkpoint=checkpoint, out=out)
+    results = _train_all(job_list, jobs, progress)
     stage_seconds["agents"] = time.perf_counter() - t0
 
     console.rule("[4/4] evaluate")
     rows, r_random, r_sac = _score(env_id, budget, results)
     total = time.perf_counter() - started
-    _print_table(console, env_id, delay, budget, rows, r_random, r_sac)
+    _print_table(console, env_id, delay=delay, budget=budget, rows=rows, r_random=r_random, r_sac=r_sac)
     timing = ", ".join(f"{k} {v:.0f} s" for k, v in stage_seconds.items())
     console.print(f"wall time {total:.0f} s ({timing}); results in {out}/")
 
-    _write_results(out, env_id, delay, budget, rows, r_random, r_sac, forecast, total, stage_seconds)
+    _write_results(
+        out,
+        env_id,
+        delay=delay,
+        budget=budget,
+        rows=rows,
+        r_random=r_random,
+        r_sac=r_sac,
+        forecast=forecast,
+        total=total,
+        stage_seconds=stage_seconds,
+    )
     return rows
 
 
@@ -170,7 +184,9 @@ class ForecastCheck:
     guess: dict[int, dict[str, float]]
 
 
-def _collect_data(env_id: str, budget: DemoBudget, seed: int, out: Path, progress: bool) -> tuple[str, list[Episode]]:
+def _collect_data(
+    env_id: str, *, budget: DemoBudget, seed: int, out: Path, progress: bool
+) -> tuple[str, list[Episode]]:
     """Random, SAC-replay and policy data, written as one Minari dataset under ``out/datasets``."""
     threads = torch.get_num_threads()
     torch.set_num_threads(1)  # SAC's small networks gain nothing from more, and lose much when a core is busy
@@ -189,6 +205,7 @@ def _pretrain_dfbt(
     env_id: str,
     dataset_id: str,
     episodes: list[Episode],
+    *,
     delay: int,
     budget: DemoBudget,
     seed: int,
@@ -225,7 +242,7 @@ def _pretrain_dfbt(
 
 
 def _agent_jobs(
-    env_id: str, delay: int, seed: int, budget: DemoBudget, checkpoint: Path, out: Path
+    env_id: str, *, delay: int, seed: int, budget: DemoBudget, checkpoint: Path, out: Path
 ) -> list[dict[str, Any]]:
     """One ``train_and_evaluate`` call per method, each saving its agent under ``out/agents``."""
     (out / "agents").mkdir(exist_ok=True)
@@ -264,7 +281,7 @@ def _score(env_id: str, budget: DemoBudget, results: dict[str, dict[str, Any]]) 
 
 
 def _print_table(
-    console: Console, env_id: str, delay: int, budget: DemoBudget, rows: list[DemoRow], r_random: float, r_sac: float
+    console: Console, env_id: str, *, delay: int, budget: DemoBudget, rows: list[DemoRow], r_random: float, r_sac: float
 ) -> None:
     table = Table(
         title=f"{env_id}, Δ = {delay}: {budget.agent_steps} steps per agent, {budget.episodes} evaluation "
@@ -308,6 +325,7 @@ def _train_all(job_list: list[dict[str, Any]], jobs: int, progress: bool) -> dic
 def _write_results(
     out: Path,
     env_id: str,
+    *,
     delay: int,
     budget: DemoBudget,
     rows: list[DemoRow],

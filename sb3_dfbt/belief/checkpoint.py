@@ -82,7 +82,7 @@ def read_checkpoint(path: str | os.PathLike) -> dict[str, Any]:
     return payload
 
 
-def belief_skeleton(where: str, name: Any, obs_dim: Any, act_dim: Any, horizon: Any, config: Any) -> BeliefModel:
+def belief_skeleton(where: str, name: Any, *, obs_dim: Any, act_dim: Any, horizon: Any, config: Any) -> BeliefModel:
     """The belief these (untrusted) values describe, built on torch's ``meta`` device: shapes, no memory.
 
     Every value is checked for type and range first, so nothing is allocated for a forged
@@ -105,7 +105,12 @@ def _checked_skeleton(path: Path, payload: dict[str, Any]) -> tuple[type[BeliefM
     """The class and config to rebuild, checked against the weights without allocating any."""
     name = payload["model"]
     skeleton = belief_skeleton(
-        str(path), name, payload["obs_dim"], payload["act_dim"], payload["horizon"], payload["config"]
+        str(path),
+        name,
+        obs_dim=payload["obs_dim"],
+        act_dim=payload["act_dim"],
+        horizon=payload["horizon"],
+        config=payload["config"],
     )
     expected = {k: tuple(v.shape) for k, v in skeleton.state_dict().items()}
     stored = {k: tuple(v.shape) for k, v in payload["state_dict"].items()}

@@ -227,17 +227,20 @@ def score_checkpoints(
     names = list(labels) if labels is not None else [Path(p).stem for p in checkpoints]
     entries: list[tuple[str, BeliefModel | None]] = [("state does not change", None)]
     entries += list(zip(names, models, strict=True))
-    rows = [_score_row(label, model, data, hs, groups, std, n_windows, latency_delays) for label, model in entries]
+    rows = [
+        _score_row(label, model, data, horizons=hs, groups=groups, std=std, n_windows=n_windows, delays=latency_delays)
+        for label, model in entries
+    ]
     return HeldOutScores(
-        rows,
-        dataset,
-        ds_meta.get("env_id"),
-        split_kind,
-        len(val_eps),
-        sum(len(e) for e in val_eps),
-        hs,
-        list(groups),
-        list(latency_delays),
+        rows=rows,
+        dataset=dataset,
+        env_id=ds_meta.get("env_id"),
+        split_kind=split_kind,
+        episodes=len(val_eps),
+        steps=sum(len(e) for e in val_eps),
+        horizons=hs,
+        groups=list(groups),
+        latency_delays=list(latency_delays),
     )
 
 
@@ -245,11 +248,12 @@ def _score_row(
     label: str,
     model: BeliefModel | None,
     data: WindowDataset,
+    *,
     horizons: list[int],
     groups: dict[str, slice],
     std: np.ndarray,
     n_windows: int,
-    latency_delays: Sequence[int],
+    delays: Sequence[int],
 ) -> dict[str, Any]:
     usable = [h for h in horizons if model is None or h <= model.horizon]
     errors = horizon_errors(model, data, usable, n_windows=n_windows, groups=groups, norm_std=std)
@@ -262,7 +266,7 @@ def _score_row(
         row[f"L1norm@{h}"] = None if e is None else e["l1_norm"]
         for g in groups:
             row[f"L1norm[{g}]@{h}"] = None if e is None else e[f"l1_norm[{g}]"]
-    for d in latency_delays:
+    for d in delays:
         row[f"ms@{d}"] = forecast_latency_ms(model, d) if model is not None and d <= model.horizon else None
     return row
 

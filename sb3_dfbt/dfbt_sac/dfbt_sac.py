@@ -402,7 +402,14 @@ def _build_belief(spec: Any) -> BeliefModel:
     where = "the saved agent's belief_spec"
     if not isinstance(spec, dict) or not {"model", "obs_dim", "act_dim", "horizon", "config"} <= set(spec):
         raise ValueError(f"{where} must be a dict with model, obs_dim, act_dim, horizon and config; got {spec!r:.200}")
-    skeleton = belief_skeleton(where, spec["model"], spec["obs_dim"], spec["act_dim"], spec["horizon"], spec["config"])
+    skeleton = belief_skeleton(
+        where,
+        spec["model"],
+        obs_dim=spec["obs_dim"],
+        act_dim=spec["act_dim"],
+        horizon=spec["horizon"],
+        config=spec["config"],
+    )
     numel = sum(t.numel() for t in skeleton.state_dict().values())
     if numel > MAX_BELIEF_NUMEL:
         raise ValueError(f"{where} describes a belief of {numel:,} numbers, more than the {MAX_BELIEF_NUMEL:,} allowed")

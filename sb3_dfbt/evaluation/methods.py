@@ -199,7 +199,7 @@ def train_and_evaluate(
         raise ValueError(f"segment={segment!r} must be an int >= 1 (env steps between saved segments)")
     folder = None if resume_dir is None else Path(resume_dir)
     state = read_segment(folder)
-    env = method_env(env_id, method, delay, beliefs, arrival)
+    env = method_env(env_id, method, delay, beliefs=beliefs, arrival=arrival)
     if state is None or folder is None:
         model = method_model(method, env, seed, **dict(sac_kwargs or {}))
     else:
@@ -208,7 +208,7 @@ def train_and_evaluate(
     # DFBT-SAC's evaluation env acts with the agent's own belief object, so fine-tuned weights are scored.
     own_belief = getattr(model, "belief", None)
     eval_beliefs = {**(beliefs or {}), "dfbt": own_belief} if own_belief is not None else beliefs
-    eval_env = method_env(env_id, method, delay, eval_beliefs, arrival)
+    eval_env = method_env(env_id, method, delay, beliefs=eval_beliefs, arrival=arrival)
     curve = LearningCurve(
         eval_env,
         steps=steps,
