@@ -66,8 +66,11 @@ def shift_env(run, delay, arrival: str, budget: Budget):
     beliefs = {}
     if run.method in NEEDS_BELIEF:
         kind = NEEDS_BELIEF[run.method]
-        beliefs = {kind: str(belief_path(run.env_id, kind, 32 if high <= 32 else 128, budget))}
-    return method_env(run.env_id, run.method, delay, beliefs, arrival, horizon=max(WINDOW, high))
+        checkpoint = belief_path(run.env_id, kind, 32 if high <= 32 else 128, budget)
+        if not checkpoint.is_file():  # the matrix has not pretrained this horizon yet: the cell waits for it
+            return None
+        beliefs = {kind: str(checkpoint)}
+    return method_env(run.env_id, run.method, delay, beliefs=beliefs, arrival=arrival, horizon=max(WINDOW, high))
 
 
 def main() -> None:
@@ -130,7 +133,8 @@ def main() -> None:
         f"the final agents of `paper_matrix.py` ({args.steps} steps), each scored on {args.episodes} deterministic "
         f"episodes (seeds 10000+) at another delay; normalised by the matrix's R_sac = {r_sac:.1f} and "
         f"R_random = {r_random:.1f}",
-        "windows keep the trained length (32); n/a: the agent reads the window itself, and 64 steps do not fit in it",
+        "windows keep the trained length (32); n/a: the agent reads the window itself, and 64 steps do not fit in it; "
+        "– with runs 0 where the agent exists: the belief of that horizon (h128) is not pretrained yet",
         command=script_command(__file__),
         machine=machine_description(versions=["torch"]),
     )
