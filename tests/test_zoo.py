@@ -255,12 +255,9 @@ def test_zoo_train_baselines(zoo_dir, algo):
     assert "Episode Reward" in result.stdout
 
 
-def test_zoo_optimize_shares_a_study_through_a_storage_file(zoo_dir):
-    import optuna
-
-    storage = zoo_dir / "dfbt_sac_study.log"
-    args = [
-        "rl_zoo3.train",
+def one_trial_optimize(storage: str, study: str) -> list[str]:
+    """``rl_zoo3.train`` arguments for one tiny DFBT-SAC tuning trial on delayed Pendulum, in ``study``."""
+    return [
         "--algo",
         "dfbt_sac",
         "--env",
@@ -285,9 +282,19 @@ def test_zoo_optimize_shares_a_study_through_a_storage_file(zoo_dir):
         "--pruner",
         "none",
         "--storage",
-        str(storage),
+        storage,
         "--study-name",
-        "dfbt-pendulum",
+        study,
+    ]
+
+
+def test_zoo_optimize_shares_a_study_through_a_storage_file(zoo_dir):
+    import optuna
+
+    storage = zoo_dir / "dfbt_sac_study.log"
+    args = [
+        "rl_zoo3.train",
+        *one_trial_optimize(str(storage), "dfbt-pendulum"),
         "--no-optim-plots",
     ]
     # Two processes, one trial each, one study: what several machines sharing the file do.
@@ -321,33 +328,7 @@ def test_two_zoo_workers_share_one_study_on_postgresql(zoo_dir, postgres_url):
     base = [
         "-m",
         "rl_zoo3.train",
-        "--algo",
-        "dfbt_sac",
-        "--env",
-        "Pendulum-Delay8-v1",
-        "--conf-file",
-        str(HYPERPARAMS / "dfbt_sac.yml"),
-        "-n",
-        "300",
-        "--hyperparams",
-        "learning_starts:100",
-        "-optimize",
-        "--n-trials",
-        "1",
-        "--n-jobs",
-        "1",
-        "--n-startup-trials",
-        "1",
-        "--n-evaluations",
-        "1",
-        "--eval-episodes",
-        "1",
-        "--pruner",
-        "none",
-        "--storage",
-        postgres_url,
-        "--study-name",
-        "dfbt-pendulum-pg",
+        *one_trial_optimize(postgres_url, "dfbt-pendulum-pg"),
         "--no-optim-plots",
     ]
     # As the README says: create the study once, then start the workers. Two processes that both
