@@ -24,7 +24,7 @@ import time
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
-from queue import Empty
+from queue import Empty, Queue
 from typing import Any
 
 import numpy as np
@@ -97,12 +97,11 @@ class DemoRow:
         return float(np.mean(self.returns))
 
 
-def _report(queue, n: int) -> None:
+def _report(queue: Queue, n: int) -> None:
     queue.put(n)
 
 
-def _train_worker(job: dict[str, Any], queue) -> dict[str, Any]:
-
+def _train_worker(job: dict[str, Any], queue: Queue) -> dict[str, Any]:
     torch.set_num_threads(1)
     return train_and_evaluate(**job, on_steps=functools.partial(_report, queue))
 

@@ -14,6 +14,7 @@ import tempfile
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
+from typing import Any
 
 _KIND = re.compile(r"\.(tmp|running)(\.[^.]+)?$")
 
@@ -93,7 +94,7 @@ def write_text_atomic(path: str | os.PathLike, text: str) -> Path:
     return write_bytes_atomic(path, text.encode())
 
 
-def save_figure_atomic(fig, path: str | os.PathLike, dpi: int = 120) -> Path:
+def save_figure_atomic(fig: Any, path: str | os.PathLike, dpi: int = 120) -> Path:
     """Save a matplotlib figure; the temporary name keeps the suffix so the format is right."""
     with atomic_write(path) as tmp:
         fig.savefig(tmp, dpi=dpi)

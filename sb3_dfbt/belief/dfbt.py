@@ -92,7 +92,9 @@ class DFBT(BeliefModel):
             mean = s[:, None] + mean
         return mean, log_std
 
-    def _forecast_normalized(self, s, a, r, mask):
+    def _forecast_normalized(
+        self, s: torch.Tensor, a: torch.Tensor, r: torch.Tensor, mask: torch.Tensor
+    ) -> torch.Tensor:
         return self._heads(s, a, r)[0]
 
     def loss(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:

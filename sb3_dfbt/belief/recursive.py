@@ -55,14 +55,16 @@ class RecursiveMLP(BeliefModel):
     def step(self, s: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
         return s + self.net(torch.cat([s, a], dim=-1))  # ŝ_{j+1} = ŝ_j + f(ŝ_j, a_j)
 
-    def _forecast_normalized(self, s, a, r, mask):
+    def _forecast_normalized(
+        self, s: torch.Tensor, a: torch.Tensor, r: torch.Tensor, mask: torch.Tensor
+    ) -> torch.Tensor:
         out = []
         for i in range(a.shape[1]):
             s = self.step(s, a[:, i])
             out.append(s)
         return torch.stack(out, dim=1)
 
-    def loss(self, batch):
+    def loss(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
         states = self.normalize_states(batch["states"])
         a = (batch["actions"] - self.act_mean) / self.act_std
         pred = self.step(states[:, :-1], a)  # every (s_j, a_j) -> s_{j+1} pair of the window
@@ -112,7 +114,9 @@ class RecurrentBelief(BeliefModel):
     def _decode(self, h: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
         return self.decoder(torch.cat([h, z], dim=-1))
 
-    def _forecast_normalized(self, s, a, r, mask):
+    def _forecast_normalized(
+        self, s: torch.Tensor, a: torch.Tensor, r: torch.Tensor, mask: torch.Tensor
+    ) -> torch.Tensor:
         h = s.new_zeros(s.shape[0], self.config["deter"])
         z, _ = self._posterior(h, s)  # the observed state is the last one the model can condition on
         out = []
@@ -122,7 +126,7 @@ class RecurrentBelief(BeliefModel):
             out.append(self._decode(h, z))
         return torch.stack(out, dim=1)
 
-    def loss(self, batch):
+    def loss(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
         states = self.normalize_states(batch["states"])
         a = (batch["actions"] - self.act_mean) / self.act_std
         mask = batch["mask"]
@@ -190,14 +194,16 @@ class AutoregressiveTransformer(BeliefModel):
             x = block(x)
         return states + self.head(self.ln_out(x))
 
-    def _forecast_normalized(self, s, a, r, mask):
+    def _forecast_normalized(
+        self, s: torch.Tensor, a: torch.Tensor, r: torch.Tensor, mask: torch.Tensor
+    ) -> torch.Tensor:
         states = s[:, None]
         for j in range(a.shape[1]):  # each step feeds the model its own previous predictions
             nxt = self._next_states(states, a[:, : j + 1])[:, -1:]
             states = torch.cat([states, nxt], dim=1)
         return states[:, 1:]
 
-    def loss(self, batch):
+    def loss(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
         states = self.normalize_states(batch["states"])
         a = (batch["actions"] - self.act_mean) / self.act_std
         pred = self._next_states(states[:, :-1], a)  # teacher forcing: true states as inputs

@@ -8,12 +8,14 @@ SAC run ("replay": from random to trained), and rollouts of trained policies
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, SupportsFloat
 
 import gymnasium as gym
 import numpy as np
 from stable_baselines3 import SAC
+from stable_baselines3.common.base_class import BaseAlgorithm
 from tqdm.auto import tqdm
 
 from sb3_dfbt.data.episodes import Episode
@@ -30,14 +32,16 @@ class EpisodeRecorder(gym.Wrapper):
         super().__init__(env)
         self.episodes: list[Episode] = []
         self._obs: list[np.ndarray] = []
+        self._actions: list[np.ndarray] = []
+        self._rewards: list[float] = []
 
-    def reset(self, **kwargs):
+    def reset(self, **kwargs: Any) -> tuple[Any, dict[str, Any]]:
         self._close_partial()
         obs, info = self.env.reset(**kwargs)
         self._obs, self._actions, self._rewards = [np.array(obs)], [], []
         return obs, info
 
-    def step(self, action):
+    def step(self, action: Any) -> tuple[Any, SupportsFloat, bool, bool, dict[str, Any]]:
         obs, reward, terminated, truncated, info = self.env.step(action)
         self._obs.append(np.array(obs))
         self._actions.append(np.array(action, dtype=np.float32))
@@ -68,7 +72,12 @@ def _progress(total: int, desc: str, enabled: bool):
 
 
 def rollouts(
-    env_id: str, steps: int, policy, seed: int = 0, progress: bool = True, desc: str = "rollouts"
+    env_id: str,
+    steps: int,
+    policy: Callable[[np.ndarray], np.ndarray],
+    seed: int = 0,
+    progress: bool = True,
+    desc: str = "rollouts",
 ) -> tuple[list[Episode], int]:
     """Episodes of ``policy(obs) -> action`` for ``steps`` transitions, and how many of them ended
     on their own (the last one is cut by the budget, marked truncated, unless the budget hit an end)."""
@@ -102,13 +111,15 @@ def train_sac_and_record(env_id: str, steps: int, seed: int = 0, progress: bool 
 
 
 def collect_policy(
-    env_id: str, model, steps: int, seed: int = 0, deterministic: bool = False, progress: bool = True
+    env_id: str, model: BaseAlgorithm, steps: int, seed: int = 0, deterministic: bool = False, progress: bool = True
 ) -> list[Episode]:
     """Rollouts of a trained SB3 policy (D4RL "medium"/"expert" style; stochastic by default for coverage)."""
     return _policy_rollouts(env_id, model, steps, seed, deterministic, progress)[0]
 
 
-def _policy_rollouts(env_id: str, model, steps: int, seed: int, deterministic: bool, progress: bool):
+def _policy_rollouts(
+    env_id: str, model: BaseAlgorithm, steps: int, seed: int, deterministic: bool, progress: bool
+) -> tuple[list[Episode], int]:
     policy = lambda obs: model.predict(obs, deterministic=deterministic)[0]  # noqa: E731
     return rollouts(env_id, steps, policy, seed, progress, desc=f"{env_id} policy")
 

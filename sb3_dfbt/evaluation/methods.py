@@ -41,8 +41,8 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 from stable_baselines3 import SAC
-from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 
 from sb3_dfbt.adrl import ADRL
 from sb3_dfbt.bpql import BPQL
@@ -51,7 +51,7 @@ from sb3_dfbt.dfbt_sac import DFBTSAC
 from sb3_dfbt.evaluation import EVAL_SEED_OFFSET, evaluate_returns
 from sb3_dfbt.files import atomic_write, write_bytes_atomic, write_text_atomic
 from sb3_dfbt.wrappers.belief import BeliefObservation
-from sb3_dfbt.wrappers.delay import Arrival, DelayedObservation
+from sb3_dfbt.wrappers.delay import Arrival, DelayedObservation, DelaySpec
 
 METHODS = (
     "DFBT-SAC",
@@ -92,7 +92,7 @@ DFBT_SAC_KWARGS: dict[str, dict[str, Any]] = {
 def method_env(
     env_id: str,
     method: str,
-    delay,
+    delay: DelaySpec,
     beliefs: Mapping[str, Any] | None = None,
     arrival: Arrival = "ordered",
     device: str = "cpu",
@@ -118,26 +118,28 @@ def method_env(
     )
 
 
-def method_model(method: str, env: gym.Env, seed: int, **sac_kwargs: Any):
+def method_model(method: str, env: gym.Env, seed: int, **sac_kwargs: Any) -> OffPolicyAlgorithm:
     """A fresh agent for ``method``, with the same SAC settings for every method."""
     cls = method_class(method)
     return cls("MlpPolicy", env, seed=seed, **{**DFBT_SAC_KWARGS.get(method, {}), **sac_kwargs})
 
 
-def method_class(method: str) -> type[BaseAlgorithm]:
+def method_class(method: str) -> type[OffPolicyAlgorithm]:
     """The SB3 class of ``method``'s agent (what loads its saved ``.zip``)."""
     if method not in METHODS:
         raise ValueError(f"unknown method {method!r}; choose from {METHODS}")
-    classes: dict[str, type[BaseAlgorithm]] = {"BPQL": BPQL, "ADRL": ADRL}
+    classes: dict[str, type[OffPolicyAlgorithm]] = {"BPQL": BPQL, "ADRL": ADRL}
     return DFBTSAC if method in DFBT_SAC_KWARGS else classes.get(method, SAC)
 
 
-def _save_buffer(model, path: Path) -> None:
+def _save_buffer(model: OffPolicyAlgorithm, path: Path) -> None:
     """The replay buffer as plain arrays (never a pickle): our algorithms' own format, or SB3's ReplayBuffer rows."""
     if isinstance(model, DelayFreeCriticSAC):
         model.save_replay_buffer(path)
         return
-    buf, size = model.replay_buffer, model.replay_buffer.size()
+    buf = model.replay_buffer
+    assert buf is not None, "the agent has no replay buffer yet"
+    size = buf.size()
     if buf.optimize_memory_usage or buf.n_envs != 1:
         raise ValueError("segments support SB3 replay buffers with one env and optimize_memory_usage=False")
     out = io.BytesIO()
@@ -145,11 +147,12 @@ def _save_buffer(model, path: Path) -> None:
     write_bytes_atomic(path, out.getvalue())
 
 
-def _load_buffer(model, path: Path) -> None:
+def _load_buffer(model: OffPolicyAlgorithm, path: Path) -> None:
     if isinstance(model, DelayFreeCriticSAC):
         model.load_replay_buffer(path)
         return
     buf = model.replay_buffer
+    assert buf is not None, "the agent has no replay buffer yet"
     with np.load(path, allow_pickle=False) as data:
         for key in SB3_BUFFER_ARRAYS:
             rows = data[key]
@@ -163,7 +166,7 @@ SB3_BUFFER_ARRAYS = ("observations", "next_observations", "actions", "rewards", 
 def train_and_evaluate(
     env_id: str,
     method: str,
-    delay,
+    delay: DelaySpec,
     seed: int,
     steps: int,
     *,
@@ -294,7 +297,7 @@ def read_segment(folder: Path | None) -> dict[str, Any] | None:
     return json.loads((folder / "state.json").read_text())
 
 
-def save_segment(model: BaseAlgorithm, folder: Path, curve: list[tuple[int, float]], seconds: float) -> None:
+def save_segment(model: OffPolicyAlgorithm, folder: Path, curve: list[tuple[int, float]], seconds: float) -> None:
     """Save the run so far: the agent, its buffer, then ``state.json`` last (a kill leaves the previous one whole)."""
     folder.mkdir(parents=True, exist_ok=True)
     done = model.num_timesteps

@@ -231,7 +231,7 @@ class DelayedObservation(gym.Wrapper[DelayedObs, np.ndarray, np.ndarray, np.ndar
         return value
 
     # -- gymnasium API ------------------------------------------------------------------------
-    def _checked_action(self, action) -> np.ndarray:
+    def _checked_action(self, action: Any) -> np.ndarray:
         space = self._base_action_space
         flat = np.asarray(action, dtype=np.float32).reshape(-1)
         if flat.size != self.act_dim:
@@ -242,7 +242,7 @@ class DelayedObservation(gym.Wrapper[DelayedObs, np.ndarray, np.ndarray, np.ndar
             raise ValueError(f"action {flat.tolist()} at step {self._t + 1} is not finite; the policy produced NaN/inf")
         return np.clip(flat, space.low.reshape(-1), space.high.reshape(-1)).reshape(space.shape).astype(space.dtype)
 
-    def _check_finite(self, obs, reward: float | None = None) -> None:
+    def _check_finite(self, obs: Any, reward: float | None = None) -> None:
         where = "reset()" if reward is None else f"step {self._t}"
         if not np.isfinite(np.asarray(obs, dtype=np.float64)).all():
             raise ValueError(f"{self.env} returned a non-finite observation at {where}: {np.asarray(obs).tolist()}")

@@ -6,7 +6,7 @@ from typing import Any
 
 import gymnasium as gym
 import numpy as np
-from stable_baselines3.common.vec_env import VecEnvWrapper
+from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper
 
 from sb3_dfbt.wrappers.belief import forecast_batch, resolve_belief
 
@@ -21,7 +21,7 @@ class VecBeliefObservation(VecEnvWrapper):
     the belief state of the last x_T.
     """
 
-    def __init__(self, venv, belief: Any, device: str = "auto"):
+    def __init__(self, venv: VecEnv, belief: Any, device: str = "auto") -> None:
         dict_space = venv.get_attr("dict_observation_space")[0]
         if venv.get_attr("flatten")[0] or not isinstance(venv.observation_space, gym.spaces.Dict):
             raise TypeError("VecBeliefObservation needs Dict DelayedObservation envs (flatten=False)")

@@ -21,6 +21,9 @@ import functools
 import inspect
 from pathlib import Path
 from types import ModuleType
+from typing import Any
+
+import optuna
 
 from sb3_dfbt.adrl import ADRL
 from sb3_dfbt.bpql import BPQL
@@ -72,7 +75,7 @@ def patch_experiment_manager(exp_manager: ModuleType) -> None:
     signature = inspect.signature(init)
 
     @functools.wraps(init)
-    def init_with_our_config(*args, **kwargs):
+    def init_with_our_config(*args: Any, **kwargs: Any) -> None:
         bound = signature.bind(*args, **kwargs)
         algo = bound.arguments.get("algo")
         ours = default_config(algo) if algo in ALGO_NAMES and not bound.arguments.get("config") else None
@@ -81,7 +84,7 @@ def patch_experiment_manager(exp_manager: ModuleType) -> None:
         init(*bound.args, **bound.kwargs)
 
     @functools.wraps(objective)
-    def objective_with_delay(self, trial):
+    def objective_with_delay(self: Any, trial: optuna.Trial) -> float:
         if self.algo == "dfbt_sac":
             delay = max_delay(self.env_name.gym_id)
             trial.set_user_attr(MAX_N_STEPS_ATTR, min(delay or N_STEPS_CAP, N_STEPS_CAP))

@@ -5,11 +5,15 @@ from __future__ import annotations
 
 from typing import Any
 
+import optuna
+
 N_STEPS_CAP = 16  # the paper's ablation stops at 8; beyond 16 the forecasts are long and the sums noisy
 MAX_N_STEPS_ATTR = "sb3_dfbt_max_n_steps"
 
 
-def sample_dfbt_sac_params(trial, n_actions: int, n_envs: int, additional_args: dict) -> dict[str, Any]:
+def sample_dfbt_sac_params(
+    trial: optuna.Trial, n_actions: int, n_envs: int, additional_args: dict[str, Any]
+) -> dict[str, Any]:
     """rl-zoo3's SAC sampler (gamma, batch size, lr, train_freq, tau, net_arch), N in 1..min(Δ, 16),
     the actor's learning rate as a fraction of the critic's (the paper: 0.3) and ``policy_delay`` in 1..3.
 
