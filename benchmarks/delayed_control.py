@@ -161,7 +161,7 @@ def pretrain(
             "--dataset",
             dataset_id,
             "--root",
-            str(root),
+            str(Path(root).resolve()),  # the checkpoint records it: a relative root works only from this folder
             "--model",
             model,
             "--horizon",
