@@ -19,7 +19,6 @@ from sb3_dfbt.belief import PAPER_CONFIG, belief_class, make_belief, train_belie
 from sb3_dfbt.belief.base import MAX_DIM, check_config
 from sb3_dfbt.belief.checkpoint import read_checkpoint
 from sb3_dfbt.belief.evaluate import evaluate_checkpoints
-from sb3_dfbt.bpql import BPQL
 from sb3_dfbt.data import (
     NormStats,
     WindowDataset,
@@ -37,6 +36,7 @@ from sb3_dfbt.dfbt_sac import DFBTSAC
 from sb3_dfbt.evaluation import evaluate_returns, load_references, normalized_return
 from sb3_dfbt.evaluation.methods import method_env
 from sb3_dfbt.wrappers.delay import Arrival, DelaySpec, parse_delay
+from sb3_dfbt.zoo import ALGO_NAMES, ALGOS
 
 #: What a command's own work may raise for bad input: printed as a usage error, without a traceback.
 USER_ERRORS = (FileNotFoundError, FileExistsError, IsADirectoryError, NotADirectoryError, ValueError, TypeError)
@@ -276,7 +276,7 @@ def build_eval_env(
     belief: str | None = None,
     flatten: bool = False,
 ) -> gym.Env:
-    """The env each kind of agent acts in: Dict for BPQL, belief states for DFBT-SAC, flat for A-SAC."""
+    """The env each kind of agent acts in: Dict for BPQL and ADRL, belief states for DFBT-SAC, flat for A-SAC."""
 
     if delay == 0:
         method = "SAC (no delay)"
@@ -284,8 +284,8 @@ def build_eval_env(
         if not belief:
             raise SystemExit("--belief CHECKPOINT is needed: DFBT-SAC acts on a belief's forecasts")
         method = "DFBT-SAC" if algo == "dfbt_sac" else "SAC on recursive belief"  # either takes any belief checkpoint
-    elif algo == "bpql":
-        method = "BPQL"
+    elif algo in ("bpql", "adrl"):
+        method = algo.upper()  # both act on the Dict DelayedObservation
     elif not flatten:
         raise SystemExit("plain SAC in a delayed env needs --flatten (A-SAC) or --belief (SAC on a belief)")
     else:
@@ -303,19 +303,31 @@ def _check_evaluate(parser: argparse.ArgumentParser, args: argparse.Namespace) -
         parser.error(f"no belief checkpoint at {args.belief}")
 
 
+def _load_agent(algo: str, path: Path, env: gym.Env | None = None) -> BaseAlgorithm:
+    """``path`` loaded as ``--algo``'s class, or an error that names the likely fix."""
+    classes: dict[str, type[BaseAlgorithm]] = {**ALGOS, "sac": SAC}
+    try:
+        return classes[algo].load(path, env=env)
+    except (KeyError, ValueError, AttributeError) as e:
+        # SB3 fails deep inside load() when the file's parameters are another algorithm's.
+        raise SystemExit(
+            f"{path} does not load as {classes[algo].__name__} ({type(e).__name__}: {e}); "
+            f"give the --algo that saved it (one of {', '.join(classes)})"
+        ) from e
+
+
 def _evaluate(args: argparse.Namespace) -> int:
 
-    classes: dict[str, type[BaseAlgorithm]] = {"dfbt_sac": DFBTSAC, "bpql": BPQL, "sac": SAC}
-    algo_cls = classes[args.algo]
     belief = args.belief
     if belief is None and args.algo == "dfbt_sac":
         # The belief saved with the agent (fine-tuned weights included), else the checkpoint it was trained with.
-        agent = DFBTSAC.load(args.model)
+        agent = _load_agent(args.algo, args.model)
+        assert isinstance(agent, DFBTSAC)
         belief = agent.belief if agent.belief is not None else agent.belief_checkpoint
     env = build_eval_env(args.env, args.algo, args.delay, arrival=args.arrival, belief=belief, flatten=args.flatten)
     # An explicit --belief is what the user asked for: loading with the env would put the agent's own belief into it.
-    with_env = args.algo == "bpql" or (args.algo == "dfbt_sac" and args.belief is None)
-    model = algo_cls.load(args.model, env=env if with_env else None)
+    with_env = args.algo in ("bpql", "adrl") or (args.algo == "dfbt_sac" and args.belief is None)
+    model = _load_agent(args.algo, args.model, env=env if with_env else None)
     returns = evaluate_returns(model, env, args.episodes, args.seed)
     line = (
         f"{args.model}: return {np.mean(returns):.1f} ± {np.std(returns):.1f} over {args.episodes} "
@@ -446,7 +458,7 @@ def _add_eval_belief(sub: argparse._SubParsersAction) -> None:
 def _add_evaluate(sub: argparse._SubParsersAction) -> None:
     ev2 = sub.add_parser("evaluate", help="return (and normalised return) of a trained agent in the delayed env")
     ev2.add_argument("model", type=Path, help="saved SB3 model (.zip)")
-    ev2.add_argument("--algo", choices=["dfbt_sac", "bpql", "sac"], required=True)
+    ev2.add_argument("--algo", choices=[*ALGO_NAMES, "sac"], required=True)
     ev2.add_argument("--env", required=True)
     ev2.add_argument("--delay", type=parse_delay_arg, default=0, help="Δ, or low,high for U(low, high); 0 = no delay")
     ev2.add_argument("--arrival", choices=["ordered", "independent"], default="ordered")

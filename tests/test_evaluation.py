@@ -42,17 +42,19 @@ def test_references_round_trip(tmp_path):
         load_references(tmp_path / "none.json", "Pendulum-v1")
 
 
-def test_evaluate_command(tmp_path, capsys):
-    from sb3_dfbt import BPQL
+@pytest.mark.parametrize("algo", ["bpql", "adrl"])
+def test_evaluate_command(tmp_path, capsys, algo):
+    from sb3_dfbt.zoo import ALGOS
 
-    model = BPQL("MlpPolicy", DelayedObservation(gym.make("Pendulum-v1"), 4), learning_starts=20, seed=0).learn(40)
-    model.save(tmp_path / "bpql.zip")
+    env = DelayedObservation(gym.make("Pendulum-v1"), 4)
+    model = ALGOS[algo]("MlpPolicy", env, learning_starts=20, seed=0).learn(40)
+    model.save(tmp_path / "agent.zip")
     save_references(tmp_path / "refs.json", "Pendulum-v1", [-1200.0], [-150.0], {})
     args = [
         "evaluate",
-        str(tmp_path / "bpql.zip"),
+        str(tmp_path / "agent.zip"),
         "--algo",
-        "bpql",
+        algo,
         "--env",
         "Pendulum-v1",
         "--delay",
@@ -63,8 +65,10 @@ def test_evaluate_command(tmp_path, capsys):
     assert main(args + ["--references", str(tmp_path / "refs.json")]) == 0
     out = capsys.readouterr().out
     assert "over 1 episodes (seeds 10000+)" in out and "normalised" in out
-    with pytest.raises(SystemExit, match="--belief"):
-        main(["evaluate", str(tmp_path / "bpql.zip"), "--algo", "dfbt_sac", "--env", "Pendulum-v1", "--delay", "4"])
+    # DFBT-SAC's parameters are BPQL's (both delay-free critics) but not ADRL's, which adds π_aux.
+    expected = "--belief" if algo == "bpql" else "does not load as DFBTSAC.*give the --algo that saved it"
+    with pytest.raises(SystemExit, match=expected):
+        main(["evaluate", str(tmp_path / "agent.zip"), "--algo", "dfbt_sac", "--env", "Pendulum-v1", "--delay", "4"])
 
 
 def test_compared_methods_build_their_agents(tmp_path):

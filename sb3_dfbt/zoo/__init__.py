@@ -24,6 +24,7 @@ from types import ModuleType
 from typing import Any
 
 import optuna
+from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 
 from sb3_dfbt.adrl import ADRL
 from sb3_dfbt.bpql import BPQL
@@ -36,14 +37,15 @@ from sb3_dfbt.zoo.samplers import (
     sample_dfbt_sac_params,
 )
 
-ALGO_NAMES = ("dfbt_sac", "bpql", "adrl")
+#: Our algorithms under their rl-zoo3 names (``--algo``), the one table the zoo and the CLI read.
+ALGOS: dict[str, type[OffPolicyAlgorithm]] = {"dfbt_sac": DFBTSAC, "bpql": BPQL, "adrl": ADRL}
+ALGO_NAMES = tuple(ALGOS)
 PATCHED = "_sb3_dfbt"  # marks rl-zoo3's patched objective, so patching twice is a no-op
 
 
 def register_algos(utils: ModuleType) -> None:
-    utils.ALGOS.setdefault("dfbt_sac", DFBTSAC)
-    utils.ALGOS.setdefault("bpql", BPQL)
-    utils.ALGOS.setdefault("adrl", ADRL)
+    for name, algo_cls in ALGOS.items():
+        utils.ALGOS.setdefault(name, algo_cls)
     register_delayed_envs()
 
 
