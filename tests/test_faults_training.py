@@ -12,7 +12,7 @@ import torch as th
 from helpers import CounterEnv, belief_env, check_rows, counter_env_with_belief, reward_for
 from stable_baselines3.common.callbacks import BaseCallback
 
-from sb3_dfbt import BPQL, DFBTSAC, DelayedObservation
+from sb3_dfbt import ADRL, BPQL, DFBTSAC, DelayedObservation
 
 
 class _Interrupt(BaseCallback):
@@ -284,3 +284,21 @@ def test_registered_delayed_ids_serialise():
     env = gym.make(again)
     assert isinstance(env.unwrapped, gym.Env) and env.observation_space["actions"].shape == (8, 1)
     assert gym.make("Pendulum-Delay8-v1").spec.to_json()
+
+
+@pytest.mark.parametrize("algo", [DFBTSAC, BPQL, ADRL])
+def test_replay_buffer_kwargs_are_refused_not_ignored(algo):
+    env = belief_env(4) if algo is DFBTSAC else DelayedObservation(gym.make("Pendulum-v1"), 4)
+    with pytest.raises(
+        ValueError, match=r"does not take replay_buffer_kwargs \(got \['handle_timeout_termination'\]\)"
+    ):
+        algo("MlpPolicy", env, replay_buffer_kwargs={"handle_timeout_termination": False})
+
+
+@pytest.mark.parametrize("algo", [BPQL, ADRL])
+def test_an_env_id_is_made_then_checked_like_an_env(algo):
+    with pytest.raises(TypeError, match=f"{algo.__name__} learns from delivered states only: wrap the env as "):
+        algo("MlpPolicy", "Pendulum-v1")
+    model = algo("MlpPolicy", "Pendulum-Delay4-v1", learning_starts=10, seed=0).learn(20)  # a delayed env id works
+    # The last Δ = 4 states are not delivered yet, and the N - 1 before them wait for their s_{j+N}.
+    assert model.n_transitions == 20 - 4 - (model.n_steps - 1)

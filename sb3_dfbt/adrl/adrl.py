@@ -66,11 +66,12 @@ class ADRL(BPQL):
     :param actor_learning_rate, policy_delay: as in :class:`~sb3_dfbt.DFBTSAC`; both actors use
         the actor's learning rate.
     :param learning_rate, buffer_size, learning_starts, batch_size, tau, gamma, train_freq,
-        gradient_steps, action_noise, replay_buffer_kwargs, ent_coef, target_update_interval,
+        gradient_steps, action_noise, ent_coef, target_update_interval,
         target_entropy, use_sde, sde_sample_freq, use_sde_at_warmup, stats_window_size,
         tensorboard_log, policy_kwargs, verbose, seed, device, _init_setup_model: as in
-        :class:`~stable_baselines3.SAC` (``replay_buffer_class`` and ``optimize_memory_usage``
-        are refused, as in :class:`~sb3_dfbt.DFBTSAC`); ``policy_kwargs["n_critics"]`` must be 2.
+        :class:`~stable_baselines3.SAC` (``replay_buffer_class``, ``replay_buffer_kwargs`` and
+        ``optimize_memory_usage`` are refused, as in :class:`~sb3_dfbt.DFBTSAC`);
+        ``policy_kwargs["n_critics"]`` must be 2.
 
     Example:
         >>> import gymnasium as gym

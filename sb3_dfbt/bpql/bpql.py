@@ -35,14 +35,27 @@ SelfBPQL = TypeVar("SelfBPQL", bound="BPQL")
 _Env = TypeVar("_Env")
 
 
+def _delayed_observation(env: gym.Env) -> DelayedObservation | None:
+    """The :class:`DelayedObservation` in ``env``'s wrapper chain, if any."""
+    while not isinstance(env, DelayedObservation):
+        if not isinstance(env, gym.Wrapper):
+            return None
+        env = env.env
+    return env
+
+
 class FlattenDelayedObservation(gym.ObservationWrapper):
     """Flatten a Dict :class:`DelayedObservation` like ``flatten=True`` does, keeping its infos."""
 
     def __init__(self, env: gym.Env):
         super().__init__(env)
-        delayed = env if isinstance(env, DelayedObservation) else None
-        if delayed is None or delayed.flatten:
-            raise TypeError("FlattenDelayedObservation wraps a Dict DelayedObservation")
+        delayed = _delayed_observation(env)
+        # gym.make adds wrappers above it (order enforcing, env checker); they must leave its Dict as it is.
+        if delayed is None or delayed.flatten or env.observation_space != delayed.dict_observation_space:
+            raise TypeError(
+                "FlattenDelayedObservation wraps a Dict DelayedObservation (or wrappers of one that keep its Dict "
+                "observation); build the env as DelayedObservation(env, delay)"
+            )
         self.observation_space = flat_observation_space(delayed.dict_observation_space)
 
     def observation(self, observation: dict[str, np.ndarray]) -> np.ndarray:
@@ -58,11 +71,11 @@ class BPQL(DelayFreeCriticSAC):
     :param n_steps: 1: BPQL is a 1-step method (SB3's n-step buffer is never built).
     :param actor_learning_rate, policy_delay: as in :class:`~sb3_dfbt.DFBTSAC`.
     :param learning_rate, buffer_size, learning_starts, batch_size, tau, gamma, train_freq,
-        gradient_steps, action_noise, replay_buffer_kwargs, ent_coef, target_update_interval,
+        gradient_steps, action_noise, ent_coef, target_update_interval,
         target_entropy, use_sde, sde_sample_freq, use_sde_at_warmup, stats_window_size,
         tensorboard_log, policy_kwargs, verbose, seed, device, _init_setup_model: as in
-        :class:`~stable_baselines3.SAC` (``replay_buffer_class`` and ``optimize_memory_usage``
-        are refused, as in :class:`~sb3_dfbt.DFBTSAC`).
+        :class:`~stable_baselines3.SAC` (``replay_buffer_class``, ``replay_buffer_kwargs`` and
+        ``optimize_memory_usage`` are refused, as in :class:`~sb3_dfbt.DFBTSAC`).
 
     Example:
         >>> import gymnasium as gym
@@ -152,17 +165,21 @@ class BPQL(DelayFreeCriticSAC):
         self, env: GymEnv | str, policy_kwargs: dict[str, Any] | None
     ) -> tuple[GymEnv | str, dict[str, Any] | None]:
         """The flat augmented-state env, and the policy kwargs with the critic's state space."""
+        if isinstance(env, str):
+            env = gym.make(env)  # as SB3 does with an env id, but here, so that the checks below see it
         env = self._flat(env)
+        name = type(self).__name__
         if isinstance(env, VecEnv) and isinstance(env.observation_space, spaces.Dict):
             raise ValueError(
-                "BPQL got a VecEnv of Dict DelayedObservation envs: build them with DelayedObservation(..., "
+                f"{name} got a VecEnv of Dict DelayedObservation envs: build them with DelayedObservation(..., "
                 "flatten=True) "
-                "(with rl-zoo3: `env_kwargs: {flatten: true}` in the config), or pass one Dict env, which BPQL flattens"
+                f"(with rl-zoo3: `env_kwargs: {{flatten: true}}` in the config), or pass one Dict env, which {name} "
+                "flattens"
             )
         if isinstance(env, (gym.Env, VecEnv)):
-            check_delayed_env(env if isinstance(env, VecEnv) else _AsVec(env), "BPQL", need_forecast=False)
+            check_delayed_env(env if isinstance(env, VecEnv) else _AsVec(env), name, need_forecast=False)
             return env, {**(policy_kwargs or {}), "critic_observation_space": _state_space(env)}
-        return env, policy_kwargs  # an env id, or no env when loading (the saved policy kwargs come back)
+        return env, policy_kwargs  # no env when loading (the saved policy kwargs come back)
 
     def learn(
         self: SelfBPQL,

@@ -191,7 +191,7 @@ class DelayFreeCriticSAC(SAC):
     :param learning_starts, batch_size, tau, gamma, train_freq, gradient_steps, action_noise:
         as in SAC.
     :param replay_buffer_class: refused unless ``None``: the delay-free buffer is built here.
-    :param replay_buffer_kwargs: as in SAC (passed on; the delay-free buffer does not read them).
+    :param replay_buffer_kwargs: refused unless empty: the delay-free buffer has no options.
     :param optimize_memory_usage: refused unless ``False``: each row stores s_{j+n} beside s_j.
     :param n_steps: N of the multi-step target (not SB3's n-step buffer, which is never built).
     :param ent_coef, target_update_interval, target_entropy: as in SAC.
@@ -239,7 +239,9 @@ class DelayFreeCriticSAC(SAC):
         device: th.device | str = "auto",
         _init_setup_model: bool = True,
     ):
-        self._refuse_unsupported(replay_buffer_class, n_steps, optimize_memory_usage, policy_delay)
+        self._refuse_unsupported(
+            replay_buffer_class, replay_buffer_kwargs, n_steps, optimize_memory_usage, policy_delay
+        )
         super().__init__(
             policy,
             env,
@@ -283,6 +285,7 @@ class DelayFreeCriticSAC(SAC):
     def _refuse_unsupported(
         self,
         replay_buffer_class: type[ReplayBuffer] | None,
+        replay_buffer_kwargs: dict[str, Any] | None,
         n_steps: int,
         optimize_memory_usage: bool,
         policy_delay: int,
@@ -291,6 +294,13 @@ class DelayFreeCriticSAC(SAC):
         if replay_buffer_class not in (None, DelayFreeReplayBuffer):
             raise ValueError(
                 f"{type(self).__name__} builds its own DelayFreeReplayBuffer; do not pass replay_buffer_class"
+            )
+        if replay_buffer_kwargs:
+            # Accepting them would drop them silently: the buffer's rows are built by the transition builder.
+            raise ValueError(
+                f"{type(self).__name__} does not take replay_buffer_kwargs (got {sorted(replay_buffer_kwargs)}): "
+                "its DelayFreeReplayBuffer has no options (truncation and the n-step sums are handled when "
+                "transitions are built; N is n_steps); leave replay_buffer_kwargs out"
             )
         if not isinstance(n_steps, (int, np.integer)) or isinstance(n_steps, (bool, np.bool_)) or n_steps < 1:
             raise ValueError(f"n_steps={n_steps!r} must be an int >= 1 (the N of the multi-step target)")

@@ -47,9 +47,10 @@ class DFBTSAC(DelayFreeCriticSAC):
     :param learning_rate: the critic's and the entropy coefficient's learning rate (float or
         schedule); the actor's too unless ``actor_learning_rate`` is given.
     :param buffer_size: the replay buffer's size, in transitions (one per delivered state).
-    :param learning_starts, batch_size, tau, gamma, train_freq, gradient_steps, action_noise,
-        replay_buffer_kwargs: as in :class:`~stable_baselines3.SAC`.
+    :param learning_starts, batch_size, tau, gamma, train_freq, gradient_steps, action_noise:
+        as in :class:`~stable_baselines3.SAC`.
     :param replay_buffer_class: refused unless ``None`` (the delay-free buffer is built here).
+    :param replay_buffer_kwargs: refused unless empty (the delay-free buffer has no options).
     :param optimize_memory_usage: refused unless ``False``.
     :param n_steps: N, the bootstrapping steps; ``n_steps=1`` is DFBT-SAC(1). This is not SAC's
         ``n_steps`` (SB3's NStepReplayBuffer is never built: the delay-aware buffer does the sums).
