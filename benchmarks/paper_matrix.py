@@ -417,6 +417,81 @@ def paper_value(env_id: str, method: str, setting: str) -> str:
     return f"{cell[0]:.2f}" + ("" if cell[1] is None else f" ± {cell[1]:.2f}")
 
 
+#: The paper's agent claims this matrix tests in each setting: (claim, method, compared with). ``None``
+#: compares with the best of the other methods of that setting.
+AGENT_CLAIMS = (
+    ("DFBT-SAC is the best method", "DFBT-SAC (forecast)", None),
+    ("N-step targets beat 1-step ones (DFBT-SAC against DFBT-SAC(1))", "DFBT-SAC (forecast)", "DFBT-SAC(1)"),
+    (
+        "the delay-free critic beats SAC on the same belief (DFBT-SAC against SAC on the DFBT belief)",
+        "DFBT-SAC (forecast)",
+        "SAC on DFBT belief",
+    ),
+    (
+        "a DFBT belief serves SAC better than the recursive one (SAC on the DFBT belief against SAC on the MLP belief)",
+        "SAC on DFBT belief",
+        "SAC on recursive belief",
+    ),
+)
+
+
+def verdict(ours: list[float], theirs: list[float]) -> str:
+    """'holds' when ``ours`` is ahead by more than both spreads (one std each), 'does not hold' when behind
+    by more, else 'within the seeds' spread'; one seed on either side gives no verdict, only the difference."""
+    if not ours or not theirs:
+        return "not measured yet"
+    if min(len(ours), len(theirs)) < 2:
+        return f"no verdict with one seed (difference {np.mean(ours) - np.mean(theirs):+.2f})"
+    lo, hi = np.mean(ours) - np.std(ours), np.mean(ours) + np.std(ours)
+    if lo > np.mean(theirs) + np.std(theirs):
+        return "holds"
+    if hi < np.mean(theirs) - np.std(theirs):
+        return "does not hold"
+    return "within the seeds' spread"
+
+
+def claims_section(norms: dict[tuple[str, str], list[float]], checks: dict[Path, dict]) -> list[str]:
+    """Each claim of the paper this matrix tests, with its verdict at this budget and the numbers behind it."""
+
+    def show(setting: str, method: str) -> str:
+        xs = norms.get((setting, method), [])
+        return f"{method} {np.mean(xs):.2f} ({len(xs)} of {len(SEEDS)} seeds)" if xs else f"{method}: no run yet"
+
+    lines = ["## What holds at this budget", ""]
+    lines += [
+        "Verdicts on normalised returns: 'holds' when the first mean is ahead by more than one std of each cell, "
+        "'does not hold' when behind by as much, else within the spread; one seed gives no verdict.",
+        "",
+    ]
+    for setting in dict.fromkeys(s for s, _ in norms):
+        for claim, method, other in AGENT_CLAIMS:
+            if other is None:
+                rivals = [(m, xs) for (s, m), xs in norms.items() if s == setting and m != method and xs]
+                if not rivals:
+                    continue
+                other = max(rivals, key=lambda mx: np.mean(mx[1]))[0]
+            if (setting, method) not in norms or (setting, other) not in norms:
+                continue
+            v = verdict(norms[(setting, method)], norms[(setting, other)])
+            lines.append(f"- delay {setting}: {claim}: **{v}**. {show(setting, method)}; {show(setting, other)}.")
+    for path, c in sorted(checks.items()):
+        if c["kind"] != "dfbt":
+            continue
+        mlp = [d for q, d in checks.items() if d["kind"] == "recursive" and belief_horizon(q) == belief_horizon(path)]
+        if not mlp:
+            continue
+        H = max(c["errors"])
+        ours, theirs = c["errors"][H]["model"], mlp[0]["errors"][H]["model"]
+        growth = {name: d["errors"][H]["model"] / d["errors"][1]["model"] for name, d in (("DFBT", c), ("MLP", mlp[0]))}
+        lines.append(
+            f"- belief at horizon {H} (`{path.name}`): DFBT's L1 is at most 0.5× the recursive MLP's: "
+            f"**{'holds' if ours <= 0.5 * theirs else 'does not hold'}** ({ours:.3f} against {theirs:.3f}, "
+            f"{ours / theirs:.2f}×). The recursive error compounds: L1@{H} / L1@1 is {growth['MLP']:.1f} for the "
+            f"MLP and {growth['DFBT']:.1f} for DFBT (the GRU and AR beliefs are compared in `belief_accuracy`)."
+        )
+    return lines + [""]
+
+
 def saved_results(planned: list[Run], budget: Budget) -> dict[Run, dict]:
     return {r: json.loads(r.result_path(budget).read_text()) for r in planned if r.result_path(budget).is_file()}
 
@@ -459,7 +534,7 @@ def build_tables(
             lines += belief_section(
                 {c["kind"]: c for p, c in env_checks.items() if f"-h{horizon}-" in p.name}, horizon
             ) + [""]
-        rows = []
+        rows, norms = [], {}
         for setting in settings:
             for method in methods:
                 cell = [r for r in mine if r.setting == setting and r.method == method]
@@ -467,6 +542,7 @@ def build_tables(
                     continue
                 rets = [float(np.mean(done[r]["returns"])) for r in cell if r in done]
                 norm = [normalized_return(x, r_random, r_sac) for x in rets] if r_sac is not None else []
+                norms[(setting, method)] = norm
                 rows.append(
                     {
                         "delay": setting,
@@ -488,7 +564,8 @@ def build_tables(
                     "paper": "1.00",
                 }
             )
-        lines += markdown_table(rows, list(TABLE_COLUMNS), align="llrlrl")
+        lines += markdown_table(rows, list(TABLE_COLUMNS), align="llrlrl") + [""]
+        lines += claims_section(norms, env_checks)
         stem = budget.results / f"{slug(env_id)}"
         write_markdown(stem.with_suffix(".md"), lines)
 

@@ -6,6 +6,11 @@ window row names its step, and a buffer row says which states it used.
 
 from __future__ import annotations
 
+import importlib.util
+import sys
+from pathlib import Path
+from types import ModuleType
+
 import gymnasium as gym
 import numpy as np
 import torch
@@ -96,3 +101,17 @@ def random_episodes(n=6, length=30, seed=0, obs_dim=3, act_dim=1):
         Episode(rng.normal(size=(length + 1, obs_dim)), rng.uniform(-1, 1, (length, act_dim)), rng.normal(size=length))
         for _ in range(n)
     ]
+
+
+BENCHMARKS = Path(__file__).resolve().parents[1] / "benchmarks"
+
+
+def load_benchmark(name: str) -> ModuleType:
+    """A script of ``benchmarks/`` imported as a module (they are scripts, not a package)."""
+    if name in sys.modules:
+        return sys.modules[name]
+    spec = importlib.util.spec_from_file_location(name, BENCHMARKS / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[name] = module  # its dataclasses look their module up there
+    spec.loader.exec_module(module)
+    return module

@@ -11,6 +11,7 @@ from collections import Counter
 from pathlib import Path
 
 import optuna
+from helpers import load_benchmark
 
 SCRIPT = Path(__file__).resolve().parents[1] / "benchmarks" / "paper_matrix.py"
 #: A small matrix: phase 1's belief-free runs (R_sac, and A-SAC, BPQL and ADRL at three delays; three seeds: 30 runs),
@@ -79,15 +80,11 @@ def test_workers_share_the_matrix_and_a_dead_workers_run_is_picked_up(tmp_path, 
 
 def test_workers_that_start_together_on_an_empty_database_all_connect(postgres_url):
     """The first workers on a new database race to create Optuna's tables; none of them may fail."""
-    import importlib.util
     import threading
 
     import psycopg
 
-    spec = importlib.util.spec_from_file_location("paper_matrix", SCRIPT)
-    paper_matrix = importlib.util.module_from_spec(spec)
-    sys.modules["paper_matrix"] = paper_matrix  # its dataclasses look their module up there
-    spec.loader.exec_module(paper_matrix)
+    paper_matrix = load_benchmark("paper_matrix")
     with psycopg.connect(postgres_url, autocommit=True) as connection:
         connection.execute("CREATE DATABASE race_test")
     url = postgres_url.rsplit("/", 1)[0] + "/race_test"
