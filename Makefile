@@ -15,10 +15,11 @@ $(STAMP): pyproject.toml
 	$(PY) -m pip install -e ".[test,lint]"
 	@touch $@
 
-# ruff and mypy on the package: the rules are pinned in pyproject.toml, and so are both tools (the lint extra).
+# ruff on the package, its tests and benchmarks, and mypy on the package: the rules are pinned in
+# pyproject.toml, and so are both tools (the lint extra).
 lint: $(STAMP)
-	$(PY) -m ruff check sb3_dfbt
-	$(PY) -m ruff format --check sb3_dfbt
+	$(PY) -m ruff check sb3_dfbt tests benchmarks
+	$(PY) -m ruff format --check sb3_dfbt tests benchmarks
 	$(PY) -m mypy
 
 # pytest exits 5 when it collects no tests: that is not a failure of the set-up.

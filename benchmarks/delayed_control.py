@@ -48,8 +48,10 @@ from pathlib import Path
 
 import numpy as np
 from belief_accuracy import ensure_dataset  # a sibling script: Python puts benchmarks/ on sys.path to run one
+from tqdm.auto import tqdm
 
 from sb3_dfbt.cli import parse_delay_arg
+from sb3_dfbt.evaluation import normalized_return, random_returns, save_references
 from sb3_dfbt.evaluation.methods import METHODS as ALL_METHODS
 from sb3_dfbt.evaluation.methods import NEEDS_BELIEF
 from sb3_dfbt.files import write_text_atomic
@@ -256,6 +258,8 @@ def shown_horizons(horizon: int) -> list[int]:
 
 
 def belief_section(checks: dict[str, dict], horizon: int) -> list[str]:
+    if not checks:  # only belief-free methods
+        return []
     hs = shown_horizons(horizon)
     rows, guessed = [], set()
     for kind, c in checks.items():
@@ -309,7 +313,7 @@ def overlap(a: dict, b: dict) -> float | None:
     return max(0.0, both) / longest if longest > 0 else None
 
 
-def main() -> None:
+def parse_args() -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--env", default="Pendulum-v1")
     parser.add_argument(
@@ -358,19 +362,11 @@ def main() -> None:
         help="saved runs and belief checkpoints (the default folder is committed, *.pt excepted)",
     )
     parser.add_argument("--results", type=Path, default=RESULTS, help="where tables, plots and references go")
-    args = parser.parse_args()
-    results_dir = args.results
-    results_dir.mkdir(parents=True, exist_ok=True)
-    from tqdm.auto import tqdm
+    return parser.parse_args()
 
-    from sb3_dfbt.evaluation import normalized_return, random_returns, save_references
 
-    settings = list(
-        dict.fromkeys((d, a or (args.arrival if isinstance(d, tuple) else "ordered")) for d, a in args.delays)
-    )
-    labels = [setting_label(d, a) for d, a in settings]
-    horizon = max(d if isinstance(d, int) else d[1] for d, _ in settings)
-    runs = args.runs / slug(args.env)
+def prepare_beliefs(args: argparse.Namespace, horizon: int, runs: Path) -> tuple[dict[str, str], dict[str, dict]]:
+    """The checkpoints the methods act on (pretrained unless given), each checked against the no-change guess."""
     kinds = sorted({NEEDS_BELIEF[m] for m in args.methods if m in NEEDS_BELIEF})
     given = {"dfbt": args.dfbt, "recursive": args.recursive}
     dataset_id = ensure_dataset(args.env, args.data_root, 0) if any(given[k] is None for k in kinds) else None
@@ -391,29 +387,32 @@ def main() -> None:
     }
     checks = {k: check_belief(beliefs[k], horizon) for k in kinds}
     for c in checks.values():
-        info = Path(c["path"]).with_suffix(".json")
         if c["info"]:  # keep the check's numbers next to the checkpoint, with how it was made
-            write_text_atomic(
-                info,
-                json.dumps(
-                    {
-                        **c["info"],
-                        "held_out_check": {
-                            "split": c["split"],
-                            "episodes": c["episodes"],
-                            "horizons": list(c["errors"]),
-                            "l1": [c["errors"][h]["model"] for h in c["errors"]],
-                            "no_change_l1": [c["errors"][h]["no_change"] for h in c["errors"]],
-                        },
-                    },
-                    indent=1,
-                )
-                + "\n",
-            )
-    print("\n".join(belief_section(checks, horizon)))
+            save_check(c)
+    return beliefs, checks
 
-    # The queue: per (delay, seed), DFBT-SAC (forecast) and A-SAC as a pair, then the other methods; the delay-free
-    # references last (a pair waits for two free workers, so nothing before the first pair may hold one).
+
+def save_check(c: dict) -> None:
+    held_out = {
+        "split": c["split"],
+        "episodes": c["episodes"],
+        "horizons": list(c["errors"]),
+        "l1": [c["errors"][h]["model"] for h in c["errors"]],
+        "no_change_l1": [c["errors"][h]["no_change"] for h in c["errors"]],
+    }
+    info = Path(c["path"]).with_suffix(".json")
+    write_text_atomic(info, json.dumps({**c["info"], "held_out_check": held_out}, indent=1) + "\n")
+
+
+def queue_runs(
+    args: argparse.Namespace, settings: list, beliefs: dict[str, str], runs: Path
+) -> tuple[list[dict], deque]:
+    """The saved runs (reused) and the queue of the others.
+
+    Per (delay, seed), DFBT-SAC (forecast) and A-SAC as a pair, then the other methods; the delay-free
+    references last (a pair waits for two free workers, so nothing before the first pair may hold one).
+    """
+
     def job(method, delay, arrival, seed):
         cache = runs / "agents" / f"{slug(method)}_{slug(delay_label(delay))}_{arrival}_s{seed}_{args.steps}steps.json"
         return (
@@ -439,43 +438,76 @@ def main() -> None:
     for group in groups:
         fresh = []
         for j in group:
-            cache = j[-1]
-            if not cache.is_file():
+            if j[-1].is_file():
+                results.append(reused_run(args, j))
+            else:
                 fresh.append(j)
-                continue
-            r = json.loads(cache.read_text())
-            want = dict(
-                eval_every=args.eval_every, episodes=args.episodes, beliefs={k: Path(v).name for k, v in j[-2].items()}
-            )
-            clash = {k: (r[k], v) for k, v in want.items() if k in r and r[k] != v}
-            if clash:
-                raise SystemExit(
-                    f"{cache} was saved with other settings (saved, now): {clash}; "
-                    "use another --runs folder, or delete the file to run it again"
-                )
-            results.append(r)
         if fresh:
             todo.extend([fresh] if args.jobs >= 2 and len(fresh) > 1 else [[j] for j in fresh])
-    print(f"{len(results)} runs reused from {runs / 'agents'}, {sum(map(len, todo))} to train")
+    return results, todo
+
+
+def reused_run(args: argparse.Namespace, j: tuple) -> dict:
+    """A saved run, refused if it was made with other settings than this command's."""
+    cache = j[-1]
+    r = json.loads(cache.read_text())
+    want = dict(eval_every=args.eval_every, episodes=args.episodes, beliefs={k: Path(v).name for k, v in j[-2].items()})
+    clash = {k: (r[k], v) for k, v in want.items() if k in r and r[k] != v}
+    if clash:
+        raise SystemExit(
+            f"{cache} was saved with other settings (saved, now): {clash}; "
+            "use another --runs folder, or delete the file to run it again"
+        )
+    return r
+
+
+def train_queue(todo: deque, jobs: int) -> list[dict]:
+    """Run the queue, ``jobs`` at once; a pair starts only when two workers are free, so its runs run together."""
+    results = []
     with (
-        ProcessPoolExecutor(max_workers=args.jobs) as pool,
+        ProcessPoolExecutor(max_workers=jobs) as pool,
         tqdm(total=sum(map(len, todo)), desc="training agents") as bar,
     ):
         running = set()
         while todo or running:
-            # A pair starts only when two workers are free, so its two runs start (and mostly run) together.
-            while todo and len(running) + len(todo[0]) <= max(args.jobs, 1):
+            while todo and len(running) + len(todo[0]) <= max(jobs, 1):
                 running |= {pool.submit(run_one, *j) for j in todo.popleft()}
             done, running = wait(running, return_when=FIRST_COMPLETED)
             for fut in done:
                 results.append(fut.result())
                 bar.update(1)
+    return results
+
+
+def main() -> None:
+    args = parse_args()
+    results_dir = args.results
+    results_dir.mkdir(parents=True, exist_ok=True)
+    settings = list(
+        dict.fromkeys((d, a or (args.arrival if isinstance(d, tuple) else "ordered")) for d, a in args.delays)
+    )
+    labels = [setting_label(d, a) for d, a in settings]
+    horizon = max(d if isinstance(d, int) else d[1] for d, _ in settings)
+    runs = args.runs / slug(args.env)
+    beliefs, checks = prepare_beliefs(args, horizon, runs)
+    print("\n".join(belief_section(checks, horizon)))
+    results, todo = queue_runs(args, settings, beliefs, runs)
+    print(f"{len(results)} runs reused from {runs / 'agents'}, {sum(map(len, todo))} to train")
+    results += train_queue(todo, args.jobs)
     if not set(METHODS) <= set(args.methods):
         print(
             f"runs saved in {runs / 'agents'}; run again with all of {METHODS} (the default --methods) "
             "to build the tables"
         )
         return
+    write_report(args, results, labels, checks, horizon)
+
+
+def write_report(
+    args: argparse.Namespace, results: list[dict], labels: list[str], checks: dict[str, dict], horizon: int
+) -> None:
+    """References, table, CSV and learning curves from every run of this comparison."""
+    results_dir = args.results
     shown = METHODS + [m for m in args.methods if m not in METHODS]
 
     def row_label(r):  # runs saved before "setting" was recorded have the bare delay label and the arrival

@@ -45,10 +45,12 @@ def test_interpreter_start_and_import_do_not_load_torch():
 
 def test_importing_rl_zoo3_registers_algorithms_samplers_and_envs():
     out = python(
-        "from rl_zoo3.utils import ALGOS; from rl_zoo3.hyperparams_opt import HYPERPARAMS_SAMPLER, HYPERPARAMS_CONVERTER; "
+        "from rl_zoo3.utils import ALGOS; "
+        "from rl_zoo3.hyperparams_opt import HYPERPARAMS_SAMPLER, HYPERPARAMS_CONVERTER; "
         "import gymnasium as gym; from sb3_dfbt import ADRL, DFBTSAC, BPQL; "
         "assert ALGOS['dfbt_sac'] is DFBTSAC and ALGOS['bpql'] is BPQL and ALGOS['adrl'] is ADRL; "
-        "assert {'dfbt_sac', 'bpql', 'adrl'} <= set(HYPERPARAMS_SAMPLER) and {'dfbt_sac', 'bpql', 'adrl'} <= set(HYPERPARAMS_CONVERTER); "
+        "ours = {'dfbt_sac', 'bpql', 'adrl'}; "
+        "assert ours <= set(HYPERPARAMS_SAMPLER) and ours <= set(HYPERPARAMS_CONVERTER); "
         "assert 'HalfCheetah-Delay32-v5' in gym.registry; print('ok')"
     )
     assert out.returncode == 0 and out.stdout.strip() == "ok", out.stderr
@@ -62,7 +64,8 @@ def test_hook_can_be_switched_off():
 def test_register_by_hand_where_the_hook_is_off():
     code = (
         "import sb3_dfbt.zoo; sb3_dfbt.zoo.register(); sb3_dfbt.zoo.register(); from rl_zoo3.utils import ALGOS; "
-        "from rl_zoo3.exp_manager import ExperimentManager as M; print('dfbt_sac' in ALGOS, M.objective._sb3_dfbt, hasattr(M.__init__.__wrapped__, '__wrapped__'))"
+        "from rl_zoo3.exp_manager import ExperimentManager as M; "
+        "print('dfbt_sac' in ALGOS, M.objective._sb3_dfbt, hasattr(M.__init__.__wrapped__, '__wrapped__'))"
     )
     out = python(code, env={**os.environ, "SB3_DFBT_ZOO": "0"})
     assert out.returncode == 0 and out.stdout.split() == ["True", "True", "False"], out.stderr
@@ -149,10 +152,8 @@ def test_missing_belief_checkpoint_prints_the_pretrain_commands(tmp_path):
     assert result.returncode != 0
     assert f"Loading hyperparameters from: {HYPERPARAMS / 'dfbt_sac.yml'}" in result.stdout
     assert "sb3-dfbt collect --env Pendulum-v1 --kind mixed" in result.stderr
-    assert (
-        "sb3-dfbt pretrain --dataset sb3-dfbt/pendulum-mixed-v0 --model dfbt --horizon 8 --out beliefs/Pendulum-v1-dfbt-h8.pt"
-        in result.stderr
-    )
+    pretrain = "sb3-dfbt pretrain --dataset sb3-dfbt/pendulum-mixed-v0 --model dfbt --horizon 8"
+    assert f"{pretrain} --out beliefs/Pendulum-v1-dfbt-h8.pt" in result.stderr
 
 
 # --- Optuna -----------------------------------------------------------------------------------
