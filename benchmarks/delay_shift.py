@@ -16,6 +16,10 @@ agents that read the window itself (A-SAC, BPQL, ADRL) cannot take it, so their 
 n/a; agents on a belief read the belief's forecast, and are given the matrix's h128 checkpoint
 of the same belief for it (they trained with the h32 one). Scores are normalised by the
 matrix's delay-free SAC and uniform-random returns, with the same evaluation seeds (10000+).
+
+Each score is saved when it is made (``results/paper_matrix/<env>/delay_shift/``, raw returns,
+committed), so a rerun scores only the agents the matrix added since, and a retrained agent
+(another ``finished_at``) is scored again.
 """
 
 from __future__ import annotations
@@ -25,18 +29,22 @@ import json
 from pathlib import Path
 
 import numpy as np
+import torch
 from paper_matrix import (  # a sibling script: Python puts benchmarks/ on sys.path to run one
     AGENTS,
     PHASE1_METHODS,
     REFERENCE,
     RESULTS,
     Budget,
+    Run,
     belief_path,
     phase_runs,
     saved_results,
 )
+from tqdm.auto import tqdm
 
-from sb3_dfbt.evaluation.methods import NEEDS_BELIEF, method_class
+from sb3_dfbt.evaluation import EVAL_SEED_OFFSET, evaluate_returns, normalized_return, random_returns
+from sb3_dfbt.evaluation.methods import NEEDS_BELIEF, method_class, method_env
 from sb3_dfbt.files import write_text_atomic
 from sb3_dfbt.report import header, machine_description, markdown_table, script_command, slug, write_markdown
 
@@ -58,8 +66,6 @@ def fits(method: str, delay) -> bool:
 
 def shift_env(run, delay, arrival: str, budget: Budget):
     """The env an agent of ``run`` is scored in at ``delay``: its trained window length where that holds the delay."""
-    from sb3_dfbt.evaluation.methods import method_env
-
     high = delay if isinstance(delay, int) else delay[1]
     if not fits(run.method, delay):
         return None
@@ -73,6 +79,26 @@ def shift_env(run, delay, arrival: str, budget: Budget):
     return method_env(run.env_id, run.method, delay, beliefs=beliefs, arrival=arrival, horizon=max(WINDOW, high))
 
 
+def shift_returns(run: Run, result: dict, delay, arrival: str, label: str, budget: Budget, episodes: int):
+    """The agent's returns at ``delay`` (saved, or measured now and saved); ``None`` where it cannot be scored."""
+    cache = budget.results / slug(run.env_id) / "delay_shift" / f"{run.name(budget)}@{slug(label)}_{episodes}ep.json"
+    if cache.is_file():
+        saved = json.loads(cache.read_text())
+        if saved["agent_finished_at"] == result["finished_at"]:
+            return saved["returns"]
+    env = shift_env(run, delay, arrival, budget)
+    if env is None:
+        return None
+    # Loaded without the env: a belief agent keeps the env's belief (h128 at U(1,64)), not its own.
+    agent = method_class(run.method).load(budget.agents / slug(run.env_id) / result["agent"], device="cpu")
+    returns = [float(x) for x in evaluate_returns(agent, env, episodes, EVAL_SEED_OFFSET)]
+    record = dict(
+        agent=result["agent"], agent_finished_at=result["finished_at"], scored=label, episodes=episodes, returns=returns
+    )
+    write_text_atomic(cache, json.dumps(record, indent=1) + "\n")
+    return returns
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--env", default="HalfCheetah-v5")
@@ -81,10 +107,6 @@ def main() -> None:
     parser.add_argument("--results", type=Path, default=RESULTS)
     parser.add_argument("--agents", type=Path, default=AGENTS)
     args = parser.parse_args()
-    import torch
-
-    from sb3_dfbt.evaluation import EVAL_SEED_OFFSET, evaluate_returns, normalized_return, random_returns
-
     torch.set_num_threads(1)
     budget = Budget(steps=args.steps, results=args.results, agents=args.agents)
     runs = [r for r in phase_runs(1) if r.env_id == args.env]
@@ -95,35 +117,34 @@ def main() -> None:
             f"no delay-free SAC run of {args.env} saved yet under {budget.results}: run paper_matrix.py first"
         )
     r_sac, r_random = float(np.mean(sac)), float(np.mean(random_returns(args.env, args.episodes)))
+    cells = [
+        (trained, method, delay, arrival)
+        for trained, targets in SHIFTS.items()
+        for method in PHASE1_METHODS
+        for delay, arrival in targets
+    ]
     rows = []
-    for trained, targets in SHIFTS.items():
-        for method in PHASE1_METHODS:
-            mine = [r for r in runs if r.method == method and r.setting == trained and r in results]
-            home = [normalized_return(float(np.mean(results[r]["returns"])), r_random, r_sac) for r in mine]
-            for delay, arrival in targets:
-                label = f"{delay}" if isinstance(delay, int) else f"U({delay[0]},{delay[1]}) {arrival}"
-                scores = []
-                for r in mine:
-                    env = shift_env(r, delay, arrival, budget)
-                    if env is None:
-                        break
-                    # Loaded without the env: a belief agent keeps the env's belief (h128 at U(1,64)), not its own.
-                    agent = method_class(method).load(
-                        budget.agents / slug(r.env_id) / results[r]["agent"], device="cpu"
-                    )
-                    ret = evaluate_returns(agent, env, args.episodes, EVAL_SEED_OFFSET)
-                    scores.append(normalized_return(float(np.mean(ret)), r_random, r_sac))
-                rows.append(
-                    dict(
-                        method=method,
-                        trained=trained,
-                        scored=label,
-                        runs=len(scores),
-                        home=home,
-                        scores=scores,
-                        fits=fits(method, delay),
-                    )
-                )
+    for trained, method, delay, arrival in tqdm(cells, desc="delay-shift cells"):
+        mine = [r for r in runs if r.method == method and r.setting == trained and r in results]
+        home = [normalized_return(float(np.mean(results[r]["returns"])), r_random, r_sac) for r in mine]
+        label = f"{delay}" if isinstance(delay, int) else f"U({delay[0]},{delay[1]}) {arrival}"
+        scores = []
+        for r in mine:
+            ret = shift_returns(r, results[r], delay, arrival, label, budget, args.episodes)
+            if ret is None:
+                break
+            scores.append(normalized_return(float(np.mean(ret)), r_random, r_sac))
+        rows.append(
+            dict(
+                method=method,
+                trained=trained,
+                scored=label,
+                runs=len(scores),
+                home=home,
+                scores=scores,
+                fits=fits(method, delay),
+            )
+        )
 
     def fmt(xs: list[float]) -> str | None:
         return f"{np.mean(xs):.2f} ± {np.std(xs):.2f}" if xs else None
