@@ -1,7 +1,7 @@
 """Every method of the DFBT paper's agent tables, under the paper's protocol, one resumable matrix.
 
     python benchmarks/paper_matrix.py --phase 1                  # HalfCheetah Δ32, Δ128, U(1,32) independent
-    python benchmarks/paper_matrix.py --phase 1 --list           # what is done and what is pending, nothing run
+    python benchmarks/paper_matrix.py --phase 1 --list           # what is done, what is pending and its CPU time
     python benchmarks/paper_matrix.py --phase 1 2 --tables       # rebuild the tables and plots from the saved runs
     python benchmarks/paper_matrix.py --phase 1 --workers 16 --stop-after 9   # a bigger machine, 9 minutes
     python benchmarks/paper_matrix.py --phase 1 --storage postgresql://... --study matrix   # one worker of many
@@ -260,6 +260,25 @@ def train_one(run: Run, budget: Budget, beliefs: dict[str, str]) -> str:
     )
     write_text_atomic(run.result_path(budget), json.dumps(result, indent=1) + "\n")
     return run.name(budget)
+
+
+def pending_estimate(pending: list[Run], done: dict[Run, dict]) -> str:
+    """The pending runs' CPU time, from the wall time of the finished runs of the same env and method (each ran on
+    one core): a guide for planning. The median, since a run's wall time also counts any pause of its worker."""
+    if not pending:
+        return "nothing pending"
+    walls: dict[tuple[str, str], list[float]] = {}
+    for r, result in done.items():
+        if result.get("resumed_from") is None and "finished_at" in result:  # a resumed run's wall misses its start
+            walls.setdefault((r.env_id, r.method), []).append(result["finished_at"] - result["started_at"])
+    known = [r for r in pending if (r.env_id, r.method) in walls]
+    hours = sum(float(np.median(walls[(r.env_id, r.method)])) for r in known) / 3600
+    unknown = len(pending) - len(known)
+    return (
+        f"about {hours:.1f} CPU-hours for {len(known)} pending runs (the median wall time of the finished runs of "
+        "the same env and method, one core each)"
+        + (f"; {unknown} more with no finished run of their env and method yet" if unknown else "")
+    )
 
 
 def run_pending(pending: list[Run], budget: Budget, workers: int, stop_after_min: float | None) -> tuple[int, int]:
@@ -641,6 +660,7 @@ def main() -> None:
     if args.list:
         for r in pending:
             print(f"  pending: {r.env_id} {r.setting} {r.method} seed {r.seed}")
+        print(pending_estimate(pending, saved_results(planned, budget)))
         return
     train = not args.tables
     if train:
