@@ -1,7 +1,8 @@
-"""The paper matrix's claim verdicts, against hand-worked numbers."""
+"""The paper matrix's claim verdicts against hand-worked numbers, and the delay-shift scores' cache."""
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import pytest
@@ -44,3 +45,34 @@ def test_claims_section_compares_with_the_best_rival_and_checks_the_belief_ratio
     # 0.4 ≤ 0.5 × 0.9; growth 0.9 / 0.2 = 4.5 for the MLP, 0.4 / 0.3 = 1.3 for DFBT
     assert "the recursive MLP's: **holds** (0.400 against 0.900, 0.44×)" in text
     assert "L1@32 / L1@1 is 4.5 for the MLP and 1.3 for DFBT" in text
+
+
+def test_delay_shift_scores_are_saved_and_reused_until_the_agent_changes(tmp_path, monkeypatch):
+    from sb3_dfbt.evaluation.methods import method_env, method_model
+    from sb3_dfbt.report import slug
+
+    delay_shift = load_benchmark("delay_shift")
+    budget = paper_matrix.Budget(steps=100, results=tmp_path / "results", agents=tmp_path / "agents")
+    run = paper_matrix.Run("Pendulum-v1", "A-SAC", (1, 32), "independent", 0)
+    agent = method_model("A-SAC", method_env("Pendulum-v1", "A-SAC", (1, 32), arrival="independent"), seed=0)
+    (budget.agents / "pendulum-v1").mkdir(parents=True)
+    agent.save(budget.agents / "pendulum-v1" / "agent.zip")
+    result = {"agent": "agent.zip", "finished_at": 1.0}
+
+    def score():
+        return delay_shift.shift_returns(run, result, 8, "ordered", "8", budget, episodes=2)
+
+    first = score()
+    cache = budget.results / slug("Pendulum-v1") / "delay_shift" / f"{run.name(budget)}@8_2ep.json"
+    assert len(first) == 2 and json.loads(cache.read_text())["returns"] == first
+
+    def no_evaluation(*args, **kwargs):
+        raise AssertionError("scored again")
+
+    monkeypatch.setattr(delay_shift, "evaluate_returns", no_evaluation)
+    assert score() == first  # read back, not scored again
+    result["finished_at"] = 2.0  # the agent was retrained: its old score no longer holds
+    with pytest.raises(AssertionError, match="scored again"):
+        score()
+    # An agent that reads its 32-row window cannot be scored at U(1,64): no score, nothing saved.
+    assert delay_shift.shift_returns(run, result, (1, 64), "independent", "U(1,64) independent", budget, 2) is None
