@@ -307,14 +307,23 @@ def save_figure(fig: Figure, path: str | os.PathLike[str], dpi: int = 120) -> Pa
     return save_figure_atomic(fig, path, dpi=dpi)
 
 
+REFERENCE_COLOR = "0.45"  # the reference is grey, so no method's colour stands for it
+
+
 def plot_learning_curves(
-    ax: Axes, series: Mapping[str, Sequence[Curve]], *, reference: str | None = None, counts: bool = False
+    ax: Axes,
+    series: Mapping[str, Sequence[Curve]],
+    *,
+    reference: str | None = None,
+    counts: bool = False,
+    colors: Mapping[str, str] | None = None,
 ) -> None:
     """Draw learning curves on ``ax``: one line per series, the mean of its runs, in a band from their min to max.
 
     ``series[name]`` is that series' runs, one curve each: (step, return) points, the same
     steps in every run. A series with no runs is left out. ``reference`` is the series drawn
-    dashed (delay-free SAC); ``counts`` adds each series' number of runs to its label.
+    dashed and grey (delay-free SAC); ``counts`` adds each series' number of runs to its label.
+    ``colors`` fixes a series' colour (else matplotlib's next one), so that it is the same in every panel.
     """
     for name, curves in series.items():
         if not curves:
@@ -325,7 +334,9 @@ def plot_learning_curves(
             raise ValueError(f"the runs of {name!r} were evaluated at different steps ({shown}): no mean of them")
         values = np.array([[float(point[1]) for point in curve] for curve in curves])
         label = f"{name} ({len(curves)})" if counts else name
-        (line,) = ax.plot(steps[0], values.mean(0), label=label, linestyle="--" if name == reference else "-")
+        color = REFERENCE_COLOR if name == reference else (colors or {}).get(name)
+        style = "--" if name == reference else "-"
+        (line,) = ax.plot(steps[0], values.mean(0), label=label, linestyle=style, color=color)
         ax.fill_between(steps[0], values.min(0), values.max(0), color=line.get_color(), alpha=0.15)
 
 
@@ -339,21 +350,25 @@ def learning_curve_figure(
     panel_size: tuple[float, float] = (5.0, 3.8),
 ) -> Figure:
     """Learning curves side by side: one panel per key of ``panels`` (its title), drawn by
-    :func:`plot_learning_curves` from ``panels[title]``; the legend is on the first panel."""
+    :func:`plot_learning_curves` from ``panels[title]``, each series in the same colour in every panel.
+    The legend is on the first panel, or on every panel with ``counts`` (each panel has its own counts)."""
     if not panels:
         raise ValueError("learning_curve_figure: no panels to draw")
+    names = [n for n in dict.fromkeys(n for series in panels.values() for n in series) if n != reference]
+    colors = {name: f"C{i % 10}" for i, name in enumerate(names)}
     fig = new_figure((panel_size[0] * len(panels), panel_size[1]))
     axes = fig.subplots(1, len(panels), squeeze=False)[0]
     for ax, (title, series) in zip(axes, panels.items(), strict=True):
         try:
-            plot_learning_curves(ax, series, reference=reference, counts=counts)
+            plot_learning_curves(ax, series, reference=reference, counts=counts, colors=colors)
         except ValueError as err:
             raise ValueError(f"learning_curve_figure, panel {title!r}: {err}") from None
         ax.set_title(title)
         ax.set_xlabel(xlabel)
         ax.set_ylabel(ylabel)
         ax.grid(alpha=0.3)
-    if axes[0].get_legend_handles_labels()[0]:
-        axes[0].legend(fontsize=7)
+    for ax in axes if counts else axes[:1]:
+        if ax.get_legend_handles_labels()[0]:
+            ax.legend(fontsize=7)
     fig.tight_layout()
     return fig

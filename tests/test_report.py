@@ -230,10 +230,21 @@ def test_learning_curves_mean_band_reference_and_counts(tmp_path):
     assert set(lines) == {"DFBT-SAC (2)", "SAC (no delay) (1)"}
     assert list(lines["DFBT-SAC (2)"].get_ydata()) == [2.0, 4.0]  # the mean over runs
     assert lines["DFBT-SAC (2)"].get_linestyle() == "-" and lines["SAC (no delay) (1)"].get_linestyle() == "--"
-    assert first.get_legend() is not None and second.get_legend() is None
+    assert first.get_legend() is not None and second.get_legend() is not None  # each panel has its own counts
+    # The reference is grey in every panel, and no method takes its colour.
+    assert lines["SAC (no delay) (1)"].get_color() == second.get_lines()[0].get_color() == "0.45"
+    assert lines["DFBT-SAC (2)"].get_color() == "C0"
     band = first.collections[0].get_paths()[0].vertices[:, 1]
     assert band.min() == 1.0 and band.max() == 5.0  # from the runs' minimum to their maximum
     assert save_figure(fig, tmp_path / "curves.png").read_bytes()[:8] == PNG
+
+
+def test_a_series_keeps_its_colour_in_panels_that_lack_another():
+    run = [[[0, 1.0], [10, 2.0]]]
+    fig = learning_curve_figure({"p": {"A": run, "B": run}, "q": {"B": run}})
+    colour = {ax.get_title(): {line.get_label(): line.get_color() for line in ax.get_lines()} for ax in fig.axes}
+    assert colour == {"p": {"A": "C0", "B": "C1"}, "q": {"B": "C1"}}
+    assert fig.axes[0].get_legend() is not None and fig.axes[1].get_legend() is None  # no counts: one legend
 
 
 def test_learning_curves_refuse_what_they_cannot_draw():
