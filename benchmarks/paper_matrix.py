@@ -505,8 +505,13 @@ def claims_section(norms: dict[tuple[str, str], list[float]], checks: dict[Path,
         lines.append(
             f"- belief at horizon {H} (`{path.name}`): DFBT's L1 is at most 0.5× the recursive MLP's: "
             f"**{'holds' if ours <= 0.5 * theirs else 'does not hold'}** ({ours:.3f} against {theirs:.3f}, "
-            f"{ours / theirs:.2f}×). The recursive error compounds: L1@{H} / L1@1 is {growth['MLP']:.1f} for the "
-            f"MLP and {growth['DFBT']:.1f} for DFBT (the GRU and AR beliefs are compared in `belief_accuracy`)."
+            f"{ours / theirs:.2f}×)."
+        )
+        compounds = growth["MLP"] > growth["DFBT"]
+        lines.append(
+            f"- belief at horizon {H}: the recursive error compounds, growing faster with the horizon than DFBT's: "
+            f"**{'holds' if compounds else 'does not hold'}** (L1@{H} / L1@1 is {growth['MLP']:.1f} for the MLP, "
+            f"{growth['DFBT']:.1f} for DFBT; the GRU and AR beliefs are compared in `belief_accuracy`)."
         )
     return lines + [""]
 

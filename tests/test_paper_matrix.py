@@ -44,7 +44,9 @@ def test_claims_section_compares_with_the_best_rival_and_checks_the_belief_ratio
     assert "(SAC on the DFBT belief against SAC on the MLP belief): **not measured yet**" in text
     # 0.4 ≤ 0.5 × 0.9; growth 0.9 / 0.2 = 4.5 for the MLP, 0.4 / 0.3 = 1.3 for DFBT
     assert "the recursive MLP's: **holds** (0.400 against 0.900, 0.44×)" in text
-    assert "L1@32 / L1@1 is 4.5 for the MLP and 1.3 for DFBT" in text
+    assert (
+        "growing faster with the horizon than DFBT's: **holds** (L1@32 / L1@1 is 4.5 for the MLP, 1.3 for DFBT" in text
+    )
 
 
 def test_delay_shift_scores_are_saved_and_reused_until_the_agent_changes(tmp_path, monkeypatch):
