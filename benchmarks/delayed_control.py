@@ -209,10 +209,11 @@ def pretrain(
     return str(out)
 
 
-def check_belief(path: str, horizon: int) -> dict:
+def check_belief(path: str, horizon: int, data_root: Path | None = None) -> dict:
     """Score a checkpoint against the no-change guess at horizons 1..horizon on its held-out episodes.
 
-    Stops the script if it loses at any of them.
+    The dataset is read from the root recorded in the checkpoint, or from ``data_root`` where that root
+    is not on this machine (a checkpoint carried to another one). Stops the script if it loses at any horizon.
     """
     from sb3_dfbt.belief import load_belief
     from sb3_dfbt.belief.evaluate import check_beats_no_change, held_out_split
@@ -222,7 +223,10 @@ def check_belief(path: str, horizon: int) -> dict:
     meta = model.checkpoint_metadata
     if not meta.get("dataset"):
         raise SystemExit(f"{path}: no dataset recorded in the checkpoint, so it cannot be checked on held-out episodes")
-    episodes, _ = load_episodes(meta["dataset"], root=meta.get("dataset_root"))
+    root = meta.get("dataset_root")
+    if data_root is not None and (root is None or not Path(root).is_dir()):
+        root = str(data_root)
+    episodes, _ = load_episodes(meta["dataset"], root=root)
     _, held, split = held_out_split(meta, episodes)
     if not held:
         raise SystemExit(f"{path}: its dataset split has no held-out episodes to check it on")
@@ -385,7 +389,7 @@ def prepare_beliefs(args: argparse.Namespace, horizon: int, runs: Path) -> tuple
         )
         for k in kinds
     }
-    checks = {k: check_belief(beliefs[k], horizon) for k in kinds}
+    checks = {k: check_belief(beliefs[k], horizon, args.data_root) for k in kinds}
     for c in checks.values():
         if c["info"]:  # keep the check's numbers next to the checkpoint, with how it was made
             save_check(c)

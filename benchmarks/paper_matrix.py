@@ -39,7 +39,11 @@ On a loaned machine (many cores, minutes of time), bring the belief checkpoints 
 dataset they were checked on (``results/paper_matrix/<env>/*.pt`` and
 ``data/minari/sb3-dfbt/<task>-mixed-v0``: git ignores both), then run
 ``--workers <cores> --stop-after <minutes>``: finished runs come back as JSONs, and the runs
-it stopped leave their last segment under ``runs/paper_matrix/`` to bring back too.
+it stopped leave their last segment under ``runs/paper_matrix/``. ``benchmarks/loan.sh`` does
+all of it for a machine with Python and PyTorch but no network: ``prepare`` packs the wheels it
+lacks, the checkpoints and the dataset (about 55 MB), ``run 8`` runs the Δ128 rows there (no
+local job runs them) for 8 minutes and packs the finished runs, ``collect`` adds them here.
+A checkpoint whose recorded dataset root is not on the machine is checked on ``--data-root``.
 
 With ``--storage URL --study NAME`` the matrix is an Optuna study with a ``GridSampler`` over
 its runs (one trial per run, its result JSON in the trial's user attributes), and this process
@@ -210,10 +214,11 @@ def pretrain_beliefs(runs: list[Run], budget: Budget, data_root: Path, threads: 
             )
 
 
-def check_beliefs(runs: list[Run], budget: Budget) -> dict[Path, dict]:
-    """Check every existing belief ``runs`` need against the no-change guess (stops if one loses); for the tables."""
+def check_beliefs(runs: list[Run], budget: Budget, data_root: Path | None = None) -> dict[Path, dict]:
+    """Check every existing belief ``runs`` need against the no-change guess (stops if one loses); for the tables.
+    ``data_root`` holds the datasets where a checkpoint's recorded root is not on this machine."""
     return {
-        path: {**check_belief(str(path), belief_horizon(path)), "kind": kind}
+        path: {**check_belief(str(path), belief_horizon(path), data_root), "kind": kind}
         for _, kind, path in needed_beliefs(runs, budget)
         if path.is_file()
     }
@@ -670,7 +675,7 @@ def main() -> None:
     train = not args.tables
     if train:
         pretrain_beliefs(pending, budget, args.data_root, args.pretrain_threads)
-    checks = check_beliefs(planned, budget)  # once each, before any run uses it
+    checks = check_beliefs(planned, budget, args.data_root)  # once each, before any run uses it
     command = script_command(__file__)
     if args.storage:
         if train:
