@@ -78,3 +78,30 @@ def test_delay_shift_scores_are_saved_and_reused_until_the_agent_changes(tmp_pat
         score()
     # An agent that reads its 32-row window cannot be scored at U(1,64): no score, nothing saved.
     assert delay_shift.shift_returns(run, result, (1, 64), "independent", "U(1,64) independent", budget, 2) is None
+
+
+def test_loan_collect_adds_the_runs_the_matrix_lacks_and_keeps_its_own(tmp_path):
+    import shutil
+    import subprocess
+    import tarfile
+
+    from helpers import BENCHMARKS
+
+    repo = tmp_path / "repo"
+    (repo / "benchmarks").mkdir(parents=True)
+    shutil.copy(BENCHMARKS / "loan.sh", repo / "benchmarks" / "loan.sh")
+    ours = repo / "benchmarks/results/paper_matrix/halfcheetah-v5/agents/a_s0.json"
+    ours.parent.mkdir(parents=True)
+    ours.write_text('{"ours": true}')
+    back = tmp_path / "back"
+    (back / "halfcheetah-v5/agents").mkdir(parents=True)
+    for name in ("a_s0", "a_s1"):
+        (back / f"halfcheetah-v5/agents/{name}.json").write_text('{"ours": false}')
+    with tarfile.open(back / "runs.tar.gz", "w:gz") as tar:
+        tar.add(back / "halfcheetah-v5", arcname="./halfcheetah-v5")
+    out = subprocess.run(
+        ["bash", str(repo / "benchmarks/loan.sh"), "collect", str(back)], capture_output=True, text=True, check=True
+    ).stdout
+    assert "kept ours: benchmarks/results/paper_matrix/halfcheetah-v5/agents/a_s0.json" in out and "added 1 runs" in out
+    assert json.loads(ours.read_text()) == {"ours": True}  # a run the matrix has is never overwritten
+    assert json.loads((ours.parent / "a_s1.json").read_text()) == {"ours": False}
