@@ -23,6 +23,21 @@ import argparse
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 
+import torch
+from tqdm.auto import tqdm
+
+from sb3_dfbt.belief import make_belief, train_belief
+from sb3_dfbt.belief.evaluate import evaluate_checkpoints
+from sb3_dfbt.data import (
+    NormStats,
+    WindowDataset,
+    collect_mixed,
+    dataset_name,
+    datasets_root,
+    load_episodes,
+    split_train_val_test,
+    write_minari_dataset,
+)
 from sb3_dfbt.report import header, machine_description, script_command, slug, write_markdown
 
 HERE = Path(__file__).resolve().parent
@@ -46,8 +61,6 @@ RECURSIVE = ("RecursiveMLP (DATS-like)", "RecurrentBelief (D-Dreamer-like)", "Au
 
 
 def ensure_dataset(env_id: str, root: Path, seed: int) -> str:
-    from sb3_dfbt.data import collect_mixed, dataset_name, datasets_root, write_minari_dataset
-
     dataset_id = dataset_name(env_id, "mixed")
     if (datasets_root(root) / dataset_id / "data" / "metadata.json").is_file():
         return dataset_id
@@ -71,11 +84,7 @@ def train_one(
     updates: int | None = None,
 ):
     """One training job (runs in a worker process, one thread): ``minutes`` of training, or exactly ``updates``."""
-    import torch
-
     torch.set_num_threads(1)
-    from sb3_dfbt.belief import make_belief, train_belief
-    from sb3_dfbt.data import NormStats, WindowDataset, load_episodes, split_train_val_test
 
     episodes, _ = load_episodes(dataset_id, root=root)
     train_eps, val_eps, _test = split_train_val_test(episodes, VAL_FRACTION, TEST_FRACTION, seed)
@@ -150,10 +159,6 @@ def main() -> None:
     parser.add_argument("--results", type=Path, default=RESULTS, help="where the tables and plots go")
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args()
-
-    from tqdm.auto import tqdm
-
-    from sb3_dfbt.belief.evaluate import evaluate_checkpoints
 
     datasets = {env_id: ensure_dataset(env_id, args.data_root, args.seed) for env_id in args.tasks}
     jobs = []

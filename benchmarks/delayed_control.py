@@ -47,13 +47,18 @@ from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from pathlib import Path
 
 import numpy as np
+import torch
 from belief_accuracy import ensure_dataset  # a sibling script: Python puts benchmarks/ on sys.path to run one
 from tqdm.auto import tqdm
 
+from sb3_dfbt.belief import load_belief
+from sb3_dfbt.belief.evaluate import check_beats_no_change, held_out_split
+from sb3_dfbt.cli import main as cli
 from sb3_dfbt.cli import parse_delay_arg
+from sb3_dfbt.data import WindowDataset, load_episodes
 from sb3_dfbt.evaluation import normalized_return, random_returns, save_references
 from sb3_dfbt.evaluation.methods import METHODS as ALL_METHODS
-from sb3_dfbt.evaluation.methods import NEEDS_BELIEF
+from sb3_dfbt.evaluation.methods import NEEDS_BELIEF, train_and_evaluate
 from sb3_dfbt.files import write_text_atomic
 from sb3_dfbt.report import (
     header,
@@ -127,10 +132,6 @@ def run_one(
     cache: Path,
 ):
     """Train one agent with a learning curve; save and return its final evaluation (runs in a worker)."""
-    import torch
-
-    from sb3_dfbt.evaluation.methods import train_and_evaluate
-
     torch.set_num_threads(1)
     started = time.time()
     result = train_and_evaluate(
@@ -153,8 +154,6 @@ def pretrain(
     dataset_id: str, root: Path, kind: str, horizon: int, updates: int, threads: int, out: Path, seed: int
 ) -> str:
     """A belief checkpoint pretrained for ``updates`` updates (reused when present), with a JSON of how it was made."""
-    from sb3_dfbt.cli import main as cli
-
     info = out.with_suffix(".json")
     if not out.is_file():
         model = BELIEF_MODELS[kind][0]
@@ -215,9 +214,6 @@ def check_belief(path: str, horizon: int, data_root: Path | None = None) -> dict
     The dataset is read from the root recorded in the checkpoint, or from ``data_root`` where that root
     is not on this machine (a checkpoint carried to another one). Stops the script if it loses at any horizon.
     """
-    from sb3_dfbt.belief import load_belief
-    from sb3_dfbt.belief.evaluate import check_beats_no_change, held_out_split
-    from sb3_dfbt.data import WindowDataset, load_episodes
 
     model = load_belief(path)
     meta = model.checkpoint_metadata

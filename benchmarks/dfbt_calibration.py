@@ -15,8 +15,13 @@ import argparse
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
+import torch
 from belief_accuracy import HORIZON, ensure_dataset  # a sibling script: Python puts benchmarks/ on sys.path to run one
+from tqdm.auto import tqdm
 
+from sb3_dfbt.belief import make_belief, train_belief
+from sb3_dfbt.belief.evaluate import dim_groups, horizon_errors
+from sb3_dfbt.data import NormStats, WindowDataset, load_episodes, split_episodes
 from sb3_dfbt.report import (
     header,
     machine_description,
@@ -83,12 +88,8 @@ def run_variant(
     seed: int,
     n_windows: int,
 ):
-    import torch
 
     torch.set_num_threads(1)
-    from sb3_dfbt.belief import make_belief, train_belief
-    from sb3_dfbt.belief.evaluate import dim_groups, horizon_errors
-    from sb3_dfbt.data import NormStats, WindowDataset, load_episodes, split_episodes
 
     episodes, meta = load_episodes(dataset_id, root=root)
     train_eps, val_eps = split_episodes(episodes, 0.1, seed)
@@ -125,7 +126,6 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--results", type=Path, default=HERE / "results", help="where the table and plot go")
     args = parser.parse_args()
-    from tqdm.auto import tqdm
 
     dataset_id = ensure_dataset(args.env, args.data_root, args.seed)
     with ProcessPoolExecutor(max_workers=args.jobs) as pool:

@@ -20,6 +20,14 @@ import time
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
+import gymnasium as gym
+import torch
+from stable_baselines3 import SAC
+from stable_baselines3.common.callbacks import BaseCallback
+from tqdm.auto import tqdm
+
+from sb3_dfbt import DFBTSAC, BeliefObservation, DelayedObservation
+from sb3_dfbt.belief import DFBT
 from sb3_dfbt.report import (
     header,
     machine_description,
@@ -38,14 +46,6 @@ def time_one(
     env_id: str, method: str, delay: tuple[int, int], arrival: str, steps: int, learning_starts: int, seed: int
 ) -> dict:
     """Train one agent for ``steps`` env steps; return its seconds per step after ``learning_starts``."""
-    import gymnasium as gym
-    import torch
-    from stable_baselines3 import SAC
-    from stable_baselines3.common.callbacks import BaseCallback
-
-    from sb3_dfbt import DFBTSAC, BeliefObservation, DelayedObservation
-    from sb3_dfbt.belief import DFBT
-
     torch.set_num_threads(1)
     torch.manual_seed(seed)
     base = gym.make(env_id)
@@ -92,7 +92,6 @@ def main() -> None:
     parser.add_argument("--rounds", type=int, default=2)
     parser.add_argument("--results", type=Path, default=RESULTS)
     args = parser.parse_args()
-    from tqdm.auto import tqdm
 
     delay = (1, args.high)
     pairs = [(arrival, mode) for arrival in ("ordered", "independent") for mode in ("forecast", "acted")]

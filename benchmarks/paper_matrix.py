@@ -72,8 +72,11 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+import torch
+from tqdm.auto import tqdm
 
-from sb3_dfbt.evaluation.methods import NEEDS_BELIEF
+from sb3_dfbt.evaluation import normalized_return, random_returns
+from sb3_dfbt.evaluation.methods import NEEDS_BELIEF, train_and_evaluate
 from sb3_dfbt.files import write_text_atomic
 from sb3_dfbt.report import (
     header,
@@ -226,10 +229,6 @@ def check_beliefs(runs: list[Run], budget: Budget, data_root: Path | None = None
 
 def train_one(run: Run, budget: Budget, beliefs: dict[str, str]) -> str:
     """One run in a worker process: train, score, save the agent and then the result JSON (last, atomically)."""
-    import torch
-
-    from sb3_dfbt.evaluation.methods import train_and_evaluate
-
     torch.set_num_threads(1)
     started = time.time()
     agent = budget.agents / slug(run.env_id) / f"{run.name(budget)}.zip"
@@ -288,7 +287,6 @@ def pending_estimate(pending: list[Run], done: dict[Run, dict]) -> str:
 
 def run_pending(pending: list[Run], budget: Budget, workers: int, stop_after_min: float | None) -> tuple[int, int]:
     """Run ``pending`` on ``workers`` processes; returns (finished, not finished: stopped or failed)."""
-    from tqdm.auto import tqdm
 
     deadline = None if stop_after_min is None else time.monotonic() + 60.0 * stop_after_min
     ctx = mp.get_context("spawn")  # fresh interpreters: torch threads do not survive a fork
@@ -334,7 +332,7 @@ def rdb_storage(url: str, heartbeat: float, attempts: int = 5):
     """Optuna's RDB storage. Workers started together on an empty database race to create its
     tables, and the losers fail on PostgreSQL's catalog (a duplicate type); the tables exist by
     then, so they simply connect again."""
-    import optuna
+    import optuna  # Lazy on purpose: only --storage needs Optuna (and its RDB drivers)
     import sqlalchemy.exc
 
     for attempt in range(attempts):
@@ -354,7 +352,7 @@ def rdb_storage(url: str, heartbeat: float, attempts: int = 5):
 
 def open_study(url: str, name: str, cells: list[str], heartbeat: float):
     """The study, created by whichever worker comes first; a heartbeat on each trial marks dead workers."""
-    import optuna
+    import optuna  # Lazy on purpose: only --storage needs Optuna
 
     if url.endswith(".log"):  # a journal file: workers on one machine or a shared disk
         storage = optuna.storages.JournalStorage(optuna.storages.journal.JournalFileBackend(url))
@@ -370,8 +368,7 @@ def study_worker(
     runs: list[Run], budget: Budget, url: str, name: str, heartbeat: float, stop_after_min: float | None
 ) -> int:
     """Work on the study's cells until none is left; returns how many runs this worker did."""
-    import optuna
-    import torch
+    import optuna  # Lazy on purpose: only --storage needs Optuna (and its RDB drivers)
 
     torch.set_num_threads(1)
     cells = {r.name(budget): r for r in runs}
@@ -411,7 +408,7 @@ def study_worker(
 
 
 def study_results(planned: list[Run], budget: Budget, url: str, name: str, heartbeat: float) -> dict[Run, dict]:
-    import optuna
+    import optuna  # Lazy on purpose: only --storage needs Optuna
 
     cells = {r.name(budget): r for r in planned}
     study = open_study(url, name, sorted(cells), heartbeat)
@@ -528,7 +525,6 @@ def saved_results(planned: list[Run], budget: Budget) -> dict[Run, dict]:
 def build_tables(
     planned: list[Run], budget: Budget, results: dict[Run, dict], checks: dict[Path, dict], command: str
 ) -> None:
-    from sb3_dfbt.evaluation import normalized_return, random_returns
 
     for env_id in dict.fromkeys(r.env_id for r in planned):
         mine = [r for r in planned if r.env_id == env_id]
