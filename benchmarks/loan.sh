@@ -2,7 +2,7 @@
 # Add runs to the paper matrix on a loaned many-core machine that has Python and PyTorch but
 # nothing else, and no network (such as the device machines this project is sometimes lent).
 #
-#   benchmarks/loan.sh prepare             # here: pack .loan/ (wheels, beliefs, dataset; git ignores it)
+#   benchmarks/loan.sh prepare             # here: pack .loan/ (wheels, beliefs, dataset; .gitignore has it)
 #   benchmarks/loan.sh run 8 [SELECTION]   # there: pending runs, one per core, stopped cleanly at 8 minutes;
 #                                          # the finished runs' JSONs are packed into $OUT/runs.tar.gz
 #   benchmarks/loan.sh collect DIR         # here: add the runs in DIR/runs.tar.gz that the matrix lacks
@@ -29,7 +29,6 @@ prepare() {
         --platform manylinux2014_x86_64 -d .loan/wheels "${specs[@]}"
     cp benchmarks/results/paper_matrix/"$ENV_SLUG"/*.pt .loan/beliefs/
     tar czf .loan/minari.tar.gz -C benchmarks/data/minari "$DATASET" "$(dirname "$DATASET")/namespace_metadata.json"
-    grep -qx '/.loan/' .git/info/exclude 2>/dev/null || echo '/.loan/' >>.git/info/exclude
     du -sh .loan
     echo "carry .loan; run: benchmarks/loan.sh run 8"
 }
