@@ -268,6 +268,10 @@ def parse_delay_arg(text: str):
     return value
 
 
+#: The algorithms that act on the Dict DelayedObservation itself (and load with it).
+DICT_ENV_ALGOS = ("bpql", "adrl")
+
+
 def build_eval_env(
     env_id: str,
     algo: str,
@@ -284,8 +288,8 @@ def build_eval_env(
         if not belief:
             raise SystemExit("--belief CHECKPOINT is needed: DFBT-SAC acts on a belief's forecasts")
         method = "DFBT-SAC" if algo == "dfbt_sac" else "SAC on recursive belief"  # either takes any belief checkpoint
-    elif algo in ("bpql", "adrl"):
-        method = algo.upper()  # both act on the Dict DelayedObservation
+    elif algo in DICT_ENV_ALGOS:
+        method = algo.upper()
     elif not flatten:
         raise SystemExit("plain SAC in a delayed env needs --flatten (A-SAC) or --belief (SAC on a belief)")
     else:
@@ -326,7 +330,7 @@ def _evaluate(args: argparse.Namespace) -> int:
         belief = agent.belief if agent.belief is not None else agent.belief_checkpoint
     env = build_eval_env(args.env, args.algo, args.delay, arrival=args.arrival, belief=belief, flatten=args.flatten)
     # An explicit --belief is what the user asked for: loading with the env would put the agent's own belief into it.
-    with_env = args.algo in ("bpql", "adrl") or (args.algo == "dfbt_sac" and args.belief is None)
+    with_env = args.algo in DICT_ENV_ALGOS or (args.algo == "dfbt_sac" and args.belief is None)
     model = _load_agent(args.algo, args.model, env=env if with_env else None)
     returns = evaluate_returns(model, env, args.episodes, args.seed)
     line = (

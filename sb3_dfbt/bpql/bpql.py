@@ -29,19 +29,10 @@ from stable_baselines3.common.vec_env import VecEnv
 
 from sb3_dfbt.bpql.policies import BPQLPolicy
 from sb3_dfbt.common.delay_free import DelayFreeCriticSAC, check_delayed_env
-from sb3_dfbt.wrappers.delay import DelayedObservation, flat_observation_space, flatten_delayed_observation
+from sb3_dfbt.wrappers.delay import find_delayed_observation, flat_observation_space, flatten_delayed_observation
 
 SelfBPQL = TypeVar("SelfBPQL", bound="BPQL")
 _Env = TypeVar("_Env")
-
-
-def _delayed_observation(env: gym.Env) -> DelayedObservation | None:
-    """The :class:`DelayedObservation` in ``env``'s wrapper chain, if any."""
-    while not isinstance(env, DelayedObservation):
-        if not isinstance(env, gym.Wrapper):
-            return None
-        env = env.env
-    return env
 
 
 class FlattenDelayedObservation(gym.ObservationWrapper):
@@ -49,7 +40,7 @@ class FlattenDelayedObservation(gym.ObservationWrapper):
 
     def __init__(self, env: gym.Env):
         super().__init__(env)
-        delayed = _delayed_observation(env)
+        delayed = find_delayed_observation(env)
         # gym.make adds wrappers above it (order enforcing, env checker); they must leave its Dict as it is.
         if delayed is None or delayed.flatten or env.observation_space != delayed.dict_observation_space:
             raise TypeError(

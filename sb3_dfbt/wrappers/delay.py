@@ -13,7 +13,14 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-__all__ = ["Arrival", "DelaySpec", "DelayedObservation", "flatten_delayed_observation", "parse_delay"]
+__all__ = [
+    "Arrival",
+    "DelaySpec",
+    "DelayedObservation",
+    "find_delayed_observation",
+    "flatten_delayed_observation",
+    "parse_delay",
+]
 
 #: How delayed states reach the agent (see :class:`DelayedObservation`'s ``arrival``).
 Arrival = Literal["ordered", "independent"]
@@ -337,3 +344,13 @@ class DelayedObservation(gym.Wrapper[DelayedObs, np.ndarray, np.ndarray, np.ndar
             "delay": np.array([d], dtype=np.float32),
         }
         return flatten_delayed_observation(obs) if self.flatten else obs
+
+
+def find_delayed_observation(env: gym.Env) -> DelayedObservation | None:
+    """The :class:`DelayedObservation` in ``env``'s wrapper chain (``env`` itself included), if any."""
+    inner = env
+    while isinstance(inner, gym.Wrapper):
+        if isinstance(inner, DelayedObservation):
+            return inner
+        inner = inner.env
+    return None
