@@ -105,3 +105,17 @@ def test_loan_collect_adds_the_runs_the_matrix_lacks_and_keeps_its_own(tmp_path)
     assert "kept ours: benchmarks/results/paper_matrix/halfcheetah-v5/agents/a_s0.json" in out and "added 1 runs" in out
     assert json.loads(ours.read_text()) == {"ours": True}  # a run the matrix has is never overwritten
     assert json.loads((ours.parent / "a_s1.json").read_text()) == {"ours": False}
+
+
+def test_pending_estimate_uses_the_median_of_finished_runs_of_the_same_env_and_method():
+    run = lambda method, seed: paper_matrix.Run("Pendulum-v1", method, 32, "ordered", seed)  # noqa: E731
+    done = {
+        run("BPQL", 0): {"resumed_from": None, "started_at": 0.0, "finished_at": 3600.0},
+        run("BPQL", 1): {"resumed_from": None, "started_at": 0.0, "finished_at": 7200.0},
+        run("BPQL", 2): {"resumed_from": 20000, "started_at": 0.0, "finished_at": 60.0},  # resumed: its wall is short
+    }
+    text = paper_matrix.pending_estimate([run("BPQL", 3), run("A-SAC", 0)], done)
+    assert text.startswith("about 1.5 CPU-hours for 1 pending runs")  # median of 1 h and 2 h (the resumed run skipped)
+    assert text.endswith("; 1 more with no finished run of their env and method yet")
+    assert paper_matrix.pending_estimate([run("A-SAC", 0)], done).startswith("no estimate: none of the 1 pending")
+    assert paper_matrix.pending_estimate([], done) == "nothing pending"
