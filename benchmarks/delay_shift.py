@@ -7,10 +7,14 @@ Users ask what happens when the delay at deployment is not the one trained for (
 al. 2025 report it for random out-of-sequence delays). This costs evaluations only: every final
 agent of the matrix (``paper_matrix.py``, saved under ``runs/paper_matrix/``) is scored
 
-- trained at U(1,32) independent: at Δ8, Δ32 and U(1,64) independent;
-- trained at Δ32: at U(1,32) independent;
+- trained at U(1,32) independent: at Δ0, Δ8, Δ32 and U(1,64) independent;
+- trained at Δ32: at Δ0 and U(1,32) independent;
 
-beside its score where it was trained. The delay window keeps the length the agent trained
+beside its score where it was trained. Δ0 (the env with no delay) is a diagnostic for the agents
+on a belief: their actor then sees the true current state, which is what a perfect belief would
+forecast, so the score is the controller's quality with no forecast error, and the gap to the
+score under delay is what the forecast error costs it. Agents that read the window itself have
+no such input (n/a). The delay window keeps the length the agent trained
 with (32 rows), so every agent reads the shape it learnt on. U(1,64) needs a 64-row window:
 agents that read the window itself (A-SAC, BPQL, ADRL) cannot take it, so their cells say
 n/a; agents on a belief read the belief's forecast, and are given the matrix's h128 checkpoint
@@ -28,6 +32,7 @@ import argparse
 import json
 from pathlib import Path
 
+import gymnasium as gym
 import numpy as np
 import torch
 from paper_matrix import (  # a sibling script: Python puts benchmarks/ on sys.path to run one
@@ -50,8 +55,8 @@ from sb3_dfbt.report import header, machine_description, markdown_table, script_
 
 #: (trained at, [(scored at, arrival)]): delays as paper_matrix writes them.
 SHIFTS = {
-    "U(1,32) independent": [(8, "ordered"), (32, "ordered"), ((1, 64), "independent")],
-    "32": [((1, 32), "independent")],
+    "U(1,32) independent": [(0, "ordered"), (8, "ordered"), (32, "ordered"), ((1, 64), "independent")],
+    "32": [(0, "ordered"), ((1, 32), "independent")],
 }
 WINDOW = 32  # the trained window length of every agent above
 READS_THE_WINDOW = ("A-SAC", "BPQL", "ADRL")
@@ -59,9 +64,15 @@ READS_THE_WINDOW = ("A-SAC", "BPQL", "ADRL")
 
 def fits(method: str, delay) -> bool:
     """Whether an agent of ``method`` can be scored at ``delay``: one that reads the 32-row window itself cannot
-    see a longer delay."""
+    see a longer delay, nor the true state at Δ0."""
     high = delay if isinstance(delay, int) else delay[1]
-    return high <= WINDOW or method not in READS_THE_WINDOW
+    return method not in READS_THE_WINDOW or 0 < high <= WINDOW
+
+
+def shift_label(delay, arrival: str) -> str:
+    if delay == 0:
+        return "0 (true state)"
+    return f"{delay}" if isinstance(delay, int) else f"U({delay[0]},{delay[1]}) {arrival}"
 
 
 def shift_env(run, delay, arrival: str, budget: Budget):
@@ -69,6 +80,8 @@ def shift_env(run, delay, arrival: str, budget: Budget):
     high = delay if isinstance(delay, int) else delay[1]
     if not fits(run.method, delay):
         return None
+    if high == 0:  # the true current state, in the observation space of the belief's forecasts
+        return gym.make(run.env_id)
     beliefs = {}
     if run.method in NEEDS_BELIEF:
         kind = NEEDS_BELIEF[run.method]
@@ -127,7 +140,7 @@ def main() -> None:
     for trained, method, delay, arrival in tqdm(cells, desc="delay-shift cells"):
         mine = [r for r in runs if r.method == method and r.setting == trained and r in results]
         home = [normalized_return(float(np.mean(results[r]["returns"])), r_random, r_sac) for r in mine]
-        label = f"{delay}" if isinstance(delay, int) else f"U({delay[0]},{delay[1]}) {arrival}"
+        label = shift_label(delay, arrival)
         scores = []
         for r in mine:
             ret = shift_returns(r, results[r], delay, arrival, label, budget, args.episodes)
@@ -154,7 +167,9 @@ def main() -> None:
         f"the final agents of `paper_matrix.py` ({args.steps} steps), each scored on {args.episodes} deterministic "
         f"episodes (seeds 10000+) at another delay; normalised by the matrix's R_sac = {r_sac:.1f} and "
         f"R_random = {r_random:.1f}",
-        "windows keep the trained length (32); n/a: the agent reads the window itself, and 64 steps do not fit in it; "
+        "windows keep the trained length (32); n/a: the agent reads the window itself, and 64 steps do not fit in it "
+        "(U(1,64)) or there is no window (0: the env with no delay, where an agent on a belief sees the true state, "
+        "and its score is the controller's quality without forecast error); "
         "– with runs 0 where the agent exists: the belief of that horizon (h128) is not pretrained yet",
         command=script_command(__file__),
         machine=machine_description(versions=["torch"]),

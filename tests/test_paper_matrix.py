@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import numpy as np
 import pytest
 from helpers import load_benchmark
 
@@ -78,6 +79,19 @@ def test_delay_shift_scores_are_saved_and_reused_until_the_agent_changes(tmp_pat
         score()
     # An agent that reads its 32-row window cannot be scored at U(1,64): no score, nothing saved.
     assert delay_shift.shift_returns(run, result, (1, 64), "independent", "U(1,64) independent", budget, 2) is None
+    # Nor at Δ0, where there is no window to read.
+    assert delay_shift.shift_returns(run, result, 0, "ordered", "0 (true state)", budget, 2) is None
+
+
+def test_delay_shift_at_delay_zero_gives_a_belief_agent_the_true_state(tmp_path):
+    from sb3_dfbt.wrappers.delay import find_delayed_observation
+
+    delay_shift = load_benchmark("delay_shift")
+    budget = paper_matrix.Budget(steps=100, results=tmp_path / "results", agents=tmp_path / "agents")
+    env = delay_shift.shift_env(paper_matrix.Run("Pendulum-v1", "DFBT-SAC(1)", 32, "ordered", 0), 0, "ordered", budget)
+    assert env is not None and env.spec.id == "Pendulum-v1" and find_delayed_observation(env) is None
+    obs, _ = env.reset(seed=0)
+    assert obs.shape == (3,) and np.isclose(np.hypot(obs[0], obs[1]), 1.0)  # (cos θ, sin θ, θ̇) of now
 
 
 def test_loan_collect_adds_the_runs_the_matrix_lacks_and_keeps_its_own(tmp_path):
