@@ -1,7 +1,8 @@
 """Belief accuracy per horizon and latency: DFBT against the recursive baselines.
 
     python benchmarks/belief_accuracy.py                       # Pendulum-v1, HalfCheetah-v5, Hopper-v5
-    python benchmarks/belief_accuracy.py --tasks Pendulum-v1 --minutes 0.5   # quick look
+    python benchmarks/belief_accuracy.py --tasks Pendulum-v1 --pendulum-minutes 0.5   # quick look
+    python benchmarks/belief_accuracy.py --tasks HalfCheetah-v5    # one task; the others' sections stay
 
 For each task: one mixed dataset (random + SAC replay + trained-policy rollouts, collected
 here if missing; on MuJoCo the SAC run is 200k steps, so the mix resembles D4RL random +
@@ -15,18 +16,27 @@ training, with nothing else running). Each task ends with the paper's Fig. 2 cla
 does the recursive beliefs' error compound with the horizon, and is DFBT's L1 at h128 at most
 half the best recursive belief's? Writes ``results/belief_accuracy.md`` and, per task,
 ``results/belief_accuracy/<task>/belief_errors.{md,csv,png}`` (``--results`` puts them elsewhere).
+
+The run survives stops: each finished belief leaves a record beside its checkpoint
+(``runs/belief_accuracy/<task>/<belief>.json``) and is not trained again while its budget is
+unchanged, and one that is stopped part-way goes on from its training state (``<belief>.pt.state``,
+written every 5 minutes). That matters for the equal-updates DFBT, which takes hours on a CPU
+(HalfCheetah: about 4 h for the MLP's ~150k updates at h128). For the equal-time rows to stay fair,
+run nothing else beside them.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import dataclass
 from pathlib import Path
 
 import torch
 from tqdm.auto import tqdm
 
-from sb3_dfbt.belief import make_belief, train_belief
+from sb3_dfbt.belief import make_belief, resume_path_for, train_belief
 from sb3_dfbt.belief.evaluate import evaluate_checkpoints
 from sb3_dfbt.data import (
     NormStats,
@@ -38,12 +48,14 @@ from sb3_dfbt.data import (
     split_train_val_test,
     write_minari_dataset,
 )
-from sb3_dfbt.report import header, machine_description, script_command, slug, write_markdown
+from sb3_dfbt.files import write_text_atomic
+from sb3_dfbt.report import header, machine_description, script_command, slug, utc_date, write_markdown
 
 HERE = Path(__file__).resolve().parent
 
 RESULTS = HERE / "results"
 HORIZON = 128
+TASKS = ("Pendulum-v1", "HalfCheetah-v5", "Hopper-v5")
 BELIEFS: list[tuple[str, str, dict]] = [
     ("DFBT", "dfbt", {}),
     ("DFBT (no rewards)", "dfbt", {"use_rewards": False}),
@@ -71,48 +83,81 @@ def ensure_dataset(env_id: str, root: Path, seed: int) -> str:
     return dataset_id
 
 
-def train_one(
-    env_id: str,
-    dataset_id: str,
-    root: str,
-    label: str,
-    name: str,
-    config: dict,
-    minutes: float | None,
-    seed: int,
-    out: str,
-    updates: int | None = None,
-):
-    """One training job (runs in a worker process, one thread): ``minutes`` of training, or exactly ``updates``."""
+@dataclass(frozen=True)
+class Job:
+    """One belief's training on one task: ``minutes`` of training, or exactly ``updates``."""
+
+    env_id: str
+    dataset_id: str
+    root: str
+    label: str
+    name: str
+    config: dict
+    minutes: float | None
+    seed: int
+    out: str
+    updates: int | None = None
+
+    @property
+    def record(self) -> Path:
+        """The finished training's record, beside its checkpoint."""
+        return Path(self.out).with_suffix(".json")
+
+    def budget(self) -> dict:
+        return dict(
+            label=self.label,
+            dataset=self.dataset_id,
+            belief=self.name,
+            config=self.config,
+            minutes=self.minutes,
+            updates=self.updates,
+            seed=self.seed,
+            horizon=HORIZON,
+        )
+
+
+def finished(job: Job) -> dict | None:
+    """The record of ``job``'s training if it finished with this budget and its checkpoint is there, else None."""
+    if not (job.record.is_file() and Path(job.out).is_file()):
+        return None
+    record = json.loads(job.record.read_text())
+    return record if all(record.get(k) == v for k, v in job.budget().items()) else None
+
+
+def train_one(job: Job) -> dict:
+    """Train ``job``'s belief (in a worker process, one thread) and save its record; a stopped one resumes."""
     torch.set_num_threads(1)
 
-    episodes, _ = load_episodes(dataset_id, root=root)
-    train_eps, val_eps, _test = split_train_val_test(episodes, VAL_FRACTION, TEST_FRACTION, seed)
+    episodes, _ = load_episodes(job.dataset_id, root=job.root)
+    train_eps, val_eps, _test = split_train_val_test(episodes, VAL_FRACTION, TEST_FRACTION, job.seed)
     stats = NormStats.from_episodes(train_eps)
-    torch.manual_seed(seed)
+    torch.manual_seed(job.seed)
     model = make_belief(
-        name, train_eps[0].observations.shape[1], train_eps[0].actions.shape[1], HORIZON, stats, **config
+        job.name, train_eps[0].observations.shape[1], train_eps[0].actions.shape[1], HORIZON, stats, **job.config
     )
     result = train_belief(
         model,
         WindowDataset(train_eps, HORIZON),
         WindowDataset(val_eps, HORIZON),
-        max_updates=updates,
-        time_budget_s=None if minutes is None else 60.0 * minutes,
-        seed=seed,
-        checkpoint_path=out,
+        max_updates=job.updates,
+        time_budget_s=None if job.minutes is None else 60.0 * job.minutes,
+        seed=job.seed,
+        checkpoint_path=job.out,
+        resume_path=resume_path_for(job.out),  # hours at equal updates: a stop loses minutes, not the run
         progress=False,
         metadata=dict(
-            dataset=dataset_id,
-            dataset_root=root,
-            env_id=env_id,
+            dataset=job.dataset_id,
+            dataset_root=job.root,
+            env_id=job.env_id,
             val_fraction=VAL_FRACTION,
             test_fraction=TEST_FRACTION,
-            split_seed=seed,
-            label=label,
+            split_seed=job.seed,
+            label=job.label,
         ),
     )
-    return env_id, label, result.updates, result.train_seconds
+    record = {**job.budget(), "trained_updates": result.updates, "train_seconds": round(result.train_seconds, 1)}
+    write_text_atomic(job.record, json.dumps(record, indent=1) + "\n")
+    return record
 
 
 def claim_lines(rows: list[dict]) -> list[str]:
@@ -149,7 +194,7 @@ def claim_lines(rows: list[dict]) -> list[str]:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--tasks", nargs="+", default=["Pendulum-v1", "HalfCheetah-v5", "Hopper-v5"])
+    parser.add_argument("--tasks", nargs="+", default=list(TASKS), choices=TASKS)
     parser.add_argument("--minutes", type=float, default=15.0, help="training budget per belief on MuJoCo tasks")
     parser.add_argument("--pendulum-minutes", type=float, default=1.5, help="training budget per belief on Pendulum-v1")
     parser.add_argument("--jobs", type=int, default=2, help="beliefs trained at once (one thread each)")
@@ -161,95 +206,92 @@ def main() -> None:
     args = parser.parse_args()
 
     datasets = {env_id: ensure_dataset(env_id, args.data_root, args.seed) for env_id in args.tasks}
-    jobs = []
-    for env_id in args.tasks:
-        minutes = args.pendulum_minutes if env_id.startswith("Pendulum") else args.minutes
-        for label, name, config in BELIEFS:
-            out = args.runs / slug(env_id) / f"{slug(label)}.pt"
-            jobs.append(
-                (env_id, datasets[env_id], str(args.data_root), label, name, config, minutes, args.seed, str(out))
-            )
-    updates = {}
-    with ProcessPoolExecutor(max_workers=args.jobs) as pool:
-        futures = [pool.submit(train_one, *job) for job in jobs]
-        for fut in tqdm(as_completed(futures), total=len(futures), desc="training beliefs"):
-            env_id, label, n, seconds = fut.result()
-            updates[(env_id, label)] = (n, seconds)
-        # DFBT again, for exactly the MLP's number of updates: the comparison at equal updates, not equal time.
-        equal = []
-        for env_id in args.tasks:
-            out = args.runs / slug(env_id) / f"{slug(EQUAL_UPDATES)}.pt"
-            equal.append(
-                (
-                    env_id,
-                    datasets[env_id],
-                    str(args.data_root),
-                    EQUAL_UPDATES,
-                    "dfbt",
-                    {},
-                    None,
-                    args.seed,
-                    str(out),
-                    updates[(env_id, RECURSIVE[0])][0],
-                )
-            )
-        for fut in tqdm(
-            as_completed([pool.submit(train_one, *job) for job in equal]),
-            total=len(equal),
-            desc="DFBT at equal updates",
-        ):
-            env_id, label, n, seconds = fut.result()
-            updates[(env_id, label)] = (n, seconds)
-        jobs += equal
 
-    sections: list[list[str]] = []
-    for env_id in args.tasks:
-        task_jobs = [j for j in jobs if j[0] == env_id]
-        out_dir = args.results / "belief_accuracy" / slug(env_id)
-        rows = evaluate_checkpoints(
-            [j[8] for j in task_jobs],
-            labels=[j[3] for j in task_jobs],
-            horizons=[1, 8, 32, 64, 128],
-            n_windows=args.windows,
-            out_dir=out_dir,
-            latency_delays=[8, 32, 128],
-            quiet=True,
-        )
-        table = (out_dir / "belief_errors.md").read_text().rstrip("\n").split("\n")
-        minutes = task_jobs[0][6]
-        # Training's own count: the table's "updates" column is where the kept (best-validation) checkpoint was.
-        got = ", ".join(f"{label} {n}" for (task, label), (n, _) in updates.items() if task == env_id)
-        sections.append(
-            [
-                f"## {env_id}",
-                "",
-                f"Dataset `{datasets[env_id]}` (mixed: random + SAC replay + policy rollouts); "
-                f"{minutes:g} min of training per belief (and {EQUAL_UPDATES}); updates each trained for: {got} "
-                "(the table's `updates` column is the update of the checkpoint kept, the best on validation).",
-                "",
-                *table,
-                "",
-                f"![{env_id}](belief_accuracy/{slug(env_id)}/belief_errors.png)",
-                "",
-                *claim_lines(rows),
-            ]
+    def job(env_id: str, label: str, name: str, config: dict, minutes: float | None, updates: int | None = None):
+        out = args.runs / slug(env_id) / f"{slug(label)}.pt"
+        return Job(
+            env_id, datasets[env_id], str(args.data_root), label, name, config, minutes, args.seed, str(out), updates
         )
 
+    jobs = [
+        job(env_id, label, name, config, args.pendulum_minutes if env_id.startswith("Pendulum") else args.minutes)
+        for env_id in args.tasks
+        for label, name, config in BELIEFS
+    ]
+    records = train_all(jobs, args.jobs, "training beliefs")
+    # DFBT again, for exactly the MLP's number of updates: the comparison at equal updates, not equal time.
+    equal = [
+        job(env_id, EQUAL_UPDATES, "dfbt", {}, None, records[(env_id, RECURSIVE[0])]["trained_updates"])
+        for env_id in args.tasks
+    ]
+    records.update(train_all(equal, args.jobs, "DFBT at equal updates"))
+    for env_id in args.tasks:
+        write_text_atomic(
+            args.results / "belief_accuracy" / slug(env_id) / "summary.md",
+            "\n".join(task_section(env_id, [j for j in jobs + equal if j.env_id == env_id], records, args)) + "\n",
+        )
     lines = header(
         "Belief accuracy and latency",
-        f"horizon {HORIZON} for every belief; same data, split, seed and wall-clock budget; "
+        f"horizon {HORIZON} for every belief; same data, split, seed and wall-clock budget per task; "
         f"{args.jobs} trained at once, one thread each",
         f"split by whole episodes: {TEST_FRACTION:.0%} test (scored here, never seen by training or checkpoint "
         f"selection), {VAL_FRACTION:.0%} validation (checkpoint selection), the rest training",
         "L1 at horizon h: mean absolute error of the forecast of s_{k+h} over held-out windows that reach that far "
         "in their episode",
+        "each task's section was measured by the run its first line names (`--tasks` reruns one task and keeps the "
+        "others' sections)",
         command=script_command(__file__),
         machine=machine_description(versions=["torch"]),
     )
-    for i, section in enumerate(sections):
-        lines += ([""] if i else []) + section
+    summaries = [args.results / "belief_accuracy" / slug(env_id) / "summary.md" for env_id in TASKS]
+    for path in [p for p in summaries if p.is_file()]:
+        lines += ["", *path.read_text().rstrip("\n").split("\n")]
     path = write_markdown(args.results / "belief_accuracy.md", lines)
     print(path.read_text())
+
+
+def train_all(jobs: list[Job], workers: int, desc: str) -> dict[tuple[str, str], dict]:
+    """Train the jobs not finished yet (``workers`` at once) and return every job's record."""
+    records = {(j.env_id, j.label): finished(j) for j in jobs}
+    pending = [j for j in jobs if records[(j.env_id, j.label)] is None]
+    if pending:
+        with ProcessPoolExecutor(max_workers=workers) as pool:
+            futures = {pool.submit(train_one, j): j for j in pending}
+            for fut in tqdm(as_completed(futures), total=len(futures), desc=desc):
+                records[(futures[fut].env_id, futures[fut].label)] = fut.result()
+    return {key: record for key, record in records.items() if record is not None}
+
+
+def task_section(env_id: str, jobs: list[Job], records: dict, args: argparse.Namespace) -> list[str]:
+    """One task's part of the report: the run that measured it, the errors and latencies, and the claim."""
+    out_dir = args.results / "belief_accuracy" / slug(env_id)
+    rows = evaluate_checkpoints(
+        [j.out for j in jobs],
+        labels=[j.label for j in jobs],
+        horizons=[1, 8, 32, 64, 128],
+        n_windows=args.windows,
+        out_dir=out_dir,
+        latency_delays=[8, 32, 128],
+        quiet=True,
+    )
+    table = (out_dir / "belief_errors.md").read_text().rstrip("\n").split("\n")
+    # Training's own count: the table's "updates" column is where the kept (best-validation) checkpoint was.
+    got = ", ".join(f"{j.label} {records[(env_id, j.label)]['trained_updates']}" for j in jobs)
+    return [
+        f"## {env_id}",
+        "",
+        f"Measured on {utc_date()} by `{script_command(__file__)}`.",
+        "",
+        f"Dataset `{jobs[0].dataset_id}` (mixed: random + SAC replay + policy rollouts); "
+        f"{jobs[0].minutes:g} min of training per belief (and {EQUAL_UPDATES}); updates each trained for: {got} "
+        "(the table's `updates` column is the update of the checkpoint kept, the best on validation).",
+        "",
+        *table,
+        "",
+        f"![{env_id}](belief_accuracy/{slug(env_id)}/belief_errors.png)",
+        "",
+        *claim_lines(rows),
+    ]
 
 
 if __name__ == "__main__":

@@ -15,7 +15,7 @@ import torch
 from stable_baselines3 import SAC
 from stable_baselines3.common.base_class import BaseAlgorithm
 
-from sb3_dfbt.belief import PAPER_CONFIG, belief_class, make_belief, train_belief
+from sb3_dfbt.belief import PAPER_CONFIG, belief_class, make_belief, resume_path_for, train_belief
 from sb3_dfbt.belief.base import MAX_DIM, check_config
 from sb3_dfbt.belief.checkpoint import read_checkpoint
 from sb3_dfbt.belief.evaluate import evaluate_checkpoints
@@ -204,6 +204,7 @@ def _pretrain(args: argparse.Namespace) -> int:
         seed=args.seed,
         checkpoint_path=args.out,
         log_dir=args.log_dir,
+        resume_path=resume_path_for(args.out) if args.resume else None,
         metadata=dict(
             dataset=str(args.dataset),
             dataset_root=None if args.root is None else str(args.root),
@@ -440,6 +441,12 @@ def _add_pretrain(sub: argparse._SubParsersAction) -> None:
     )
     pre.add_argument("--threads", type=positive_int, default=1, help=THREADS_HELP)
     pre.add_argument("--log-dir", type=Path, help="TensorBoard folder")
+    pre.add_argument(
+        "--resume",
+        action="store_true",
+        help="keep the training state in OUT.state as it trains and go on from it if it is there: a pretraining "
+        "that was stopped resumes when run again with the same arguments",
+    )
     pre.set_defaults(func=_pretrain, check=_check_pretrain)
 
 

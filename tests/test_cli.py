@@ -106,10 +106,15 @@ def test_collect_pretrain_eval_belief_from_the_command_line(tmp_path, capsys):
             "--test-fraction",
             "0.15",
         ]
-        args += ["--out", str(ckpt)]
-        assert main(args + ["--config", *config]) == 0
+        args += ["--out", str(ckpt), "--config", *config]
+        assert main(args + (["--resume"] if model == "dfbt" else [])) == 0
         assert "best validation forecast MSE" in capsys.readouterr().out
+        assert not (tmp_path / f"{model}.pt.state").exists()  # with --resume, the state goes once training is done
         checkpoints.append(str(ckpt))
+    (tmp_path / "dfbt.pt.state").write_bytes(b"junk")
+    with pytest.raises(SystemExit) as stop:
+        main(args + ["--out", str(tmp_path / "dfbt.pt"), "--resume"])
+    assert stop.value.code == 2 and "not a readable belief training state" in capsys.readouterr().err
     out = tmp_path / "eval"
     args = [
         "eval-belief",

@@ -133,3 +133,16 @@ def test_pending_estimate_uses_the_median_of_finished_runs_of_the_same_env_and_m
     assert text.endswith("; 1 more with no finished run of their env and method yet")
     assert paper_matrix.pending_estimate([run("A-SAC", 0)], done).startswith("no estimate: none of the 1 pending")
     assert paper_matrix.pending_estimate([], done) == "nothing pending"
+
+
+def test_belief_accuracy_reuses_a_finished_belief_only_while_its_budget_is_the_same(tmp_path):
+    belief_accuracy = load_benchmark("belief_accuracy")
+    out = tmp_path / "dfbt.pt"
+    job = belief_accuracy.Job("Pendulum-v1", "sb3-dfbt/pendulum-mixed-v0", "root", "DFBT", "dfbt", {}, 1.5, 0, str(out))
+    assert belief_accuracy.finished(job) is None  # nothing trained yet
+    job.record.write_text(json.dumps({**job.budget(), "trained_updates": 800, "train_seconds": 90.0}))
+    assert belief_accuracy.finished(job) is None, "a record without its checkpoint is not a finished training"
+    out.write_bytes(b"checkpoint")
+    assert belief_accuracy.finished(job)["trained_updates"] == 800
+    longer = belief_accuracy.Job(**{**job.__dict__, "minutes": 15.0})
+    assert longer.record == job.record and belief_accuracy.finished(longer) is None  # another budget: train again

@@ -9,6 +9,7 @@ from sb3_dfbt.belief.checkpoint import load_belief, save_belief
 from sb3_dfbt.belief.dfbt import DFBT, PAPER_CONFIG
 from sb3_dfbt.belief.recursive import AutoregressiveTransformer, RecurrentBelief, RecursiveMLP
 from sb3_dfbt.belief.train import TrainResult, belief_class, make_belief, train_belief
+from sb3_dfbt.belief.train_state import resume_path_for
 
 __all__ = [
     "DFBT",
@@ -21,6 +22,7 @@ __all__ = [
     "belief_class",
     "load_belief",
     "make_belief",
+    "resume_path_for",
     "save_belief",
     "train_belief",
 ]

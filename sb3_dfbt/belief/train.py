@@ -9,7 +9,9 @@ import math
 import numbers
 import os
 import time
-from dataclasses import dataclass, field
+from collections.abc import Iterator
+from contextlib import contextmanager
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -19,6 +21,7 @@ from tqdm.auto import tqdm
 
 from sb3_dfbt.belief.base import BeliefModel
 from sb3_dfbt.belief.checkpoint import belief_classes
+from sb3_dfbt.belief.train_state import TrainingState
 from sb3_dfbt.data.windows import NormStats, WindowDataset
 from sb3_dfbt.files import remove_stale_temporaries, temp_path
 
@@ -187,7 +190,15 @@ class BestKeeper:
         self.baseline = no_change_mse(model, val, self.starts) if val is not None and self.starts is not None else None
         self.running = None if target is None else temp_path(target, "running")
         self.best_state: dict[str, torch.Tensor] | None = None
+        self.best_metadata: dict[str, Any] | None = None
+        self.best_written = False  # whether `running` holds the best weights (not so after a resume)
         self.result = TrainResult(0, 0.0, None, 0, self.baseline)
+
+    def restore(self, state: TrainingState) -> None:
+        """The best so far of the run ``state`` was saved from."""
+        self.best_state, self.best_metadata = state.best_state, state.best_metadata
+        self.result.best_val_mse, self.result.best_update = state.best_val_mse, state.best_update
+        self.result.history = list(state.history)
 
     def validate(self, updates: int, seconds: float, loss: float) -> float | None:
         """Forecast MSE on the validation windows (None without them); keeps and writes a new best."""
@@ -198,8 +209,10 @@ class BestKeeper:
         if self.result.best_val_mse is None or val_mse < self.result.best_val_mse:
             self.result.best_val_mse, self.result.best_update = val_mse, updates
             self.best_state = copy.deepcopy(self.model.state_dict())
+            self.best_metadata = _metadata(self.metadata, updates, seconds, val_mse, self.baseline)
             if self.running is not None:
-                self.model.save(self.running, _metadata(self.metadata, updates, seconds, val_mse, self.baseline))
+                self.model.save(self.running, self.best_metadata)
+                self.best_written = True
         return val_mse
 
     def finish(self, updates: int, seconds: float) -> TrainResult:
@@ -207,6 +220,8 @@ class BestKeeper:
         self.result.updates, self.result.train_seconds = updates, seconds
         if self.best_state is not None:
             self.model.load_state_dict(self.best_state)
+            if self.running is not None and not self.best_written:  # found before a resume: not written since
+                self.model.save(self.running, self.best_metadata)
         elif self.running is not None:  # never validated: the final weights are the checkpoint
             self.model.save(self.running, _metadata(self.metadata, updates, seconds, None, self.baseline))
         if self.running is not None and self.target is not None:
@@ -270,6 +285,8 @@ def train_belief(
     log_dir: str | os.PathLike | None = None,
     progress: bool = True,
     metadata: dict[str, Any] | None = None,
+    resume_path: str | os.PathLike | None = None,
+    resume_every_s: float = 300.0,
 ) -> TrainResult:
     """Train ``model`` with its own objective until ``max_updates`` or ``time_budget_s`` (whichever first).
 
@@ -279,12 +296,16 @@ def train_belief(
     loaded back at the end. With ``checkpoint_path`` they are also written, each time they
     improve, to a hidden file beside it, which replaces ``checkpoint_path`` in one rename only
     when the run finishes (see :class:`BestKeeper`).
+
+    With ``resume_path`` (e.g. ``resume_path_for(checkpoint_path)``) the run can be stopped and
+    started again: its :class:`~sb3_dfbt.belief.train_state.TrainingState` is written there
+    after every validation and every ``resume_every_s`` seconds of training, and a run given an
+    existing state goes on from it (the same arguments are required, and checked). With an update
+    budget the resumed run ends with the weights of the uninterrupted one. The state file is
+    removed when the run finishes.
     """
     lr = model.default_lr if lr is None else lr
-    check_budget(max_updates, time_budget_s, batch_size, lr)
-    for name, value in (("evaluations", evaluations), ("val_windows", val_windows), ("warmup_updates", warmup_updates)):
-        if not _is_int(value) or value < 1:
-            raise ValueError(f"{name}={value!r} must be an int >= 1")
+    _check_settings(max_updates, time_budget_s, batch_size, lr, evaluations, val_windows, warmup_updates)
     lengths, weights = window_lengths(
         model, train, window_length, model.random_lengths if random_lengths is None else random_lengths
     )
@@ -295,48 +316,190 @@ def train_belief(
     schedule = Schedule(max_updates, time_budget_s, warmup)
     opt = torch.optim.AdamW(model.parameters(), lr=lr, weight_decay=weight_decay, betas=(0.9, 0.999))
     keeper = BestKeeper(model, val, val_windows=val_windows, seed=seed, target=target, metadata=metadata)
+    settings = dict(
+        **asdict(schedule),
+        batch_size=batch_size,
+        lr=lr,
+        weight_decay=weight_decay,
+        grad_clip=grad_clip,
+        lengths=lengths,
+        length_weights=[float(w) for w in weights],
+        evaluations=evaluations,
+        val_windows=val_windows,
+        seed=seed,
+    )
+    resume = _Resume.start(
+        resume_path, resume_every_s, model, opt, rng, keeper, _signature(model, train, val, settings)
+    )
+    with _reporting(model, schedule, progress, log_dir) as (bar, writer):
+        try:
+            next_eval, updates, train_seconds = resume.next_eval, resume.updates, resume.train_seconds
+            bar.update(updates if time_budget_s is None else min(train_seconds, bar.total))
+            model.train()
+            while schedule.fraction_done(updates, train_seconds) < 1.0:
+                start = time.perf_counter()
+                scale = schedule.lr_scale(updates, train_seconds)
+                _set_lr(opt, lr * scale)
+                L = lengths[rng.choice(len(lengths), p=weights)] if len(lengths) > 1 else lengths[0]
+                batch = to_tensors(train.sample(max(1, batch_size * lengths[-1] // L), rng, L))
+                loss = update_step(model, opt, batch, grad_clip)
+                _check_finite(loss, model, updates, lr, target)
+                updates += 1
+                elapsed = time.perf_counter() - start
+                train_seconds += elapsed
+                bar.update(1 if time_budget_s is None else max(0.0, min(elapsed, bar.total - bar.n)))  # no overshoot
+                if writer is not None and updates % 20 == 0:
+                    _log_scalars(writer, updates, {"train/loss": loss, "train/lr": lr * scale})
+                frac = schedule.fraction_done(updates, train_seconds)
+                validated = frac >= next_eval or frac >= 1.0
+                if validated:
+                    next_eval += 1.0 / evaluations
+                    _show_validation(keeper.validate(updates, train_seconds, loss), loss, updates, bar, writer)
+                if validated or resume.due():  # the state after a validation holds its best
+                    resume.save(updates, train_seconds, next_eval)
+            result = keeper.finish(updates, train_seconds)
+            resume.finish()
+            return result
+        except BaseException:
+            keeper.abandon()
+            raise
+
+
+@contextmanager
+def _reporting(model: BeliefModel, schedule: Schedule, progress: bool, log_dir: str | os.PathLike | None) -> Iterator:
+    """The progress bar and the TensorBoard writer (without ``log_dir``: none), closed however the run ends."""
     writer = None if log_dir is None else _tensorboard(log_dir)
     bar = _progress_bar(model, schedule, progress)
     try:
-        next_eval, updates, train_seconds = 1.0 / evaluations, 0, 0.0
-        model.train()
-        while schedule.fraction_done(updates, train_seconds) < 1.0:
-            start = time.perf_counter()
-            scale = schedule.lr_scale(updates, train_seconds)
-            for group in opt.param_groups:
-                group["lr"] = lr * scale
-            L = lengths[rng.choice(len(lengths), p=weights)] if len(lengths) > 1 else lengths[0]
-            batch = to_tensors(train.sample(max(1, batch_size * lengths[-1] // L), rng, L))
-            loss = update_step(model, opt, batch, grad_clip)
-            if not math.isfinite(loss):
-                raise FloatingPointError(
-                    f"the {type(model).__name__} training loss became {loss} at update {updates + 1}; "
-                    f"lower the learning rate (now {lr}) or check the data for extreme values"
-                    + ("" if target is None else f" ({target} was left as it was)")
-                )
-            updates += 1
-            elapsed = time.perf_counter() - start
-            train_seconds += elapsed
-            bar.update(1 if time_budget_s is None else max(0.0, min(elapsed, bar.total - bar.n)))  # no overshoot
-            if writer is not None and updates % 20 == 0:
-                writer.add_scalar("train/loss", loss, updates)
-                writer.add_scalar("train/lr", lr * scale, updates)
-            frac = schedule.fraction_done(updates, train_seconds)
-            if frac >= next_eval or frac >= 1.0:
-                next_eval += 1.0 / evaluations
-                val_mse = keeper.validate(updates, train_seconds, loss)
-                if val_mse is not None:
-                    bar.set_postfix(loss=f"{loss:.4f}", val=f"{val_mse:.4f}", refresh=False)
-                    if writer is not None:
-                        writer.add_scalar("val/forecast_mse", val_mse, updates)
-        return keeper.finish(updates, train_seconds)
-    except BaseException:
-        keeper.abandon()
-        raise
+        yield bar, writer
     finally:
         bar.close()
         if writer is not None:
             writer.close()
+
+
+def _set_lr(opt: torch.optim.Optimizer, lr: float) -> None:
+    for group in opt.param_groups:
+        group["lr"] = lr
+
+
+def _check_settings(
+    max_updates: Any,
+    time_budget_s: Any,
+    batch_size: Any,
+    lr: Any,
+    evaluations: Any,
+    val_windows: Any,
+    warmup_updates: Any,
+) -> None:
+    check_budget(max_updates, time_budget_s, batch_size, lr)
+    for name, value in (("evaluations", evaluations), ("val_windows", val_windows), ("warmup_updates", warmup_updates)):
+        if not _is_int(value) or value < 1:
+            raise ValueError(f"{name}={value!r} must be an int >= 1")
+
+
+def _log_scalars(writer: Any, updates: int, scalars: dict[str, float]) -> None:
+    for name, value in scalars.items():
+        writer.add_scalar(name, value, updates)
+
+
+def _show_validation(val_mse: float | None, loss: float, updates: int, bar: tqdm, writer: Any) -> None:
+    if val_mse is not None:
+        bar.set_postfix(loss=f"{loss:.4f}", val=f"{val_mse:.4f}", refresh=False)
+        if writer is not None:
+            writer.add_scalar("val/forecast_mse", val_mse, updates)
+
+
+def _check_finite(loss: float, model: BeliefModel, updates: int, lr: float, target: Path | None) -> None:
+    if not math.isfinite(loss):
+        raise FloatingPointError(
+            f"the {type(model).__name__} training loss became {loss} at update {updates + 1}; "
+            f"lower the learning rate (now {lr}) or check the data for extreme values"
+            + ("" if target is None else f" ({target} was left as it was)")
+        )
+
+
+def _signature(
+    model: BeliefModel, train: WindowDataset, val: WindowDataset | None, settings: dict[str, Any]
+) -> dict[str, Any]:
+    """What a saved training state must match to be resumed: the model, the data's size and every setting."""
+    return {
+        "model": type(model).__name__,
+        "config": dict(model.config),
+        "dims": (model.obs_dim, model.act_dim, model.horizon),
+        "train_windows": len(train),
+        "val_windows_available": None if val is None else len(val),
+        **settings,
+    }
+
+
+@dataclass
+class _Resume:
+    """The training state's file: read at the start when there is one, written now and then, removed at the end."""
+
+    path: Path | None
+    every_s: float
+    model: BeliefModel
+    opt: torch.optim.Optimizer
+    rng: np.random.Generator
+    keeper: BestKeeper
+    signature: dict[str, Any]
+    updates: int = 0
+    train_seconds: float = 0.0
+    next_eval: float = 0.0
+    last_save: float = 0.0
+
+    @classmethod
+    def start(
+        cls,
+        path: str | os.PathLike | None,
+        every_s: float,
+        model: BeliefModel,
+        opt: torch.optim.Optimizer,
+        rng: np.random.Generator,
+        keeper: BestKeeper,
+        signature: dict[str, Any],
+    ) -> _Resume:
+        if isinstance(every_s, bool) or not isinstance(every_s, numbers.Real) or not every_s > 0:
+            raise ValueError(f"resume_every_s={every_s!r} must be a number of seconds > 0")
+        resume = cls(None if path is None else Path(path), float(every_s), model, opt, rng, keeper, signature)
+        resume.next_eval, resume.last_save = 1.0 / signature["evaluations"], time.monotonic()
+        if resume.path is not None and resume.path.is_file():
+            state = TrainingState.load(resume.path, signature)
+            model.load_state_dict(state.model)
+            opt.load_state_dict(state.optimizer)
+            rng.bit_generator.state = state.numpy_rng
+            torch.set_rng_state(state.torch_rng)
+            keeper.restore(state)
+            resume.updates, resume.train_seconds, resume.next_eval = state.updates, state.train_seconds, state.next_eval
+        return resume
+
+    def due(self) -> bool:
+        return self.path is not None and time.monotonic() - self.last_save >= self.every_s
+
+    def save(self, updates: int, train_seconds: float, next_eval: float) -> None:
+        if self.path is None:
+            return
+        TrainingState(
+            signature=self.signature,
+            updates=updates,
+            train_seconds=train_seconds,
+            next_eval=next_eval,
+            model=self.model.state_dict(),
+            optimizer=self.opt.state_dict(),
+            numpy_rng=dict(self.rng.bit_generator.state),
+            torch_rng=torch.get_rng_state(),
+            best_state=self.keeper.best_state,
+            best_metadata=self.keeper.best_metadata,
+            best_val_mse=self.keeper.result.best_val_mse,
+            best_update=self.keeper.result.best_update,
+            history=self.keeper.result.history,
+        ).save(self.path)
+        self.last_save = time.monotonic()
+
+    def finish(self) -> None:
+        if self.path is not None:
+            self.path.unlink(missing_ok=True)
 
 
 def _metadata(
