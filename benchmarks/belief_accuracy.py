@@ -36,18 +36,9 @@ from pathlib import Path
 import torch
 from tqdm.auto import tqdm
 
-from sb3_dfbt.belief import make_belief, resume_path_for, train_belief
+from sb3_dfbt.belief import pretrain_on_dataset, resume_path_for
 from sb3_dfbt.belief.evaluate import evaluate_checkpoints
-from sb3_dfbt.data import (
-    NormStats,
-    WindowDataset,
-    collect_mixed,
-    dataset_name,
-    datasets_root,
-    load_episodes,
-    split_train_val_test,
-    write_minari_dataset,
-)
+from sb3_dfbt.data import collect_mixed, dataset_name, datasets_root, write_minari_dataset
 from sb3_dfbt.files import write_text_atomic
 from sb3_dfbt.report import header, machine_description, script_command, slug, utc_date, write_markdown
 
@@ -127,33 +118,21 @@ def finished(job: Job) -> dict | None:
 def train_one(job: Job) -> dict:
     """Train ``job``'s belief (in a worker process, one thread) and save its record; a stopped one resumes."""
     torch.set_num_threads(1)
-
-    episodes, _ = load_episodes(job.dataset_id, root=job.root)
-    train_eps, val_eps, _test = split_train_val_test(episodes, VAL_FRACTION, TEST_FRACTION, job.seed)
-    stats = NormStats.from_episodes(train_eps)
-    torch.manual_seed(job.seed)
-    model = make_belief(
-        job.name, train_eps[0].observations.shape[1], train_eps[0].actions.shape[1], HORIZON, stats, **job.config
-    )
-    result = train_belief(
-        model,
-        WindowDataset(train_eps, HORIZON),
-        WindowDataset(val_eps, HORIZON),
+    _, result = pretrain_on_dataset(
+        job.dataset_id,
+        job.name,
+        HORIZON,
+        root=job.root,
+        config=job.config,
+        val_fraction=VAL_FRACTION,
+        test_fraction=TEST_FRACTION,
+        seed=job.seed,
+        metadata=dict(label=job.label),
         max_updates=job.updates,
         time_budget_s=None if job.minutes is None else 60.0 * job.minutes,
-        seed=job.seed,
         checkpoint_path=job.out,
         resume_path=resume_path_for(job.out),  # hours at equal updates: a stop loses minutes, not the run
         progress=False,
-        metadata=dict(
-            dataset=job.dataset_id,
-            dataset_root=job.root,
-            env_id=job.env_id,
-            val_fraction=VAL_FRACTION,
-            test_fraction=TEST_FRACTION,
-            split_seed=job.seed,
-            label=job.label,
-        ),
     )
     record = {**job.budget(), "trained_updates": result.updates, "train_seconds": round(result.train_seconds, 1)}
     write_text_atomic(job.record, json.dumps(record, indent=1) + "\n")

@@ -179,6 +179,7 @@ def pretrain(
             str(seed),
             "--out",
             str(out),
+            "--resume",  # a long pretraining (the AR belief: hours) that is stopped goes on when run again
         ]
         start = time.perf_counter()
         cli(argv)  # no --minutes: the update count alone ends training

@@ -15,20 +15,16 @@ import torch
 from stable_baselines3 import SAC
 from stable_baselines3.common.base_class import BaseAlgorithm
 
-from sb3_dfbt.belief import PAPER_CONFIG, belief_class, make_belief, resume_path_for, train_belief
+from sb3_dfbt.belief import PAPER_CONFIG, belief_class, pretrain_on_dataset, resume_path_for
 from sb3_dfbt.belief.base import MAX_DIM, check_config
 from sb3_dfbt.belief.checkpoint import read_checkpoint
 from sb3_dfbt.belief.evaluate import evaluate_checkpoints
 from sb3_dfbt.data import (
-    NormStats,
-    WindowDataset,
     check_dataset_absent,
     check_dataset_id,
     collect_mixed,
     collect_random,
     dataset_name,
-    load_episodes,
-    split_train_val_test,
     write_minari_dataset,
 )
 from sb3_dfbt.demo import DemoBudget, run_demo
@@ -187,32 +183,22 @@ def _check_pretrain(parser: argparse.ArgumentParser, args: argparse.Namespace) -
 def _pretrain(args: argparse.Namespace) -> int:
 
     _set_threads(args.threads)
-    episodes, meta = load_episodes(args.dataset, root=args.root)
-    train_eps, val_eps, _test_eps = split_train_val_test(episodes, args.val_fraction, args.test_fraction, args.seed)
-    stats = NormStats.from_episodes(train_eps)
-    obs_dim, act_dim = train_eps[0].observations.shape[1], train_eps[0].actions.shape[1]
-    torch.manual_seed(args.seed)  # the initial weights too: same data, same seed, same checkpoint
-    model = make_belief(args.model, obs_dim, act_dim, args.horizon, stats, **_pretrain_config(args))
-    result = train_belief(
-        model,
-        WindowDataset(train_eps, args.horizon),
-        WindowDataset(val_eps, args.horizon) if val_eps else None,
+    model, result = pretrain_on_dataset(
+        args.dataset,
+        args.model,
+        args.horizon,
+        root=args.root,
+        config=_pretrain_config(args),
+        val_fraction=args.val_fraction,
+        test_fraction=args.test_fraction,
+        seed=args.seed,
         max_updates=args.updates,
         time_budget_s=None if args.minutes is None else 60.0 * args.minutes,
         batch_size=args.batch_size,
         lr=args.lr,
-        seed=args.seed,
         checkpoint_path=args.out,
         log_dir=args.log_dir,
         resume_path=resume_path_for(args.out) if args.resume else None,
-        metadata=dict(
-            dataset=str(args.dataset),
-            dataset_root=None if args.root is None else str(args.root),
-            env_id=meta["env_id"],
-            val_fraction=args.val_fraction,
-            test_fraction=args.test_fraction,
-            split_seed=args.seed,
-        ),
     )
     best = "n/a" if result.best_val_mse is None else f"{result.best_val_mse:.4f}"
     guess = "n/a" if result.no_change_val_mse is None else f"{result.no_change_val_mse:.4f}"

@@ -21,7 +21,7 @@ def no_work(monkeypatch):
         raise AssertionError("the command started its work before refusing a bad argument")
 
     # The CLI imports these names at its top, so they are replaced where it looks them up.
-    for name in ["collect_mixed", "collect_random", "load_episodes", "train_belief", "run_demo"]:
+    for name in ["collect_mixed", "collect_random", "pretrain_on_dataset", "run_demo"]:
         monkeypatch.setattr(sb3_dfbt.cli, name, work)
 
 
@@ -77,7 +77,7 @@ def test_pretrain_minutes_alone_runs_for_the_minutes(tmp_path, monkeypatch):
     seen = {}
     threads = []
     monkeypatch.setattr(
-        sb3_dfbt.cli,
+        sb3_dfbt.belief.pretrain,  # where pretrain_on_dataset, which the CLI calls, looks it up
         "train_belief",
         lambda model, *a, **kw: seen.update(kw) or sb3_dfbt.belief.TrainResult(0, 0.0, None, 0, None),
     )

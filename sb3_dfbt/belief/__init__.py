@@ -7,6 +7,7 @@ Every belief is built as ``Model(obs_dim, act_dim, horizon, **config)`` and fore
 from sb3_dfbt.belief.base import BeliefModel
 from sb3_dfbt.belief.checkpoint import load_belief, save_belief
 from sb3_dfbt.belief.dfbt import DFBT, PAPER_CONFIG
+from sb3_dfbt.belief.pretrain import pretrain_on_dataset
 from sb3_dfbt.belief.recursive import AutoregressiveTransformer, RecurrentBelief, RecursiveMLP
 from sb3_dfbt.belief.train import TrainResult, belief_class, make_belief, train_belief
 from sb3_dfbt.belief.train_state import resume_path_for
@@ -22,6 +23,7 @@ __all__ = [
     "belief_class",
     "load_belief",
     "make_belief",
+    "pretrain_on_dataset",
     "resume_path_for",
     "save_belief",
     "train_belief",

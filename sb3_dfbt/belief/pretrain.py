@@ -1,0 +1,64 @@
+"""Pretraining a belief on a Minari dataset in one call: read, split by whole episodes, normalise, train.
+
+What ``sb3-dfbt pretrain`` does, for scripts: the split and the statistics come from the same
+seed and fractions every time, and the checkpoint records them (with the dataset), so
+``evaluate_checkpoints`` can later score it on the very test episodes training never saw.
+"""
+
+from __future__ import annotations
+
+import os
+from typing import Any
+
+import torch
+
+from sb3_dfbt.belief.base import BeliefModel
+from sb3_dfbt.belief.train import TrainResult, make_belief, train_belief
+from sb3_dfbt.data import NormStats, WindowDataset, load_episodes, split_train_val_test
+
+
+def pretrain_on_dataset(
+    dataset: str | os.PathLike,
+    model: str,
+    horizon: int,
+    *,
+    root: str | os.PathLike | None = None,
+    config: dict[str, Any] | None = None,
+    val_fraction: float = 0.1,
+    test_fraction: float = 0.0,
+    seed: int = 0,
+    metadata: dict[str, Any] | None = None,
+    **train_kwargs: Any,
+) -> tuple[BeliefModel, TrainResult]:
+    """Train belief ``model`` (``dfbt``, ``mlp``, ``rnn``, ``ar`` or a class name) of ``horizon`` on ``dataset``.
+
+    The episodes are split with :func:`~sb3_dfbt.data.split_train_val_test` (``val_fraction``
+    picks the checkpoint, ``test_fraction`` is held out from both), the belief is normalised with
+    the training episodes' statistics, and its initial weights and training are seeded by
+    ``seed``. ``train_kwargs`` go to :func:`~sb3_dfbt.belief.train_belief` (budget,
+    ``checkpoint_path``, ``resume_path``, ...); the checkpoint's metadata holds the dataset, its
+    root, the env id and the split, then ``metadata``.
+    """
+    episodes, meta = load_episodes(dataset, root=root)
+    train_eps, val_eps, _test = split_train_val_test(episodes, val_fraction, test_fraction, seed)
+    stats = NormStats.from_episodes(train_eps)
+    obs_dim, act_dim = train_eps[0].observations.shape[1], train_eps[0].actions.shape[1]
+    torch.manual_seed(seed)  # the initial weights too: same data, same seed, same checkpoint
+    belief = make_belief(model, obs_dim, act_dim, horizon, stats, **(config or {}))
+    result = train_belief(
+        belief,
+        WindowDataset(train_eps, horizon),
+        WindowDataset(val_eps, horizon) if val_eps else None,
+        seed=seed,
+        metadata=dict(
+            dataset=str(dataset),
+            dataset_root=None if root is None else str(root),
+            env_id=meta["env_id"],
+            val_fraction=val_fraction,
+            test_fraction=test_fraction,
+            split_seed=seed,
+            **(metadata or {}),
+        ),
+        **train_kwargs,
+    )
+    return belief, result
