@@ -299,7 +299,7 @@ def train_belief(
 
     With ``resume_path`` (e.g. ``resume_path_for(checkpoint_path)``) the run can be stopped and
     started again: its :class:`~sb3_dfbt.belief.train_state.TrainingState` is written there
-    after every validation and every ``resume_every_s`` seconds of training, and a run given an
+    after every validation and every ``resume_every_s`` seconds (wall clock), and a run given an
     existing state goes on from it (the same arguments are required, and checked). With an update
     budget the resumed run ends with the weights of the uninterrupted one. The state file is
     removed when the run finishes.
