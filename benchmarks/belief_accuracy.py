@@ -21,8 +21,9 @@ The run survives stops: each finished belief leaves a record beside its checkpoi
 (``runs/belief_accuracy/<task>/<belief>.json``) and is not trained again while its budget is
 unchanged, and one that is stopped part-way goes on from its training state (``<belief>.pt.state``,
 written every 5 minutes). That matters for the equal-updates DFBT, which takes hours on a CPU
-(HalfCheetah: about 4 h for the MLP's ~150k updates at h128). For the equal-time rows to stay fair,
-run nothing else beside them.
+(HalfCheetah: about 6 h for the MLP's ~150k updates at h128), so the report is written once the
+equal-time beliefs are done and again when it has trained. For the equal-time rows to stay fair,
+and the latencies to be clean, run nothing else beside them.
 """
 
 from __future__ import annotations
@@ -203,11 +204,22 @@ def main() -> None:
         job(env_id, EQUAL_UPDATES, "dfbt", {}, None, records[(env_id, RECURSIVE[0])]["trained_updates"])
         for env_id in args.tasks
     ]
+    records.update({(j.env_id, j.label): record for j in equal if (record := finished(j)) is not None})
+    # Scored before the equal-updates DFBT (hours on a CPU) trains: the equal-time rows do not wait for it.
+    write_report(args, jobs, equal, records)
+    if all((j.env_id, j.label) in records for j in equal):
+        return
     records.update(train_all(equal, args.jobs, "DFBT at equal updates"))
+    write_report(args, jobs, equal, records)
+
+
+def write_report(args: argparse.Namespace, jobs: list[Job], equal: list[Job], records: dict) -> None:
+    """Each task's section (scored now, with the equal-updates row once it has trained), then the whole report."""
     for env_id in args.tasks:
+        done = [j for j in jobs + equal if j.env_id == env_id and (j.env_id, j.label) in records]
         write_text_atomic(
             args.results / "belief_accuracy" / slug(env_id) / "summary.md",
-            "\n".join(task_section(env_id, [j for j in jobs + equal if j.env_id == env_id], records, args)) + "\n",
+            "\n".join(task_section(env_id, done, records, args)) + "\n",
         )
     lines = header(
         "Belief accuracy and latency",
@@ -262,7 +274,9 @@ def task_section(env_id: str, jobs: list[Job], records: dict, args: argparse.Nam
         f"Measured on {utc_date()} by `{script_command(__file__)}`.",
         "",
         f"Dataset `{jobs[0].dataset_id}` (mixed: random + SAC replay + policy rollouts); "
-        f"{jobs[0].minutes:g} min of training per belief (and {EQUAL_UPDATES}); updates each trained for: {got} "
+        f"{jobs[0].minutes:g} min of training per belief (and {EQUAL_UPDATES}"
+        + ("" if any(j.label == EQUAL_UPDATES for j in jobs) else ": still training, resumed by the next run")
+        + f"); updates each trained for: {got} "
         "(the table's `updates` column is the update of the checkpoint kept, the best on validation).",
         "",
         *table,
