@@ -61,6 +61,7 @@ DATA_BUDGETS = {  # random, SAC-run (replay), policy-rollout steps
 }
 VAL_FRACTION, TEST_FRACTION = 0.1, 0.1
 EQUAL_UPDATES = "DFBT (as many updates as the MLP)"
+COMPOUNDING_MARGIN = 1.1  # a recursive error "compounds faster" when it grows over 10% more than DFBT's
 RECURSIVE = ("RecursiveMLP (DATS-like)", "RecurrentBelief (D-Dreamer-like)", "AutoregressiveTransformer (D-SAC-like)")
 
 
@@ -149,15 +150,19 @@ def claim_lines(rows: list[dict]) -> list[str]:
     }
     if "DFBT" in by and by["DFBT"].get("L1@8") and by["DFBT"].get("L1@128"):
         dfbt_growth = by["DFBT"]["L1@128"] / by["DFBT"]["L1@8"]
+        # "Faster" needs a clear margin: two flat errors (1.0× each) do not make a compounding one.
+        faster = [b for b, g in growth.items() if g > COMPOUNDING_MARGIN * dfbt_growth]
+        slower = [b for b in growth if b not in faster]
         lines.append(
             "- error growth from h8 to h128 (L1@128 / L1@8): "
-            + ", ".join(f"{b} {g:.1f}×" for b, g in growth.items())
-            + f", against DFBT {dfbt_growth:.1f}×: the recursive error "
+            + ", ".join(f"{b} {g:.2f}×" for b, g in growth.items())
+            + f", against DFBT {dfbt_growth:.2f}×. "
             + (
-                "compounds faster than DFBT's."
-                if growth and min(growth.values()) > dfbt_growth
-                else "does not compound faster than DFBT's."
+                f"Compounds faster than DFBT's (by over {COMPOUNDING_MARGIN - 1:.0%}): {', '.join(faster)}. "
+                if faster
+                else ""
             )
+            + (f"Does not: {', '.join(slower)}." if slower else "")
         )
     best = (
         min((by[b]["L1@128"], b) for b in RECURSIVE if b in by and by[b].get("L1@128") is not None) if growth else None

@@ -146,3 +146,15 @@ def test_belief_accuracy_reuses_a_finished_belief_only_while_its_budget_is_the_s
     assert belief_accuracy.finished(job)["trained_updates"] == 800
     longer = belief_accuracy.Job(**{**job.__dict__, "minutes": 15.0})
     assert longer.record == job.record and belief_accuracy.finished(longer) is None  # another budget: train again
+
+
+def test_belief_accuracy_claim_names_which_recursive_beliefs_compound():
+    belief_accuracy = load_benchmark("belief_accuracy")
+    row = lambda name, l8, l128: {"belief": name, "L1@8": l8, "L1@128": l128}  # noqa: E731
+    mlp, gru, ar = belief_accuracy.RECURSIVE
+    rows = [row("DFBT", 0.455, 0.458), row(mlp, 0.542, 1.046), row(gru, 0.483, 0.489), row(ar, 0.467, 1.009)]
+    text = "\n".join(belief_accuracy.claim_lines(rows))
+    # The GRU's flat error (1.01×) is not "compounding", though it is a hair above DFBT's 1.01×.
+    assert f"Compounds faster than DFBT's (by over 10%): {mlp}, {ar}. Does not: {gru}." in text
+    assert f"DFBT at h128: L1 0.458, 0.94× the best recursive belief ({gru}, 0.489)" in text
+    assert "does not hold at this budget" in text
