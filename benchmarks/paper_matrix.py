@@ -276,10 +276,10 @@ def pending_estimate(pending: list[Run], done: dict[Run, dict]) -> str:
         if result.get("resumed_from") is None and "finished_at" in result:  # a resumed run's wall misses its start
             walls.setdefault((r.env_id, r.method), []).append(result["finished_at"] - result["started_at"])
     known = [r for r in pending if (r.env_id, r.method) in walls]
-    hours = sum(float(np.median(walls[(r.env_id, r.method)])) for r in known) / 3600
     unknown = len(pending) - len(known)
     if not known:
         return f"no estimate: none of the {unknown} pending runs has a finished run of its env and method yet"
+    hours = sum(float(np.median(walls[(r.env_id, r.method)])) for r in known) / 3600
     return (
         f"about {hours:.1f} CPU-hours for {len(known)} pending runs (the median wall time of the finished runs of "
         "the same env and method, one core each)"

@@ -33,28 +33,30 @@ class Stop(Exception):
     pass
 
 
-def stop_at_update(monkeypatch, n):
+def pretrain_stopped_at(n, windows, path, **kwargs):
+    """Start ``pretrain`` and stop it (as a kill would) when update ``n`` begins."""
     real, calls = train_module.update_step, [0]
 
-    def step(*args, **kwargs):
+    def step(*args, **kw):
         calls[0] += 1
         if calls[0] == n:
             raise Stop
-        return real(*args, **kwargs)
+        return real(*args, **kw)
 
-    monkeypatch.setattr(train_module, "update_step", step)
+    with pytest.MonkeyPatch.context() as m:
+        m.setattr(train_module, "update_step", step)
+        with pytest.raises(Stop):
+            pretrain(windows, path, **kwargs)
 
 
-def test_a_resumed_run_ends_with_the_uninterrupted_runs_weights(windows, tmp_path, monkeypatch):
+def test_a_resumed_run_ends_with_the_uninterrupted_runs_weights(windows, tmp_path):
     straight, straight_result = pretrain(windows, tmp_path / "straight.pt")
 
     path = tmp_path / "resumed.pt"
     state = resume_path_for(path)
     assert state == tmp_path / "resumed.pt.state"
-    with monkeypatch.context() as m:
-        stop_at_update(m, 25)  # the state was last written at the validation after update 20
-        with pytest.raises(Stop):
-            pretrain(windows, path, resume_path=state)
+    # The state was last written at the validation after update 20.
+    pretrain_stopped_at(25, windows, path, resume_path=state)
     assert state.is_file() and not path.exists()  # no checkpoint from an unfinished run, but its state
     resumed, result = pretrain(windows, path, resume_path=state)
 
@@ -74,22 +76,16 @@ def test_a_resumed_run_ends_with_the_uninterrupted_runs_weights(windows, tmp_pat
 def test_the_best_found_before_a_stop_is_the_checkpoint_when_nothing_beats_it_after(windows, tmp_path, monkeypatch):
     """The hidden best-so-far file of a killed run is gone when it restarts: the state carries the best."""
     path, state = tmp_path / "b.pt", tmp_path / "b.state"
-    with monkeypatch.context() as m:
-        stop_at_update(m, 25)
-        with pytest.raises(Stop):
-            pretrain(windows, path, resume_path=state)
+    pretrain_stopped_at(25, windows, path, resume_path=state)
     # Resume with validation that never improves on the saved best: the checkpoint is the saved best.
     monkeypatch.setattr(train_module, "validation_mse", lambda *a, **k: float("inf"))
     _, result = pretrain(windows, path, resume_path=state)
     assert result.best_update in (10, 20) and load_belief(path).checkpoint_metadata["updates"] == result.best_update
 
 
-def test_a_state_from_other_arguments_or_no_state_is_refused(windows, tmp_path, monkeypatch):
+def test_a_state_from_other_arguments_or_no_state_is_refused(windows, tmp_path):
     path, state = tmp_path / "c.pt", tmp_path / "c.state"
-    with monkeypatch.context() as m:
-        stop_at_update(m, 15)
-        with pytest.raises(Stop):
-            pretrain(windows, path, resume_path=state)
+    pretrain_stopped_at(15, windows, path, resume_path=state)
     with pytest.raises(ValueError, match=r"other arguments: max_updates 30 \(now 40\).*remove the file"):
         pretrain(windows, path, resume_path=state, max_updates=40)
     state.write_bytes(b"not a state")
@@ -105,11 +101,9 @@ def test_a_state_from_other_arguments_or_no_state_is_refused(windows, tmp_path, 
         pretrain(windows, path, resume_path=state, resume_every_s=0)
 
 
-def test_the_state_is_written_between_validations_too(windows, tmp_path, monkeypatch):
+def test_the_state_is_written_between_validations_too(windows, tmp_path):
     path, state = tmp_path / "d.pt", tmp_path / "d.state"
-    with monkeypatch.context() as m:
-        stop_at_update(m, 5)  # before the first validation (update 10)
-        with pytest.raises(Stop):
-            pretrain(windows, path, resume_path=state, resume_every_s=1e-9)
+    # Before the first validation (update 10).
+    pretrain_stopped_at(5, windows, path, resume_path=state, resume_every_s=1e-9)
     saved = torch.load(state, weights_only=True)
     assert saved["updates"] == 4 and saved["best_state"] is None
