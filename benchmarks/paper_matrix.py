@@ -160,6 +160,9 @@ class Run:
         return None if self.delay is None else self.delay if isinstance(self.delay, int) else self.delay[1]
 
 
+PHASES = (1, 2)
+
+
 def phase_runs(phase: int) -> list[Run]:
     """The planned runs of a phase, in the order they are worth running."""
     runs: list[Run] = []
@@ -177,7 +180,7 @@ def phase_runs(phase: int) -> list[Run]:
         add("HalfCheetah-v5", [((1, 32), "ordered")], PHASE1_METHODS)
         add("Hopper-v5", [(32, "ordered"), ((1, 32), "independent")], PHASE1_METHODS)
     else:
-        raise SystemExit(f"--phase {phase}: the phases are 1 and 2")
+        raise SystemExit(f"--phase {phase}: the phases are {' and '.join(map(str, PHASES))}")
     return list(dict.fromkeys(runs))  # the reference runs are shared between settings
 
 
@@ -619,7 +622,7 @@ def build_tables(
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--phase", type=int, nargs="+", default=[1], help="which phases' runs (1, 2)")
+    parser.add_argument("--phase", type=int, nargs="+", default=[1], choices=PHASES, help="which phases' runs")
     parser.add_argument("--workers", type=int, default=2, help="runs at once, one torch thread each")
     parser.add_argument("--stop-after", type=float, help="minutes: stop cleanly then, keeping every finished run")
     parser.add_argument("--methods", nargs="+", help="only these methods' runs (to split the matrix by hand)")
@@ -668,7 +671,8 @@ def main() -> None:
     if args.list:
         for r in pending:
             print(f"  pending: {r.env_id} {r.setting} {r.method} seed {r.seed}")
-        print(pending_estimate(pending, saved_results(planned, budget)))
+        every_phase = [r for p in PHASES for r in phase_runs(p)]  # a phase-2 cell is timed by phase 1's runs too
+        print(pending_estimate(pending, saved_results(every_phase, budget)))
         return
     train = not args.tables
     if train:

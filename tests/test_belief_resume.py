@@ -89,10 +89,10 @@ def test_a_state_from_other_arguments_or_no_state_is_refused(windows, tmp_path):
     with pytest.raises(ValueError, match=r"other arguments: max_updates 30 \(now 40\).*remove the file"):
         pretrain(windows, path, resume_path=state, max_updates=40)
     state.write_bytes(b"not a state")
-    with pytest.raises(ValueError, match="not a readable belief training state"):
+    with pytest.raises(ValueError, match=r"not a belief training state \(unreadable"):
         pretrain(windows, path, resume_path=state)
     torch.save({"format": FORMAT, "code": Stop()}, state)  # an object that unpickling would construct
-    with pytest.raises(ValueError, match="refused or broken"):
+    with pytest.raises(ValueError, match="refusing to load, the file holds objects that would run code"):
         pretrain(windows, path, resume_path=state)
     torch.save({"format": "something else"}, state)
     with pytest.raises(ValueError, match="not a belief training state"):

@@ -114,7 +114,7 @@ def test_collect_pretrain_eval_belief_from_the_command_line(tmp_path, capsys):
     (tmp_path / "dfbt.pt.state").write_bytes(b"junk")
     with pytest.raises(SystemExit) as stop:
         main(args + ["--out", str(tmp_path / "dfbt.pt"), "--resume"])
-    assert stop.value.code == 2 and "not a readable belief training state" in capsys.readouterr().err
+    assert stop.value.code == 2 and "not a belief training state" in capsys.readouterr().err
     out = tmp_path / "eval"
     args = [
         "eval-belief",

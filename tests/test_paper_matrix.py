@@ -135,6 +135,30 @@ def test_pending_estimate_uses_the_median_of_finished_runs_of_the_same_env_and_m
     assert paper_matrix.pending_estimate([], done) == "nothing pending"
 
 
+def test_list_times_a_later_phase_by_the_finished_runs_of_an_earlier_one(tmp_path, monkeypatch, capsys):
+    budget = paper_matrix.Budget(50_000, 5_000, 10, tmp_path / "results", tmp_path / "agents")
+    done = paper_matrix.Run("HalfCheetah-v5", "DFBT-SAC(1)", 32, "ordered", 0)  # a phase-1 run
+    assert done in paper_matrix.phase_runs(1) and done not in paper_matrix.phase_runs(2)
+    done.result_path(budget).parent.mkdir(parents=True)
+    done.result_path(budget).write_text(json.dumps({"resumed_from": None, "started_at": 0.0, "finished_at": 1800.0}))
+    argv = [
+        "paper_matrix.py",
+        "--phase",
+        "2",
+        "--list",
+        "--results",
+        str(budget.results),
+        "--agents",
+        str(budget.agents),
+    ]
+    monkeypatch.setattr("sys.argv", argv)
+    paper_matrix.main()
+    out = capsys.readouterr().out
+    # Phase 2 has DFBT-SAC(1) at U(1,32) ordered on HalfCheetah, 3 seeds: half an hour each.
+    assert "about 1.5 CPU-hours for 3 pending runs" in out
+    assert "pending: HalfCheetah-v5 U(1,32) ordered DFBT-SAC(1) seed 0" in out
+
+
 def test_belief_accuracy_reuses_a_finished_belief_only_while_its_budget_is_the_same(tmp_path):
     belief_accuracy = load_benchmark("belief_accuracy")
     out = tmp_path / "dfbt.pt"

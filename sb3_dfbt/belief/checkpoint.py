@@ -39,25 +39,30 @@ def save_belief(model: BeliefModel, path: str | os.PathLike, metadata: dict[str,
     return model.save(path, metadata)
 
 
-def read_checkpoint(path: str | os.PathLike) -> dict[str, Any]:
-    """The checkpoint's contents as plain data, after checking it is one of ours."""
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"no belief checkpoint at {path}; make one with `sb3-dfbt pretrain`")
+def load_plain_data(path: Path, what: str) -> Any:
+    """``torch.load(path, weights_only=True)``, with errors that say which of three things went wrong: the file
+    holds objects that would run code (refused), its pickle stream is broken, or it is not a torch file at all.
+    ``what`` names the kind of file expected, for the messages."""
     try:
-        payload = torch.load(path, map_location="cpu", weights_only=True)
+        return torch.load(path, map_location="cpu", weights_only=True)
     except pickle.UnpicklingError as exc:
         refused = [ln.strip() for ln in str(exc).splitlines() if "global" in ln.lower()]
         if not refused:  # the pickle stream itself is broken: junk, not an attack
-            raise ValueError(
-                f"{path}: not a sb3-dfbt belief checkpoint (unreadable: {str(exc).splitlines()[-1]})"
-            ) from None
+            raise ValueError(f"{path}: not a {what} (unreadable: {str(exc).splitlines()[-1]})") from None
         raise ValueError(
             f"{path}: refusing to load, the file holds objects that would run code when unpickled "
             f"(only tensors and plain data are allowed). {refused[0]}"
         ) from None
     except Exception as exc:  # zip/pickle framing errors: not a torch file at all
-        raise ValueError(f"{path}: not a sb3-dfbt belief checkpoint ({type(exc).__name__}: {exc})") from None
+        raise ValueError(f"{path}: not a {what} ({type(exc).__name__}: {exc})") from None
+
+
+def read_checkpoint(path: str | os.PathLike) -> dict[str, Any]:
+    """The checkpoint's contents as plain data, after checking it is one of ours."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"no belief checkpoint at {path}; make one with `sb3-dfbt pretrain`")
+    payload = load_plain_data(path, "sb3-dfbt belief checkpoint")
     if not isinstance(payload, dict) or payload.get("format") != FORMAT:
         raise ValueError(f"{path}: not a sb3-dfbt belief checkpoint (no '{FORMAT}' format marker)")
     version = payload.get("format_version")

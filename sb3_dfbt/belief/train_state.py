@@ -13,13 +13,13 @@ plain data only, never code.
 from __future__ import annotations
 
 import os
-import pickle
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import torch
 
+from sb3_dfbt.belief.checkpoint import load_plain_data
 from sb3_dfbt.files import atomic_write
 
 FORMAT = "sb3-dfbt belief training state"
@@ -61,16 +61,9 @@ class TrainingState:
     def load(cls, path: Path, signature: dict[str, Any]) -> TrainingState:
         """Read the state at ``path``, after checking it belongs to a run with this ``signature``."""
         try:
-            payload = torch.load(path, map_location="cpu", weights_only=True)
-        except pickle.UnpicklingError as exc:  # weights_only refused an object, or the stream is broken
-            raise ValueError(
-                f"{path}: not a readable belief training state (refused or broken: {str(exc).splitlines()[0]}); "
-                "remove it to start afresh"
-            ) from None
-        except Exception as exc:  # zip, pickle or struct framing: not a torch file at all
-            raise ValueError(
-                f"{path}: not a readable belief training state ({type(exc).__name__}); remove it to start afresh"
-            ) from None
+            payload = load_plain_data(path, "belief training state")
+        except ValueError as exc:
+            raise ValueError(f"{exc}; remove it to start afresh") from None
         if not isinstance(payload, dict) or payload.get("format") != FORMAT:
             raise ValueError(f"{path}: not a belief training state; remove it or give another resume_path")
         if payload.get("format_version") != FORMAT_VERSION:
