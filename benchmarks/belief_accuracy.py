@@ -212,9 +212,10 @@ def main() -> None:
     records.update({(j.env_id, j.label): record for j in equal if (record := finished(j)) is not None})
     # Scored before the equal-updates DFBT (hours on a CPU) trains: the equal-time rows do not wait for it.
     write_report(args, jobs, equal, records)
-    if all((j.env_id, j.label) in records for j in equal):
+    untrained = [j for j in equal if (j.env_id, j.label) not in records]
+    if not untrained:
         return
-    records.update(train_all(equal, args.jobs, "DFBT at equal updates"))
+    records.update(train_all(untrained, args.jobs, "DFBT at equal updates"))
     write_report(args, jobs, equal, records)
 
 
