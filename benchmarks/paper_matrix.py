@@ -11,7 +11,9 @@ protocol: a fresh d_t each step), 50k steps, 3 seeds, for DFBT-SAC, DFBT-SAC(1),
 belief, SAC on the MLP belief (DATS-like), BPQL, ADRL, A-SAC and delay-free SAC (R_sac). Phase 2
 adds SAC on the GRU (D-Dreamer-like) and AR (D-SAC-like) beliefs and DFBT-SAC with online
 fine-tuning at Δ32, U(1,32) with ordered arrival (rows of their own), and Hopper-v5 at Δ32 and
-U(1,32) independent.
+U(1,32) independent. It also has one diagnostic row, HalfCheetah with no delay for SB3 SAC with its
+own 8-step target (``n_steps=8``): DFBT-SAC's N-step sums, which carry the rewards of behaviour
+actions with no off-policy correction, measured with no delay and no belief in the way.
 
 Every method uses the same SB3 SAC settings: SB3's defaults (learning rate 3e-4 for actor, critic
 and α; batch 256; τ 0.005; γ 0.99; [256, 256]) with the paper's 5000 random steps first
@@ -123,6 +125,8 @@ PHASE1_METHODS = (
     "A-SAC",
 )
 REFERENCE = "SAC (no delay)"
+#: DFBT-SAC's 8-step target alone (SB3 SAC with n_steps=8, no delay, no belief): does it cost the controller?
+EIGHT_STEP_SAC = "SAC (no delay, 8-step)"
 TABLE_COLUMNS = ("delay", "method", "runs", "normalised (mean ± std)", "return (mean ± std)", "paper")
 
 
@@ -176,6 +180,7 @@ def phase_runs(phase: int) -> list[Run]:
     if phase == 1:
         add("HalfCheetah-v5", [(32, "ordered"), ((1, 32), "independent"), (128, "ordered")], PHASE1_METHODS)
     elif phase == 2:
+        runs.extend(Run("HalfCheetah-v5", EIGHT_STEP_SAC, None, "ordered", seed) for seed in SEEDS)  # cheap: first
         add("HalfCheetah-v5", [(32, "ordered")], ("SAC on GRU belief", "SAC on AR belief", "DFBT-SAC (fine-tuned)"))
         add("HalfCheetah-v5", [((1, 32), "ordered")], PHASE1_METHODS)
         add("Hopper-v5", [(32, "ordered"), ((1, 32), "independent")], PHASE1_METHODS)
@@ -443,8 +448,8 @@ def paper_value(env_id: str, method: str, setting: str) -> str:
     return f"{cell[0]:.2f}" + ("" if cell[1] is None else f" ± {cell[1]:.2f}")
 
 
-#: The paper's agent claims this matrix tests in each setting: (claim, method, compared with). ``None``
-#: compares with the best of the other methods of that setting.
+#: The agent claims this matrix tests in each setting, the paper's and one diagnostic of its N-step target:
+#: (claim, method, compared with). ``None`` compares with the best of the other methods of that setting.
 AGENT_CLAIMS = (
     ("DFBT-SAC is the best method", "DFBT-SAC (forecast)", None),
     ("N-step targets beat 1-step ones (DFBT-SAC against DFBT-SAC(1))", "DFBT-SAC (forecast)", "DFBT-SAC(1)"),
@@ -457,6 +462,12 @@ AGENT_CLAIMS = (
         "a DFBT belief serves SAC better than the recursive one (SAC on the DFBT belief against SAC on the MLP belief)",
         "SAC on DFBT belief",
         "SAC on recursive belief",
+    ),
+    (
+        "with no delay, 1-step targets beat 8-step ones (SAC against SAC with SB3's 8-step target, which sums "
+        "behaviour rewards as DFBT-SAC's does)",
+        REFERENCE,
+        EIGHT_STEP_SAC,
     ),
 )
 
@@ -584,6 +595,7 @@ def build_tables(
                     }
                 )
         if sac:
+            norms[("none", REFERENCE)] = [normalized_return(x, r_random, r_sac) for x in sac]  # for the claims
             rows.append(
                 {
                     "delay": "none",
@@ -656,7 +668,7 @@ def main() -> None:
     ):
         parser.error("--workers, --steps, --eval-every and --episodes must be >= 1, and --stop-after > 0")
     budget = Budget(args.steps, args.eval_every, args.episodes, args.results, args.agents)
-    planned = [r for p in args.phase for r in phase_runs(p)]
+    planned = list(dict.fromkeys(r for p in args.phase for r in phase_runs(p)))  # the phases share R_sac's runs
     selected = [
         r
         for r in planned

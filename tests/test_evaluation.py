@@ -106,6 +106,7 @@ def test_compared_methods_build_their_agents(tmp_path):
 
 def test_the_paper_matrix_methods_build_their_agents(tmp_path):
     from stable_baselines3 import SAC
+    from stable_baselines3.common.buffers import NStepReplayBuffer
 
     from sb3_dfbt import ADRL, DFBTSAC, BeliefObservation
     from sb3_dfbt.belief import RecurrentBelief, make_belief
@@ -132,9 +133,14 @@ def test_the_paper_matrix_methods_build_their_agents(tmp_path):
     with pytest.raises(ValueError, match="pass beliefs=\\{'ar'"):
         method_env("Pendulum-v1", "SAC on AR belief", 4, {"dfbt": beliefs["dfbt"]})
     assert set(NEEDS_BELIEF.values()) == {"dfbt", "recursive", "rnn", "ar"}
+    # The 8-step diagnostic: SB3's own n-step buffer, on the env with no delay (the delay given is not used).
+    eight = method_model("SAC (no delay, 8-step)", method_env("Pendulum-v1", "SAC (no delay, 8-step)", 4), seed=0)
+    assert type(eight) is SAC and isinstance(eight.replay_buffer, NStepReplayBuffer)
+    assert eight.replay_buffer.n_steps == 8 and eight.replay_buffer.gamma == eight.gamma
+    assert eight.observation_space.shape == (3,)  # Pendulum's own state, no delay window
 
 
-@pytest.mark.parametrize("method", ["BPQL", "A-SAC"])
+@pytest.mark.parametrize("method", ["BPQL", "A-SAC", "SAC (no delay, 8-step)"])
 def test_a_run_in_saved_segments_resumes_after_a_kill(tmp_path, method):
     from sb3_dfbt.evaluation.methods import train_and_evaluate
 

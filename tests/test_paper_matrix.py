@@ -39,7 +39,12 @@ def test_claims_section_compares_with_the_best_rival_and_checks_the_belief_ratio
         Path("dfbt-h32-u20000.pt"): {"kind": "dfbt", "errors": errors([0.3, 0.4])},
         Path("mlp-h32-u20000.pt"): {"kind": "recursive", "errors": errors([0.2, 0.9])},
     }
+    norms[("none", paper_matrix.REFERENCE)] = [1.1, 0.9]  # the 8-step target alone, with no delay
+    norms[("none", paper_matrix.EIGHT_STEP_SAC)] = [0.5, 0.6]
     text = "\n".join(paper_matrix.claims_section(norms, checks))
+    assert "- delay none: with no delay, 1-step targets beat 8-step ones (SAC against SAC with SB3's 8-step" in text
+    assert "**holds**. SAC (no delay) 1.00 (2 of 3 seeds); SAC (no delay, 8-step) 0.55 (2 of 3 seeds)." in text
+    assert "delay none: DFBT-SAC is the best method" not in text  # no DFBT-SAC run with no delay
     assert "DFBT-SAC is the best method: **holds**. DFBT-SAC (forecast) 0.85 (2 of 3 seeds); BPQL 0.65" in text
     assert "N-step targets beat 1-step ones (DFBT-SAC against DFBT-SAC(1)): **holds**" in text
     assert "(SAC on the DFBT belief against SAC on the MLP belief): **not measured yet**" in text
@@ -157,6 +162,10 @@ def test_list_times_a_later_phase_by_the_finished_runs_of_an_earlier_one(tmp_pat
     # Phase 2 has DFBT-SAC(1) at U(1,32) ordered on HalfCheetah, 3 seeds: half an hour each.
     assert "about 1.5 CPU-hours for 3 pending runs" in out
     assert "pending: HalfCheetah-v5 U(1,32) ordered DFBT-SAC(1) seed 0" in out
+    monkeypatch.setattr("sys.argv", [*argv[:2], "1", "2", *argv[3:]])
+    paper_matrix.main()
+    # 66 + 81 planned, less HalfCheetah's 3 delay-free SAC runs, which both phases plan: each is one run.
+    assert capsys.readouterr().out.startswith("144 runs planned, 1 done, 143 pending")
 
 
 def test_belief_accuracy_reuses_a_finished_belief_only_while_its_budget_is_the_same(tmp_path):

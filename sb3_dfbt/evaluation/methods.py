@@ -20,6 +20,8 @@ method                            agent and the env it learns in
 ``SAC on AR belief``              the same with the D-SAC-like ``AutoregressiveTransformer``
 ``SAC on DFBT belief``            SB3 SAC on ``BeliefObservation`` with the DFBT checkpoint DFBT-SAC uses
 ``SAC (no delay)``                SB3 SAC on the base env: the reference R_sac
+``SAC (no delay, 8-step)``        SB3 SAC with ``n_steps=8`` (SB3's n-step replay buffer) on the base env: DFBT-SAC's
+                                  8-step target alone, with no delay and no belief (a diagnostic)
 ================================  =======================================================
 
 :func:`train_and_evaluate` also reports ``transitions_per_step``: the transitions an agent built on the
@@ -67,7 +69,15 @@ METHODS = (
     "DFBT-SAC (fine-tuned)",
     "SAC on GRU belief",
     "SAC on AR belief",
+    "SAC (no delay, 8-step)",
 )
+#: The methods that learn in the base env, with no delay (``method_env`` ignores the delay for them).
+NO_DELAY = ("SAC (no delay)", "SAC (no delay, 8-step)")
+#: SB3 SAC settings per plain-SAC method, where it has any.
+SAC_METHOD_KWARGS: dict[str, dict[str, Any]] = {
+    # SB3's own n-step target: rewards summed over 8 behaviour steps, γ^8 on the bootstrap, as DFBT-SAC's.
+    "SAC (no delay, 8-step)": dict(n_steps=8),
+}
 NEEDS_BELIEF = {
     "DFBT-SAC": "dfbt",
     "DFBT-SAC (forecast)": "dfbt",
@@ -104,7 +114,7 @@ def method_env(
     if method not in METHODS:
         raise ValueError(f"unknown method {method!r}; choose from {METHODS}")
     base = gym.make(env_id)
-    if method == "SAC (no delay)":
+    if method in NO_DELAY:
         return base
     if method == "A-SAC":
         return DelayedObservation(base, delay, arrival=arrival, flatten=True, horizon=horizon)
@@ -121,7 +131,8 @@ def method_env(
 def method_model(method: str, env: gym.Env, seed: int, **sac_kwargs: Any) -> OffPolicyAlgorithm:
     """A fresh agent for ``method``, with the same SAC settings for every method."""
     cls = method_class(method)
-    return cls("MlpPolicy", env, seed=seed, **{**DFBT_SAC_KWARGS.get(method, {}), **sac_kwargs})
+    own = DFBT_SAC_KWARGS.get(method, SAC_METHOD_KWARGS.get(method, {}))
+    return cls("MlpPolicy", env, seed=seed, **{**own, **sac_kwargs})
 
 
 def method_class(method: str) -> type[OffPolicyAlgorithm]:
