@@ -70,6 +70,7 @@ import signal
 import socket
 import sys
 import time
+from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -187,6 +188,11 @@ def phase_runs(phase: int) -> list[Run]:
     else:
         raise SystemExit(f"--phase {phase}: the phases are {' and '.join(map(str, PHASES))}")
     return list(dict.fromkeys(runs))  # the reference runs are shared between settings
+
+
+def planned_runs(phases: Iterable[int]) -> list[Run]:
+    """The runs of ``phases``, each once: the phases share a task's delay-free SAC runs."""
+    return list(dict.fromkeys(r for p in phases for r in phase_runs(p)))
 
 
 def belief_path(env_id: str, kind: str, horizon: int, budget: Budget) -> Path:
@@ -668,7 +674,7 @@ def main() -> None:
     ):
         parser.error("--workers, --steps, --eval-every and --episodes must be >= 1, and --stop-after > 0")
     budget = Budget(args.steps, args.eval_every, args.episodes, args.results, args.agents)
-    planned = list(dict.fromkeys(r for p in args.phase for r in phase_runs(p)))  # the phases share R_sac's runs
+    planned = planned_runs(args.phase)
     selected = [
         r
         for r in planned
@@ -683,8 +689,8 @@ def main() -> None:
     if args.list:
         for r in pending:
             print(f"  pending: {r.env_id} {r.setting} {r.method} seed {r.seed}")
-        every_phase = [r for p in PHASES for r in phase_runs(p)]  # a phase-2 cell is timed by phase 1's runs too
-        print(pending_estimate(pending, saved_results(every_phase, budget)))
+        # A phase-2 cell is timed by phase 1's runs too.
+        print(pending_estimate(pending, saved_results(planned_runs(PHASES), budget)))
         return
     train = not args.tables
     if train:
