@@ -50,7 +50,9 @@ A checkpoint whose recorded dataset root is not on the machine is checked on ``-
 With ``--storage URL --study NAME`` the matrix is an Optuna study with a ``GridSampler`` over
 its runs (one trial per run, its result JSON in the trial's user attributes), and this process
 is one worker: start any number, on any machines that reach the storage, one torch thread
-each. The grid gives trial k the k-th run, so no two workers start the same run. A worker
+each. The grid hands each new trial a run that no trial has finished or started; two workers
+that ask at the same moment can still get the same run, and then the trial with the lower
+number trains it while the other gives it up (a pruned trial) and asks again. A worker
 that dies leaves its trial RUNNING; its heartbeat stops, and after the grace period the next
 worker marks it FAIL and queues it again (Optuna's ``RetryHeartbeatStaleTrialCallback``). A run that
 raised is queued again when a worker starts. The tables are then built from the study.
@@ -374,9 +376,24 @@ def open_study(url: str, name: str, cells: list[str], heartbeat: float):
         storage = optuna.storages.JournalStorage(optuna.storages.journal.JournalFileBackend(url))
     else:
         storage = rdb_storage(url, heartbeat)
-    sampler = optuna.samplers.GridSampler({"cell": cells}, seed=0)
+    # No fixed seed: workers with one seed draw the same run whenever they ask at once. The order
+    # of the runs changes no result.
+    sampler = optuna.samplers.GridSampler({"cell": cells})
     return optuna.create_study(
         study_name=name, storage=storage, sampler=sampler, load_if_exists=True, direction="maximize"
+    )
+
+
+def held_elsewhere(number: int, cell: str, others: Iterable) -> bool:
+    """Whether trial ``number`` should give up ``cell``: another trial finished it, or an earlier one
+    (a lower number) is running it. Two trials that run one cell at once see each other RUNNING, and
+    only the later gives way, so exactly one of them trains it."""
+    import optuna  # Lazy on purpose: only --storage needs Optuna
+
+    state = optuna.trial.TrialState
+    return any(
+        t.params.get("cell") == cell and (t.state == state.COMPLETE or (t.state == state.RUNNING and t.number < number))
+        for t in others
     )
 
 
@@ -400,13 +417,13 @@ def study_worker(
     def objective(trial) -> float:
         cell = trial.suggest_categorical("cell", sorted(cells))
         others = [t for t in study.get_trials(deepcopy=False) if t.number != trial.number]
-        taken = {t.params.get("cell") for t in others if t.state in (state.COMPLETE, state.RUNNING)}
-        if cell in taken:
-            # A repeat (the grid handed out a cell twice: a retried trial, or the grid is used up): leave it
-            # to the trial that has it. Stop only when every cell is done or being done elsewhere.
+        if held_elsewhere(trial.number, cell, others):
+            # A repeat (the grid handed out a cell twice: two workers asked at once, or the grid is used
+            # up): leave it to the trial that has it. Stop only when every cell is done or being done.
+            taken = {t.params.get("cell") for t in others if t.state in (state.COMPLETE, state.RUNNING)}
             if set(cells) <= taken:
                 study.stop()
-            raise optuna.TrialPruned(f"{cell} is done or running in another trial")
+            raise optuna.TrialPruned(f"{cell} is done or running in an earlier trial")
         run = cells[cell]
         trial.set_user_attr("worker", worker)
         # A run saved before (on this disk, by an earlier session or worker) counts as done.

@@ -104,3 +104,19 @@ def test_workers_that_start_together_on_an_empty_database_all_connect(postgres_u
         thread.join(timeout=120)
     assert not errors and len(storages) == 6, errors
     assert storages[0].get_all_studies() == []
+
+
+def test_of_two_trials_that_run_one_cell_at_once_exactly_one_gives_way():
+    """Two workers that ask the grid at once can draw the same cell; both then see the other RUNNING.
+    If both gave way, the cell would never run (the grid counts a pruned trial as visited)."""
+    from types import SimpleNamespace
+
+    paper_matrix = load_benchmark("paper_matrix")
+    state = optuna.trial.TrialState
+    trial = lambda number, st, cell="x": SimpleNamespace(number=number, state=st, params={"cell": cell})  # noqa: E731
+    first, second = trial(4, state.RUNNING), trial(7, state.RUNNING)
+    assert not paper_matrix.held_elsewhere(4, "x", [second])  # the earlier trial trains it
+    assert paper_matrix.held_elsewhere(7, "x", [first])  # the later one gives way
+    assert paper_matrix.held_elsewhere(2, "x", [trial(9, state.COMPLETE)])  # done already, by any trial
+    assert not paper_matrix.held_elsewhere(7, "x", [trial(4, state.FAIL), trial(5, state.PRUNED)])
+    assert not paper_matrix.held_elsewhere(7, "x", [trial(4, state.RUNNING, "y")])
