@@ -9,6 +9,7 @@ agent of the matrix (``paper_matrix.py``, saved under ``runs/paper_matrix/``) is
 
 - trained at U(1,32) independent: at Δ0, Δ8, Δ32 and U(1,64) independent;
 - trained at Δ32: at Δ0 and U(1,32) independent;
+- trained at Δ128: at Δ0 (what the forecast error costs at the longest delay);
 
 beside its score where it was trained. Δ0 (the env with no delay) is a diagnostic for the agents
 on a belief: their actor then sees the true current state, which is what a perfect belief would
@@ -57,8 +58,9 @@ from sb3_dfbt.report import header, machine_description, markdown_table, script_
 SHIFTS = {
     "U(1,32) independent": [(0, "ordered"), (8, "ordered"), (32, "ordered"), ((1, 64), "independent")],
     "32": [(0, "ordered"), ((1, 32), "independent")],
+    "128": [(0, "ordered")],  # Δ0 has no window, so the 128-row one of these agents needs no room here
 }
-WINDOW = 32  # the trained window length of every agent above
+WINDOW = 32  # the trained window length of every agent scored at a delay above
 READS_THE_WINDOW = ("A-SAC", "BPQL", "ADRL")
 
 
