@@ -472,7 +472,8 @@ def paper_value(env_id: str, method: str, setting: str) -> str:
 
 
 #: The agent claims this matrix tests in each setting, the paper's and one diagnostic of its N-step target:
-#: (claim, method, compared with). ``None`` compares with the best of the other methods of that setting.
+#: (claim, method, compared with). ``None`` compares with the best rival of that setting: every other method
+#: but those in ``NOT_RIVALS``.
 AGENT_CLAIMS = (
     ("DFBT-SAC is the best method", "DFBT-SAC (forecast)", None),
     ("N-step targets beat 1-step ones (DFBT-SAC against DFBT-SAC(1))", "DFBT-SAC (forecast)", "DFBT-SAC(1)"),
@@ -493,6 +494,11 @@ AGENT_CLAIMS = (
         EIGHT_STEP_SAC,
     ),
 )
+
+
+#: DFBT-SAC with online belief fine-tuning is DFBT-SAC itself with one option on: the paper compares the two in a
+#: table of their own (Table 4), so it is no rival in "DFBT-SAC is the best method".
+NOT_RIVALS = frozenset({"DFBT-SAC (fine-tuned)"})
 
 
 def verdict(ours: list[float], theirs: list[float]) -> str:
@@ -526,7 +532,11 @@ def claims_section(norms: dict[tuple[str, str], list[float]], checks: dict[Path,
     for setting in dict.fromkeys(s for s, _ in norms):
         for claim, method, other in AGENT_CLAIMS:
             if other is None:
-                rivals = [(m, xs) for (s, m), xs in norms.items() if s == setting and m != method and xs]
+                rivals = [
+                    (m, xs)
+                    for (s, m), xs in norms.items()
+                    if s == setting and m != method and m not in NOT_RIVALS and xs
+                ]
                 if not rivals:
                     continue
                 other = max(rivals, key=lambda mx: np.mean(mx[1]))[0]

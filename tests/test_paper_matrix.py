@@ -27,10 +27,12 @@ def test_verdict(ours, theirs, expected):
 
 
 def test_claims_section_compares_with_the_best_rival_and_checks_the_belief_ratio():
+    """The best rival is the best other method but DFBT-SAC's own fine-tuned variant."""
     norms = {
         ("32", "DFBT-SAC (forecast)"): [0.8, 0.9],
         ("32", "DFBT-SAC(1)"): [0.4, 0.5],
         ("32", "BPQL"): [0.6, 0.7],  # the best rival, so "best method" is against BPQL
+        ("32", "DFBT-SAC (fine-tuned)"): [0.9, 1.0],  # DFBT-SAC itself with fine-tuning: no rival
         ("32", "SAC on DFBT belief"): [0.1, 0.1],
         ("32", "SAC on recursive belief"): [],
     }
