@@ -50,7 +50,7 @@ from paper_matrix import (  # a sibling script: Python puts benchmarks/ on sys.p
 from tqdm.auto import tqdm
 
 from sb3_dfbt.evaluation import EVAL_SEED_OFFSET, evaluate_returns, normalized_return, random_returns
-from sb3_dfbt.evaluation.methods import NEEDS_BELIEF, method_class, method_env
+from sb3_dfbt.evaluation.methods import NEEDS_BELIEF, load_agent, method_env
 from sb3_dfbt.files import write_text_atomic
 from sb3_dfbt.report import header, machine_description, markdown_table, script_command, slug, write_markdown
 
@@ -105,7 +105,7 @@ def shift_returns(run: Run, result: dict, delay, arrival: str, label: str, budge
     if env is None:
         return None
     # Loaded without the env: a belief agent keeps the env's belief (h128 at U(1,64)), not its own.
-    agent = method_class(run.method).load(budget.agents / slug(run.env_id) / result["agent"], device="cpu")
+    agent = load_agent(run.method, budget.agents / slug(run.env_id) / result["agent"])
     returns = [float(x) for x in evaluate_returns(agent, env, episodes, EVAL_SEED_OFFSET)]
     record = dict(
         agent=result["agent"], agent_finished_at=result["finished_at"], scored=label, episodes=episodes, returns=returns

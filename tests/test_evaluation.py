@@ -140,6 +140,43 @@ def test_the_paper_matrix_methods_build_their_agents(tmp_path):
     assert eight.observation_space.shape == (3,)  # Pendulum's own state, no delay window
 
 
+def test_an_eight_step_sac_loads_without_sb3s_spurious_warning_and_keeps_its_n_steps(tmp_path, recwarn):
+    from stable_baselines3 import SAC
+    from stable_baselines3.common.buffers import NStepReplayBuffer
+
+    from sb3_dfbt.evaluation.methods import load_agent, method_env, method_model
+
+    method = "SAC (no delay, 8-step)"
+    env = method_env("Pendulum-v1", method, 4)
+    method_model(method, env, seed=0, gamma=0.95).save(tmp_path / "eight.zip")
+    recwarn.clear()
+    loaded = load_agent(method, tmp_path / "eight.zip", env=env)
+    assert not [w for w in recwarn if "is ignored" in str(w.message)]
+    assert isinstance(loaded.replay_buffer, NStepReplayBuffer)
+    assert (loaded.replay_buffer.n_steps, loaded.replay_buffer.gamma) == (8, 0.95)
+    spoiled = SAC.load(tmp_path / "eight.zip", replay_buffer_kwargs={"n_steps": 3, "gamma": 0.95})
+    spoiled.save(tmp_path / "spoiled.zip")  # a buffer that lost the agent's n-step setting is refused
+    with pytest.raises(ValueError, match="n_steps=3, gamma=0.95, but the agent n_steps=8"):
+        load_agent(method, tmp_path / "spoiled.zip", env=env)
+
+
+def test_a_segment_resumes_only_under_the_settings_that_saved_it(tmp_path):
+    from sb3_dfbt.evaluation.methods import read_segment, run_settings
+
+    saved = run_settings(method="BPQL", delay=(1, 4), seed=0, sac_kwargs={"learning_starts": 50})
+    (tmp_path / "state.json").write_text(json.dumps(dict(steps_done=100, settings=saved)))
+    assert read_segment(tmp_path, run_settings(method="BPQL", delay=(1, 4), seed=0, sac_kwargs={"learning_starts": 50}))
+    other = run_settings(method="BPQL", delay=4, seed=0, sac_kwargs={"learning_starts": 60})
+    with pytest.raises(ValueError, match="delay: saved \\[1, 4\\], now 4; sac_kwargs: saved .*50.*, now .*60") as error:
+        read_segment(tmp_path, other)
+    assert "delete the folder to start this run over" in str(error.value)
+    with pytest.raises(ValueError, match="seed: saved 0, now not given"):
+        read_segment(tmp_path, run_settings(method="BPQL", delay=(1, 4), sac_kwargs={"learning_starts": 50}))
+    (tmp_path / "state.json").write_text(json.dumps(dict(steps_done=100)))  # saved before settings were recorded
+    with pytest.warns(UserWarning, match="does not record the settings"):
+        assert read_segment(tmp_path, saved) == dict(steps_done=100)
+
+
 @pytest.mark.parametrize("method", ["BPQL", "A-SAC", "SAC (no delay, 8-step)"])
 def test_a_run_in_saved_segments_resumes_after_a_kill(tmp_path, method):
     from sb3_dfbt.evaluation.methods import train_and_evaluate
@@ -169,6 +206,9 @@ def test_a_run_in_saved_segments_resumes_after_a_kill(tmp_path, method):
         "buffer-100.pkl",
         "state.json",
     ]
+    assert state["settings"]["method"] == method and state["settings"]["delay"] == [1, 4]
+    with pytest.raises(ValueError, match="other settings \\(seed: saved 0, now 1\\)"):  # not this run's segment
+        train_and_evaluate("Pendulum-v1", method, (1, 4), 1, 300, resume_dir=tmp_path / "b", segment=100, **run)
     resumed = train_and_evaluate("Pendulum-v1", method, (1, 4), 0, 300, resume_dir=tmp_path / "b", segment=100, **run)
     assert resumed["resumed_from"] == 100 and [x for x, _ in resumed["curve"]] == [100, 200, 300]
     assert resumed["curve"][0] == whole["curve"][0]  # the saved part of the curve is kept as it was

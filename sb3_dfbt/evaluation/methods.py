@@ -36,6 +36,7 @@ import json
 import os
 import shutil
 import time
+import warnings
 from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
@@ -43,6 +44,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 from stable_baselines3 import SAC
+from stable_baselines3.common.buffers import NStepReplayBuffer
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 
@@ -143,6 +145,30 @@ def method_class(method: str) -> type[OffPolicyAlgorithm]:
     return DFBTSAC if method in DFBT_SAC_KWARGS else classes.get(method, SAC)
 
 
+def load_agent(method: str, path: str | Path, env: gym.Env | None = None) -> OffPolicyAlgorithm:
+    """``method``'s agent saved at ``path`` (an SB3 ``.zip``), on the CPU, with ``env`` if given.
+
+    SB3 2.7 warns "``n_steps=8`` is ignored because a custom ``replay_buffer_class``" whenever an
+    n-step SAC loads: the saved model names the ``NStepReplayBuffer`` it built itself, and its
+    saved ``replay_buffer_kwargs`` do carry ``n_steps``. That one warning is dropped here, and the
+    loaded buffer is checked instead, so a buffer that truly lost its n-step setting still fails.
+    """
+    with warnings.catch_warnings():
+        warnings.filterwarnings(
+            "ignore",
+            message=r"`n_steps=\d+` is ignored because a custom `replay_buffer_class` "
+            r"\(`NStepReplayBuffer`\)",
+        )
+        model = method_class(method).load(path, env=env, device="cpu")
+    buffer = model.replay_buffer
+    if isinstance(buffer, NStepReplayBuffer) and (buffer.n_steps, buffer.gamma) != (model.n_steps, model.gamma):
+        raise ValueError(
+            f"{path}: its replay buffer has n_steps={buffer.n_steps}, gamma={buffer.gamma}, but the agent "
+            f"n_steps={model.n_steps}, gamma={model.gamma}; save the agent again with a matching buffer"
+        )
+    return model
+
+
 def _save_buffer(model: OffPolicyAlgorithm, path: Path) -> None:
     """The replay buffer as plain arrays (never a pickle): our algorithms' own format, or SB3's ReplayBuffer rows."""
     if isinstance(model, DelayFreeCriticSAC):
@@ -212,12 +238,26 @@ def train_and_evaluate(
     if segment is not None and (not isinstance(segment, int) or segment < 1):
         raise ValueError(f"segment={segment!r} must be an int >= 1 (env steps between saved segments)")
     folder = None if resume_dir is None else Path(resume_dir)
-    state = read_segment(folder)
+    # What decides the run's result: a segment left by a run with other arguments must not be continued.
+    settings = run_settings(
+        env_id=env_id,
+        method=method,
+        delay=delay,
+        seed=seed,
+        steps=steps,
+        arrival=arrival,
+        eval_every=eval_every,
+        curve_episodes=curve_episodes,
+        episodes=episodes,
+        sac_kwargs=dict(sac_kwargs or {}),
+        beliefs={kind: Path(path).name for kind, path in (beliefs or {}).items()},
+    )
+    state = read_segment(folder, settings)
     env = method_env(env_id, method, delay, beliefs=beliefs, arrival=arrival)
     if state is None or folder is None:
         model = method_model(method, env, seed, **dict(sac_kwargs or {}))
     else:
-        model = method_class(method).load(folder / state["agent"], env=env, device="cpu")
+        model = load_agent(method, folder / state["agent"], env=env)
         _load_buffer(model, folder / state["buffer"])
     # DFBT-SAC's evaluation env acts with the agent's own belief object, so fine-tuned weights are scored.
     own_belief = getattr(model, "belief", None)
@@ -235,7 +275,7 @@ def train_and_evaluate(
     while model.num_timesteps < steps:
         model.learn(min(segment or steps, steps - model.num_timesteps), callback=curve, reset_num_timesteps=False)
         if folder is not None and model.num_timesteps < steps:
-            save_segment(model, folder, curve.points, curve.seconds)
+            save_segment(model, folder, curve.points, curve.seconds, settings)
     if save_path is not None:
         model.save(save_path)
     returns = evaluate_returns(model, eval_env, episodes, EVAL_SEED_OFFSET)
@@ -301,22 +341,58 @@ class LearningCurve(BaseCallback):
             self.on_steps(self.steps % self.report_every)
 
 
-def read_segment(folder: Path | None) -> dict[str, Any] | None:
-    """The last saved segment of a run (``state.json``), or None when there is none."""
+def run_settings(**settings: Any) -> dict[str, Any]:
+    """The run's arguments as JSON gives them back (tuples become lists), so a saved copy compares equal."""
+    return json.loads(json.dumps(settings, default=repr))
+
+
+def read_segment(folder: Path | None, settings: Mapping[str, Any] | None = None) -> dict[str, Any] | None:
+    """The last saved segment of a run (``state.json``), or None when there is none.
+
+    With ``settings``, a segment saved by a run with other settings is refused (the error names
+    each that differs); one saved before segments recorded their settings resumes with a warning.
+    """
     if folder is None or not (folder / "state.json").is_file():
         return None
-    return json.loads((folder / "state.json").read_text())
+    state = json.loads((folder / "state.json").read_text())
+    if settings is None:
+        return state
+    saved = state.get("settings")
+    if saved is None:
+        warnings.warn(
+            f"the segment in {folder} does not record the settings of the run that saved it (an older "
+            "sb3-dfbt wrote it); it is resumed as this run. Delete the folder to start the run over instead.",
+            stacklevel=3,
+        )
+        return state
+    differ = [f"{k}: saved {saved.get(k)!r}, now {v!r}" for k, v in settings.items() if saved.get(k) != v]
+    differ += [f"{k}: saved {saved[k]!r}, now not given" for k in saved if k not in settings]
+    if differ:
+        raise ValueError(
+            f"the segment in {folder} was saved by a run with other settings ({'; '.join(differ)}). "
+            "Run with the saved settings to resume it, or delete the folder to start this run over."
+        )
+    return state
 
 
-def save_segment(model: OffPolicyAlgorithm, folder: Path, curve: list[tuple[int, float]], seconds: float) -> None:
-    """Save the run so far: the agent, its buffer, then ``state.json`` last (a kill leaves the previous one whole)."""
+def save_segment(
+    model: OffPolicyAlgorithm,
+    folder: Path,
+    curve: list[tuple[int, float]],
+    seconds: float,
+    settings: Mapping[str, Any] | None = None,
+) -> None:
+    """Save the run so far: the agent, its buffer, then ``state.json`` last (a kill leaves the previous one whole).
+
+    ``settings`` (from ``run_settings``) are recorded, so that a later run with others is refused.
+    """
     folder.mkdir(parents=True, exist_ok=True)
     done = model.num_timesteps
     agent, buffer = f"agent-{done}.zip", f"buffer-{done}.pkl"
     with atomic_write(folder / agent) as tmp:
         model.save(tmp)
     _save_buffer(model, folder / buffer)
-    state = dict(steps_done=done, agent=agent, buffer=buffer, curve=curve, seconds=seconds)
+    state = dict(steps_done=done, agent=agent, buffer=buffer, curve=curve, seconds=seconds, settings=settings)
     write_text_atomic(folder / "state.json", json.dumps(state))
     for old in folder.glob("*-*.*"):  # earlier segments, now superseded
         if old.name not in (agent, buffer):
