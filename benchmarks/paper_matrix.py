@@ -29,9 +29,10 @@ L1 per horizon.
 Every run is saved when it finishes (one JSON under ``results/paper_matrix/<env>/agents/``,
 written atomically, committed; the trained agent under ``runs/paper_matrix/``, not committed),
 so the matrix grows over several sessions and machines. A run in progress is also saved every
-``eval_every`` steps (agent, replay buffer as plain arrays, curve so far, under
-``runs/paper_matrix/<env>/segments/``): a run that is killed goes on from its last segment
-next time, in a fresh episode, instead of starting over.
+``eval_every`` steps (agent, replay buffer as plain arrays, curve so far and the run's settings,
+under ``runs/paper_matrix/<env>/segments/``): a run that is killed goes on from its last segment
+next time, in a fresh episode, instead of starting over. A segment saved with other settings
+(SAC's, the budget's, the beliefs') is refused, with each difference named.
 ``--workers N`` runs N at once, one torch thread each; ``--stop-after M`` starts no run that
 could not be started before M minutes and, at M minutes, stops the ones still running (their
 result JSON is never written; their last segment is kept and resumed next time) and exits 0
