@@ -20,11 +20,11 @@ and α; batch 256; τ 0.005; γ 0.99; [256, 256]) with the paper's 5000 random s
 (``learning_starts``). The paper's split learning rates and actor delay are options of our own
 algorithms only, so they are left at SAC's values here, and every method is on the same footing.
 
-Beliefs are pretrained on the task's mixed dataset for a fixed number of updates (``--pretrain-updates``;
-never a wall-clock budget), one per horizon (32 serves Δ32 and U(1,32), 128 serves Δ128), with a
-test split of whole episodes; before any agent uses one it must beat the "state does not change"
-guess at every horizon it serves on those test episodes. The tables name each checkpoint with its
-L1 per horizon.
+Beliefs are pretrained on the task's mixed dataset for a fixed number of updates (``PRETRAIN_UPDATES``,
+20000, named in each checkpoint's file; never a wall-clock budget), one per horizon (32 serves Δ32
+and U(1,32), 128 serves Δ128), with a test split of whole episodes; before any agent uses one it
+must beat the "state does not change" guess at every horizon it serves on those test episodes.
+The tables name each checkpoint with its L1 per horizon.
 
 Every run is saved when it finishes (one JSON under ``results/paper_matrix/<env>/agents/``,
 written atomically, committed; the trained agent under ``runs/paper_matrix/``, not committed),
