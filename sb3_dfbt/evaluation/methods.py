@@ -44,13 +44,13 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 from stable_baselines3 import SAC
-from stable_baselines3.common.buffers import NStepReplayBuffer
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 
 from sb3_dfbt.adrl import ADRL
 from sb3_dfbt.bpql import BPQL
 from sb3_dfbt.common.delay_free import DelayFreeCriticSAC
+from sb3_dfbt.common.loading import load_agent_file
 from sb3_dfbt.dfbt_sac import DFBTSAC
 from sb3_dfbt.evaluation import EVAL_SEED_OFFSET, evaluate_returns
 from sb3_dfbt.files import atomic_write, write_bytes_atomic, write_text_atomic
@@ -146,27 +146,8 @@ def method_class(method: str) -> type[OffPolicyAlgorithm]:
 
 
 def load_agent(method: str, path: str | Path, env: gym.Env | None = None) -> OffPolicyAlgorithm:
-    """``method``'s agent saved at ``path`` (an SB3 ``.zip``), on the CPU, with ``env`` if given.
-
-    SB3 2.7 warns "``n_steps=8`` is ignored because a custom ``replay_buffer_class``" whenever an
-    n-step SAC loads: the saved model names the ``NStepReplayBuffer`` it built itself, and its
-    saved ``replay_buffer_kwargs`` do carry ``n_steps``. That one warning is dropped here, and the
-    loaded buffer is checked instead, so a buffer that truly lost its n-step setting still fails.
-    """
-    with warnings.catch_warnings():
-        warnings.filterwarnings(
-            "ignore",
-            message=r"`n_steps=\d+` is ignored because a custom `replay_buffer_class` "
-            r"\(`NStepReplayBuffer`\)",
-        )
-        model = method_class(method).load(path, env=env, device="cpu")
-    buffer = model.replay_buffer
-    if isinstance(buffer, NStepReplayBuffer) and (buffer.n_steps, buffer.gamma) != (model.n_steps, model.gamma):
-        raise ValueError(
-            f"{path}: its replay buffer has n_steps={buffer.n_steps}, gamma={buffer.gamma}, but the agent "
-            f"n_steps={model.n_steps}, gamma={model.gamma}; save the agent again with a matching buffer"
-        )
-    return model
+    """``method``'s agent saved at ``path`` (an SB3 ``.zip``), on the CPU, with ``env`` if given."""
+    return load_agent_file(method_class(method), path, env=env, device="cpu")
 
 
 def _save_buffer(model: OffPolicyAlgorithm, path: Path) -> None:
