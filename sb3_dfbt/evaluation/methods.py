@@ -214,12 +214,12 @@ def train_and_evaluate(
     last, so a kill at any point leaves the previous segment whole). A call that finds a saved
     segment goes on from it, in a fresh episode: the interrupted episode's last steps are
     lost, as in any SB3 resume. In one process, segments change nothing: ``learn()`` simply
-    goes on where it stopped.
+    goes on where it stopped. A segment records the arguments that decide the run's result, and
+    one saved by a run with other arguments is refused (``read_segment``).
     """
     if segment is not None and (not isinstance(segment, int) or segment < 1):
         raise ValueError(f"segment={segment!r} must be an int >= 1 (env steps between saved segments)")
     folder = None if resume_dir is None else Path(resume_dir)
-    # What decides the run's result: a segment left by a run with other arguments must not be continued.
     settings = run_settings(
         env_id=env_id,
         method=method,
