@@ -1,4 +1,4 @@
-"""Loading a saved SB3 agent, without the one warning SB3 2.7 gives wrongly on load."""
+"""Loading a saved SB3 agent, without the one warning SB3 gives wrongly on load."""
 
 from __future__ import annotations
 
@@ -12,8 +12,9 @@ from stable_baselines3.common.buffers import NStepReplayBuffer
 
 Algorithm = TypeVar("Algorithm", bound=BaseAlgorithm)
 
-# SB3 2.7 warns on every load of an n-step agent: the saved model names the NStepReplayBuffer it built
-# itself as a "custom" replay_buffer_class, although its saved replay_buffer_kwargs carry n_steps.
+# SB3 (2.9.2 here; the check came with DLR-RM/stable-baselines3#2275) warns on every load of an n-step agent:
+# the saved model names the NStepReplayBuffer it built itself as a "custom" replay_buffer_class, although its
+# saved replay_buffer_kwargs carry n_steps.
 SPURIOUS_N_STEP_WARNING = r"`n_steps=\d+` is ignored because a custom `replay_buffer_class` \(`NStepReplayBuffer`\)"
 
 
