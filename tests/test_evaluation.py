@@ -172,6 +172,16 @@ def test_a_segment_resumes_only_under_the_settings_that_saved_it(tmp_path):
     assert "delete the folder to start this run over" in str(error.value)
     with pytest.raises(ValueError, match="seed: saved 0, now not given"):
         read_segment(tmp_path, run_settings(method="BPQL", delay=(1, 4), sac_kwargs={"learning_starts": 50}))
+
+    # A schedule is kept by its name: its repr's memory address would differ in the next process.
+    def linear(progress: float) -> float:
+        return 3e-4 * progress
+
+    schedule = run_settings(sac_kwargs={"learning_rate": linear, "activation": gym.Env})["sac_kwargs"]
+    assert schedule == {
+        "learning_rate": f"{__name__}.test_a_segment_resumes_only_under_the_settings_that_saved_it.<locals>.linear",
+        "activation": "gymnasium.core.Env",
+    }
     (tmp_path / "state.json").write_text(json.dumps(dict(steps_done=100)))  # saved before settings were recorded
     with pytest.warns(UserWarning, match="does not record the settings"):
         assert read_segment(tmp_path, saved) == dict(steps_done=100)

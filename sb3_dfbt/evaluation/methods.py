@@ -323,8 +323,17 @@ class LearningCurve(BaseCallback):
 
 
 def run_settings(**settings: Any) -> dict[str, Any]:
-    """The run's arguments as JSON gives them back (tuples become lists), so a saved copy compares equal."""
-    return json.loads(json.dumps(settings, default=repr))
+    """The run's arguments as JSON gives them back (tuples become lists), so a saved copy compares equal.
+
+    A function or class (a learning-rate schedule, an activation) is kept by its qualified name, not
+    its ``repr``, whose memory address would differ in every process and refuse every resume.
+    """
+    return json.loads(json.dumps(settings, default=_by_name))
+
+
+def _by_name(value: Any) -> str:
+    name = getattr(value, "__qualname__", None)
+    return repr(value) if name is None else f"{getattr(value, '__module__', '')}.{name}"
 
 
 def read_segment(folder: Path | None, settings: Mapping[str, Any] | None = None) -> dict[str, Any] | None:
