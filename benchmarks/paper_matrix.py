@@ -24,7 +24,11 @@ Beliefs are pretrained on the task's mixed dataset for a fixed number of updates
 20000, named in each checkpoint's file; never a wall-clock budget), one per horizon (32 serves Δ32
 and U(1,32), 128 serves Δ128), with a test split of whole episodes; before any agent uses one it
 must beat the "state does not change" guess at every horizon it serves on those test episodes.
-The tables name each checkpoint with its L1 per horizon.
+The tables name each checkpoint with its L1 per horizon. Each check is recorded beside its checkpoint
+(``<name>.check.json``, committed, with the checkpoint's SHA-256; git ignores the checkpoint itself), so a
+fresh clone rebuilds the tables without the checkpoints or the dataset. Each run records the SHA-256 of
+the checkpoint it acted on, and a table names any run whose checkpoint is not the checked one (a belief
+pretrained again under the same name).
 
 Every run is saved when it finishes (one JSON under ``results/paper_matrix/<env>/agents/``,
 written atomically, committed; the trained agent under ``runs/paper_matrix/``, not committed),
@@ -83,7 +87,7 @@ from tqdm.auto import tqdm
 
 from sb3_dfbt.evaluation import normalized_return, random_returns
 from sb3_dfbt.evaluation.methods import NEEDS_BELIEF, train_and_evaluate
-from sb3_dfbt.files import write_text_atomic
+from sb3_dfbt.files import file_sha256, write_text_atomic
 from sb3_dfbt.report import (
     header,
     learning_curve_figure,
@@ -92,6 +96,7 @@ from sb3_dfbt.report import (
     save_figure,
     script_command,
     slug,
+    utc_date,
     write_markdown,
 )
 
@@ -234,14 +239,46 @@ def pretrain_beliefs(runs: list[Run], budget: Budget, data_root: Path, threads: 
             )
 
 
-def check_beliefs(runs: list[Run], budget: Budget, data_root: Path | None = None) -> dict[Path, dict]:
-    """Check every existing belief ``runs`` need against the no-change guess (stops if one loses); for the tables.
-    ``data_root`` holds the datasets where a checkpoint's recorded root is not on this machine."""
-    return {
-        path: {**check_belief(str(path), belief_horizon(path), data_root), "kind": kind}
-        for _, kind, path in needed_beliefs(runs, budget)
-        if path.is_file()
+def check_record(path: Path) -> Path:
+    """Where a checkpoint's check is kept: beside it, and committed, as git ignores the checkpoint (``*.pt``)."""
+    return path.with_suffix(".check.json")
+
+
+def save_check(path: Path, check: dict) -> None:
+    record = {
+        **check,
+        "path": path.name,  # the folder differs between machines
+        "sha256": file_sha256(path),
+        "split_key": list(check["split_key"]),
+        "errors": {str(h): {k: float(v) for k, v in e.items()} for h, e in check["errors"].items()},
+        "checked": utc_date(),
+        "machine": machine_description(versions=["torch"]),
     }
+    write_text_atomic(check_record(path), json.dumps(record, indent=1) + "\n")
+
+
+def load_check(path: Path) -> dict:
+    record = json.loads(check_record(path).read_text())
+    errors = {int(h): e for h, e in record["errors"].items()}
+    return {**record, "path": str(path), "split_key": tuple(record["split_key"]), "errors": errors}
+
+
+def check_beliefs(runs: list[Run], budget: Budget, data_root: Path | None = None) -> dict[Path, dict]:
+    """Check every belief ``runs`` need against the no-change guess (stops if one loses); for the tables.
+
+    ``data_root`` holds the datasets where a checkpoint's recorded root is not on this machine. Each check
+    is recorded beside its checkpoint (``check_record``, with the checkpoint's SHA-256). The record stands in
+    for the check while the checkpoint is the same file, and where it is not on this machine at all (a fresh
+    clone), so the tables keep every belief's row without the dataset.
+    """
+    checks = {}
+    for _, kind, path in needed_beliefs(runs, budget):
+        record = check_record(path)
+        if path.is_file() and not (record.is_file() and load_check(path)["sha256"] == file_sha256(path)):
+            save_check(path, check_belief(str(path), belief_horizon(path), data_root))
+        if record.is_file():
+            checks[path] = {**load_check(path), "kind": kind}
+    return checks
 
 
 def train_one(run: Run, budget: Budget, beliefs: dict[str, str]) -> str:
@@ -274,6 +311,7 @@ def train_one(run: Run, budget: Budget, beliefs: dict[str, str]) -> str:
         episodes=budget.episodes,
         sac_kwargs=SAC_KWARGS,
         beliefs={k: Path(v).name for k, v in beliefs.items()},
+        belief_sha256={k: file_sha256(v) for k, v in beliefs.items()},  # which checkpoint of that name
         agent=agent.name,
         started_at=started,
         finished_at=time.time(),
@@ -568,6 +606,26 @@ def claims_section(norms: dict[tuple[str, str], list[float]], checks: dict[Path,
     return lines + [""]
 
 
+def other_checkpoint_lines(results: dict[Run, dict], checks: dict[Path, dict]) -> list[str]:
+    """A warning for each checked checkpoint that some runs used in other bytes under the same name (a belief
+    pretrained again after its file was lost): their cells are not on the checked belief. Runs from before
+    results recorded ``belief_sha256`` cannot be told apart, and are not counted."""
+    lines = []
+    for path, c in sorted(checks.items()):
+        other = [
+            r
+            for r, res in results.items()
+            for kind, name in res.get("beliefs", {}).items()
+            if name == path.name and res.get("belief_sha256", {}).get(kind, c["sha256"]) != c["sha256"]
+        ]
+        if other:
+            lines.append(
+                f"**{len(other)} runs used another `{path.name}` than the checked one** (SHA-256 differs): "
+                + ", ".join(f"{r.setting} {r.method} s{r.seed}" for r in other)
+            )
+    return lines + [""] if lines else []
+
+
 def saved_results(planned: list[Run], budget: Budget) -> dict[Run, dict]:
     return {r: json.loads(r.result_path(budget).read_text()) for r in planned if r.result_path(budget).is_file()}
 
@@ -609,6 +667,7 @@ def build_tables(
             lines += belief_section(
                 {c["kind"]: c for p, c in env_checks.items() if f"-h{horizon}-" in p.name}, horizon
             ) + [""]
+        lines += other_checkpoint_lines(done, env_checks)
         rows, norms = [], {}
         for setting in settings:
             for method in methods:

@@ -7,6 +7,7 @@ live process is still writing (left alone).
 
 from __future__ import annotations
 
+import hashlib
 import os
 import re
 import shutil
@@ -99,3 +100,19 @@ def save_figure_atomic(fig: Any, path: str | os.PathLike, dpi: int = 120) -> Pat
     with atomic_write(path) as tmp:
         fig.savefig(tmp, dpi=dpi)
     return Path(path)
+
+
+def file_sha256(path: str | os.PathLike) -> str:
+    """The hex SHA-256 of a file's bytes: which checkpoint a record or a run was made with, by content.
+
+    >>> import tempfile
+    >>> with tempfile.TemporaryDirectory() as d:
+    ...     p = write_text_atomic(Path(d) / "a.txt", "abc")
+    ...     file_sha256(p)[:16]
+    'ba7816bf8f01cfea'
+    """
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()

@@ -57,6 +57,51 @@ def test_claims_section_compares_with_the_best_rival_and_checks_the_belief_ratio
     )
 
 
+def test_a_belief_check_is_recorded_and_stands_in_where_the_checkpoint_is_not_on_this_machine(tmp_path, monkeypatch):
+    """A fresh clone has no checkpoint (git ignores *.pt): the committed check record keeps its table row."""
+    budget = paper_matrix.Budget(results=tmp_path, agents=tmp_path / "runs")
+    run = paper_matrix.Run("HalfCheetah-v5", "SAC on DFBT belief", 32, "ordered", 0)
+    (ckpt,) = (path for *_, path in paper_matrix.needed_beliefs([run], budget))
+    ckpt.parent.mkdir(parents=True)
+    ckpt.write_bytes(b"weights v1")
+    calls = []
+
+    def fake_check(path, horizon, data_root=None):
+        calls.append(Path(path).read_bytes())
+        errors = {h: {"model": np.float32(0.1 * h), "no_change": 1.0} for h in range(1, 33)}
+        return dict(path=path, model="DFBTBelief", dataset="d", split="test", episodes=3, steps=30,
+                    best_update=20000, info={}, split_key=("d", 0.1, 0.1, 0), errors=errors)  # fmt: skip
+
+    monkeypatch.setattr(paper_matrix, "check_belief", fake_check)
+    first = paper_matrix.check_beliefs([run], budget)[ckpt]
+    record = json.loads(paper_matrix.check_record(ckpt).read_text())
+    assert record["path"] == ckpt.name and record["sha256"] == paper_matrix.file_sha256(ckpt)
+    assert paper_matrix.check_beliefs([run], budget)[ckpt] == first and len(calls) == 1  # same bytes: not again
+    ckpt.unlink()
+    kept = paper_matrix.check_beliefs([run], budget)[ckpt]
+    assert kept == first and len(calls) == 1
+    assert kept["errors"][32]["model"] == pytest.approx(3.2) and kept["split_key"] == ("d", 0.1, 0.1, 0)
+    assert "`dfbt-h32-u20000.pt`" in "\n".join(paper_matrix.belief_section({"dfbt": kept}, 32))
+    ckpt.write_bytes(b"weights v2")  # pretrained again: checked again, and the record follows it
+    paper_matrix.check_beliefs([run], budget)
+    assert calls == [b"weights v1", b"weights v2"]
+    assert json.loads(paper_matrix.check_record(ckpt).read_text())["sha256"] == paper_matrix.file_sha256(ckpt)
+
+
+def test_runs_on_another_checkpoint_of_the_same_name_are_named():
+    checks = {Path("dfbt-h32-u20000.pt"): {"sha256": "aaa"}}
+    run = lambda seed: paper_matrix.Run("HalfCheetah-v5", "SAC on DFBT belief", 32, "ordered", seed)  # noqa: E731
+    results = {
+        run(0): {"beliefs": {"dfbt": "dfbt-h32-u20000.pt"}, "belief_sha256": {"dfbt": "aaa"}},
+        run(1): {"beliefs": {"dfbt": "dfbt-h32-u20000.pt"}, "belief_sha256": {"dfbt": "bbb"}},
+        run(2): {"beliefs": {"dfbt": "dfbt-h32-u20000.pt"}},  # from before runs recorded it: unknown, not counted
+    }
+    (line, _) = paper_matrix.other_checkpoint_lines(results, checks)
+    assert line.startswith("**1 runs used another `dfbt-h32-u20000.pt`") and line.endswith("32 SAC on DFBT belief s1")
+    del results[run(1)]
+    assert paper_matrix.other_checkpoint_lines(results, checks) == []
+
+
 def test_delay_shift_scores_are_saved_and_reused_until_the_agent_changes(tmp_path, monkeypatch):
     from sb3_dfbt.evaluation.methods import method_env, method_model
     from sb3_dfbt.report import slug
