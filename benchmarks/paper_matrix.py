@@ -24,11 +24,11 @@ Beliefs are pretrained on the task's mixed dataset for a fixed number of updates
 20000, named in each checkpoint's file; never a wall-clock budget), one per horizon (32 serves Δ32
 and U(1,32), 128 serves Δ128), with a test split of whole episodes; before any agent uses one it
 must beat the "state does not change" guess at every horizon it serves on those test episodes.
-The tables name each checkpoint with its L1 per horizon. Each check is recorded beside its checkpoint
-(``<name>.check.json``, committed, with the checkpoint's SHA-256; git ignores the checkpoint itself), so a
-fresh clone rebuilds the tables without the checkpoints or the dataset. Each run records the SHA-256 of
-the checkpoint it acted on, and a table names any run whose checkpoint is not the checked one (a belief
-pretrained again under the same name).
+The tables name each checkpoint with its L1 per horizon. Each check is recorded beside its
+checkpoint (``<name>.check.json``, with the checkpoint's SHA-256), and both are committed (about 1 MB
+each): a fresh clone rebuilds the tables and goes on with the pending runs without the dataset, which
+git ignores. Each run records the SHA-256 of the checkpoint it acted on, and a table names any run
+whose checkpoint is not the checked one (a belief pretrained again under the same name).
 
 Every run is saved when it finishes (one JSON under ``results/paper_matrix/<env>/agents/``,
 written atomically, committed; the trained agent under ``runs/paper_matrix/``, not committed),
@@ -44,7 +44,7 @@ with every finished run saved.
 
 On a loaned machine (many cores, minutes of time), bring the belief checkpoints and the
 dataset they were checked on (``results/paper_matrix/<env>/*.pt`` and
-``data/minari/sb3-dfbt/<task>-mixed-v0``: git ignores both), then run
+``data/minari/sb3-dfbt/<task>-mixed-v0``, which git ignores), then run
 ``--workers <cores> --stop-after <minutes>``: finished runs come back as JSONs, and the runs
 it stopped leave their last segment under ``runs/paper_matrix/``. ``benchmarks/loan.sh`` does
 all of it for a machine with Python and PyTorch but no network: ``prepare`` packs the wheels it
@@ -240,7 +240,7 @@ def pretrain_beliefs(runs: list[Run], budget: Budget, data_root: Path, threads: 
 
 
 def check_record(path: Path) -> Path:
-    """Where a checkpoint's check is kept: beside it, and committed, as git ignores the checkpoint (``*.pt``)."""
+    """Where a checkpoint's check is kept: beside it, committed with it (a fresh clone has no dataset to check on)."""
     return path.with_suffix(".check.json")
 
 
