@@ -77,6 +77,7 @@ import signal
 import socket
 import sys
 import time
+from collections import Counter
 from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
@@ -113,6 +114,8 @@ PAPER = json.loads((HERE / "paper_numbers.json").read_text())
 STEPS, EVAL_EVERY, EPISODES, SEEDS = 50_000, 5_000, 10, (0, 1, 2)
 SAC_KWARGS = {"learning_starts": 5_000}
 PRETRAIN_UPDATES = 20_000
+#: The packages whose versions each run and table records: the simulator's and the learners' numbers depend on them.
+VERSIONS = ("torch", "mujoco", "gymnasium", "stable-baselines3")
 #: Our method -> the paper's column.
 PAPER_COLUMN = {
     "A-SAC": "A-SAC",
@@ -252,7 +255,7 @@ def save_check(path: Path, check: dict) -> None:
         "split_key": list(check["split_key"]),
         "errors": {str(h): {k: float(v) for k, v in e.items()} for h, e in check["errors"].items()},
         "checked": utc_date(),
-        "machine": machine_description(versions=["torch"]),
+        "machine": machine_description(versions=VERSIONS),
     }
     write_text_atomic(check_record(path), json.dumps(record, indent=1) + "\n")
 
@@ -315,7 +318,7 @@ def train_one(run: Run, budget: Budget, beliefs: dict[str, str]) -> str:
         agent=agent.name,
         started_at=started,
         finished_at=time.time(),
-        machine=machine_description(versions=["torch"]),
+        machine=machine_description(versions=VERSIONS),
     )
     write_text_atomic(run.result_path(budget), json.dumps(result, indent=1) + "\n")
     return run.name(budget)
@@ -657,10 +660,15 @@ def build_tables(
                 else "not run yet (raw returns only)"
             ),
             f"runs: {len(done)} of {len(mine)} planned; a cell shows how many of its {len(SEEDS)} seeds are done",
+            "runs trained on: "
+            + "; ".join(
+                f"{m} ({n} runs)"
+                for m, n in Counter(res.get("machine", "not recorded") for res in done.values()).items()
+            ),
             "paper: the DFBT paper's normalised return for the same cell (1M steps, 5 seeds, D4RL data): a ceiling "
             "for this budget",
             command=command,
-            machine=f"{machine_description(versions=['torch'])}; one torch thread per run",
+            machine=f"{machine_description(versions=VERSIONS)}; one torch thread per run",
         )
         env_checks = {p: c for p, c in checks.items() if slug(env_id) in str(p)}
         for horizon in sorted({int(p.stem.split("-h")[1].split("-")[0]) for p in env_checks}):
