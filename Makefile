@@ -7,12 +7,13 @@ STAMP := $(VENV)/.sb3-dfbt-installed
 
 .PHONY: test lint demo benchmark clean
 
-$(STAMP): pyproject.toml
+$(STAMP): pyproject.toml constraints.txt
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	@$(PY) -c 'import sys; assert sys.version_info >= (3, 11), "sb3-dfbt needs Python >= 3.11; run make PYTHON=python3.11"'
 	# CPU torch only where the venv has none: a user's own (CUDA) build is kept.
 	@$(PY) -c 'import torch' 2>/dev/null || $(PY) -m pip install $(TORCH_CPU)
-	$(PY) -m pip install -e ".[test,lint]"
+	# constraints.txt: the simulator and learners the committed results were made with.
+	$(PY) -m pip install -e ".[test,lint]" -c constraints.txt
 	@touch $@
 
 # ruff on the package, its tests and benchmarks, and mypy on the package: the rules are pinned in

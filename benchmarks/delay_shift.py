@@ -44,6 +44,7 @@ from paper_matrix import (  # a sibling script: Python puts benchmarks/ on sys.p
     Budget,
     Run,
     belief_path,
+    check_simulator,
     phase_runs,
     saved_results,
 )
@@ -123,6 +124,7 @@ def main() -> None:
     parser.add_argument("--agents", type=Path, default=AGENTS)
     args = parser.parse_args()
     torch.set_num_threads(1)
+    check_simulator()
     budget = Budget(steps=args.steps, results=args.results, agents=args.agents)
     runs = [r for r in phase_runs(1) if r.env_id == args.env]
     results = saved_results(runs, budget)

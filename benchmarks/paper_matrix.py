@@ -80,6 +80,7 @@ import time
 from collections import Counter
 from collections.abc import Iterable
 from dataclasses import dataclass
+from importlib import metadata
 from pathlib import Path
 
 import numpy as np
@@ -114,6 +115,8 @@ PAPER = json.loads((HERE / "paper_numbers.json").read_text())
 STEPS, EVAL_EVERY, EPISODES, SEEDS = 50_000, 5_000, 10, (0, 1, 2)
 SAC_KWARGS = {"learning_starts": 5_000}
 PRETRAIN_UPDATES = 20_000
+#: The versions the committed results were made with (``make`` installs with them).
+CONSTRAINTS = HERE.parent / "constraints.txt"
 #: The packages whose versions each run and table records: the simulator's and the learners' numbers depend on them.
 VERSIONS = ("torch", "mujoco", "gymnasium", "stable-baselines3")
 #: Our method -> the paper's column.
@@ -204,6 +207,26 @@ def phase_runs(phase: int) -> list[Run]:
 def planned_runs(phases: Iterable[int]) -> list[Run]:
     """The runs of ``phases``, each once: the phases share a task's delay-free SAC runs."""
     return list(dict.fromkeys(r for p in phases for r in phase_runs(p)))
+
+
+def pinned_versions(path: Path = CONSTRAINTS) -> dict[str, str]:
+    """The ``name==version`` lines of a pip constraints file."""
+    lines = (line.split("#")[0].strip() for line in path.read_text().splitlines())
+    return dict(line.split("==", 1) for line in lines if "==" in line)
+
+
+def check_simulator(installed: str | None = None, pins: Path = CONSTRAINTS) -> None:
+    """Stop where the installed MuJoCo is not the one the matrix's runs were made with: another version
+    simulates differently (HalfCheetah's random return moves by 1%), so a new run or R_random would not be
+    comparable with the saved ones."""
+    want = pinned_versions(pins).get("mujoco")
+    have = installed or metadata.version("mujoco")
+    if want is not None and have != want:
+        raise SystemExit(
+            f"mujoco {have} is installed, but the matrix's runs were made under mujoco {want} ({pins.name}), "
+            f"which simulates differently: install that one with `pip install -c {pins.name} mujoco mujoco-core "
+            "mujoco-studio` (or run `make`), then run again"
+        )
 
 
 def belief_path(env_id: str, kind: str, horizon: int, budget: Budget) -> Path:
@@ -787,6 +810,7 @@ def main() -> None:
         # A phase-2 cell is timed by phase 1's runs too.
         print(pending_estimate(pending, saved_results(planned_runs(PHASES), budget)))
         return
+    check_simulator()  # the tables' R_random is simulated too
     train = not args.tables
     if train:
         pretrain_beliefs(pending, budget, args.data_root, args.pretrain_threads)

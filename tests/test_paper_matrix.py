@@ -238,3 +238,14 @@ def test_belief_accuracy_claim_names_which_recursive_beliefs_compound():
     assert f"Compounds faster than DFBT's (by over 10%): {mlp}, {ar}. Does not: {gru}." in text
     assert f"DFBT at h128: L1 0.458, 0.94× the best recursive belief ({gru}, 0.489)" in text
     assert "does not hold at this budget" in text
+
+
+def test_the_matrix_refuses_another_mujoco_than_its_runs_were_made_under(tmp_path):
+    pins = tmp_path / "constraints.txt"
+    pins.write_text("# comment\nmujoco==4.0.1  # the simulator\ngymnasium==1.4.0\n")
+    assert paper_matrix.pinned_versions(pins) == {"mujoco": "4.0.1", "gymnasium": "1.4.0"}
+    paper_matrix.check_simulator("4.0.1", pins)
+    with pytest.raises(SystemExit, match=r"mujoco 4\.1\.0 is installed, but .* under mujoco 4\.0\.1 .*pip install -c"):
+        paper_matrix.check_simulator("4.1.0", pins)
+    # the project's own file pins the version this venv has (make installs with it)
+    paper_matrix.check_simulator()
