@@ -294,16 +294,18 @@ def check_beliefs(runs: list[Run], budget: Budget, data_root: Path | None = None
 
     ``data_root`` holds the datasets where a checkpoint's recorded root is not on this machine. Each check
     is recorded beside its checkpoint (``check_record``, with the checkpoint's SHA-256). The record stands in
-    for the check while the checkpoint is the same file, and where it is not on this machine at all (a fresh
-    clone), so the tables keep every belief's row without the dataset.
+    for the check while the checkpoint is the same file, so a fresh clone, which has the committed
+    checkpoints but not the dataset they are checked on, keeps every belief's row; it also stands in where
+    the checkpoint itself is absent.
     """
     checks = {}
     for _, kind, path in needed_beliefs(runs, budget):
-        record = check_record(path)
-        if path.is_file() and not (record.is_file() and load_check(path)["sha256"] == file_sha256(path)):
+        record = load_check(path) if check_record(path).is_file() else None
+        if path.is_file() and (record is None or record["sha256"] != file_sha256(path)):
             save_check(path, check_belief(str(path), belief_horizon(path), data_root))
-        if record.is_file():
-            checks[path] = {**load_check(path), "kind": kind}
+            record = load_check(path)  # the saved form, so a fresh check and a reused one read the same
+        if record is not None:
+            checks[path] = {**record, "kind": kind}
     return checks
 
 

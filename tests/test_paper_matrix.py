@@ -58,7 +58,8 @@ def test_claims_section_compares_with_the_best_rival_and_checks_the_belief_ratio
 
 
 def test_a_belief_check_is_recorded_and_stands_in_where_the_checkpoint_is_not_on_this_machine(tmp_path, monkeypatch):
-    """A fresh clone has no checkpoint (git ignores *.pt): the committed check record keeps its table row."""
+    """The committed check record keeps a belief's table row without a re-check (a fresh clone has no dataset),
+    even where the checkpoint itself is absent."""
     budget = paper_matrix.Budget(results=tmp_path, agents=tmp_path / "runs")
     run = paper_matrix.Run("HalfCheetah-v5", "SAC on DFBT belief", 32, "ordered", 0)
     (ckpt,) = (path for *_, path in paper_matrix.needed_beliefs([run], budget))
