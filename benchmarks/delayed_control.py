@@ -264,7 +264,8 @@ def belief_section(checks: dict[str, dict], horizon: int) -> list[str]:
         return []
     hs = shown_horizons(horizon)
     rows, guessed = [], set()
-    for kind, c in checks.items():
+    for key, c in checks.items():
+        kind = c.get("kind", key)  # keyed by kind, or by any label where one kind has several checkpoints
         name = BELIEF_MODELS[kind][1] if kind in BELIEF_MODELS else kind
         held = f"{c['episodes']} ({c['split']} split of `{c['dataset']}`" + (
             ", also used to pick the checkpoint)" if c["split"] != "test" else ")"
@@ -292,7 +293,7 @@ def belief_section(checks: dict[str, dict], horizon: int) -> list[str]:
         rows.append(
             {
                 "belief": name,
-                "checkpoint": f"`{Path(c['path']).name}`",
+                "checkpoint": c.get("label", f"`{Path(c['path']).name}`"),
                 "pretraining": how,
                 "held-out episodes": held,
                 **{f"L1@{h}": c["errors"][h]["model"] for h in hs},

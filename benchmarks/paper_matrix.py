@@ -27,8 +27,11 @@ must beat the "state does not change" guess at every horizon it serves on those 
 The tables name each checkpoint with its L1 per horizon. Each check is recorded beside its
 checkpoint (``<name>.check.json``, with the checkpoint's SHA-256), and both are committed (about 1 MB
 each): a fresh clone rebuilds the tables and goes on with the pending runs without the dataset, which
-git ignores. Each run records the SHA-256 of the checkpoint it acted on, and a table names any run
-whose checkpoint is not the checked one (a belief pretrained again under the same name).
+git ignores. Each run records the SHA-256 of the checkpoint it acted on. A belief pretrained again
+under the same name keeps the record it replaces (``earlier``), and a table shows each checkpoint with
+the number of runs that used it: by SHA-256, or for runs from before they recorded it, the newest
+checkpoint pretrained before the run started. A run that no record covers, and a cell whose seeds used
+different checkpoints, get a bold line.
 
 Every run is saved when it finishes (one JSON under ``results/paper_matrix/<env>/agents/``,
 written atomically, committed; the trained agent under ``runs/paper_matrix/``, not committed),
@@ -95,6 +98,7 @@ from sb3_dfbt.report import (
     learning_curve_figure,
     machine_description,
     markdown_table,
+    parse_utc_date,
     save_figure,
     script_command,
     slug,
@@ -271,22 +275,40 @@ def check_record(path: Path) -> Path:
 
 
 def save_check(path: Path, check: dict) -> None:
+    """Record ``check`` beside ``path``. The record of a checkpoint this one replaced (other bytes under the same
+    name: a belief pretrained again after its file was lost) moves to ``earlier``: runs may have used it."""
+    sha256 = file_sha256(path)
+    old = json.loads(check_record(path).read_text()) if check_record(path).is_file() else None
+    earlier = old.pop("earlier", []) if old is not None else []
+    if old is not None and old["sha256"] != sha256:
+        earlier = [old, *earlier]
     record = {
         **check,
         "path": path.name,  # the folder differs between machines
-        "sha256": file_sha256(path),
+        "sha256": sha256,
         "split_key": list(check["split_key"]),
         "errors": {str(h): {k: float(v) for k, v in e.items()} for h, e in check["errors"].items()},
         "checked": utc_date(),
         "machine": machine_description(versions=VERSIONS),
     }
+    if earlier:
+        record["earlier"] = earlier
     write_text_atomic(check_record(path), json.dumps(record, indent=1) + "\n")
 
 
+def parsed_check(record: dict, path: Path) -> dict:
+    """A check record as ``check_belief`` returns a check (int horizons, a tuple split key), its earlier ones too."""
+    return {
+        **record,
+        "path": str(path),
+        "split_key": tuple(record["split_key"]),
+        "errors": {int(h): e for h, e in record["errors"].items()},
+        "earlier": [parsed_check(e, path) for e in record.get("earlier", [])],
+    }
+
+
 def load_check(path: Path) -> dict:
-    record = json.loads(check_record(path).read_text())
-    errors = {int(h): e for h, e in record["errors"].items()}
-    return {**record, "path": str(path), "split_key": tuple(record["split_key"]), "errors": errors}
+    return parsed_check(json.loads(check_record(path).read_text()), path)
 
 
 def check_beliefs(runs: list[Run], budget: Budget, data_root: Path | None = None) -> dict[Path, dict]:
@@ -634,24 +656,71 @@ def claims_section(norms: dict[tuple[str, str], list[float]], checks: dict[Path,
     return lines + [""]
 
 
-def other_checkpoint_lines(results: dict[Run, dict], checks: dict[Path, dict]) -> list[str]:
-    """A warning for each checked checkpoint that some runs used in other bytes under the same name (a belief
-    pretrained again after its file was lost): their cells are not on the checked belief. Runs from before
-    results recorded ``belief_sha256`` cannot be told apart, and are not counted."""
+def checkpoint_used(result: dict, kind: str, check: dict) -> dict | None:
+    """The checkpoint of ``check``'s name that a run acted on: the checked one or one it replaced (``earlier``).
+
+    By SHA-256 where the run recorded it. A run from before runs recorded it used the newest one pretrained
+    before it started (the info's ``date``; a given checkpoint without one counts as older than any run): no run
+    can use a file made after it began. None: no record has the run's checkpoint.
+    """
+    candidates = [check, *check.get("earlier", [])]
+    sha256 = result.get("belief_sha256", {}).get(kind)
+    if sha256 is not None:
+        return next((c for c in candidates if c["sha256"] == sha256), None)
+    made = [(parse_utc_date(c["info"]["date"]) if c.get("info") else float("-inf"), c) for c in candidates]
+    before = [(t, c) for t, c in made if t <= result["started_at"]]
+    return max(before, key=lambda tc: tc[0])[1] if before else None
+
+
+def checkpoint_label(c: dict, runs: int) -> str:
+    sha = f"SHA-256 {c['sha256'][:12]}" if c.get("sha256") else "SHA-256 not recorded"
+    return f"`{Path(c['path']).name}` ({sha}; {runs} runs)"
+
+
+def belief_lines(done: dict[Run, dict], checks: dict[Path, dict]) -> tuple[list[str], dict[Path, dict]]:
+    """The tables' belief sections, and for each checkpoint name the check the claims use (most runs).
+
+    Each name's checked checkpoint is shown, and each one it replaced that some runs used, in sections of their
+    own (a lost checkpoint came from other data: its no-change guess differs too), each with how many runs used
+    it. A bold line names the runs that no record covers and each cell whose seeds used different checkpoints.
+    """
+    used: dict[int, list[Run]] = {}
+    warnings = []
+    by_cell: dict[tuple[str, str], set[int]] = {}
+    for path, check in sorted(checks.items()):
+        for r, res in done.items():
+            for kind, name in res.get("beliefs", {}).items():
+                if Path(name).name != path.name:
+                    continue
+                c = checkpoint_used(res, kind, check)
+                if c is None:
+                    warnings.append(f"**{r.setting} {r.method} s{r.seed} used a `{path.name}` no check record has**")
+                    continue
+                used.setdefault(id(c), []).append(r)
+                by_cell.setdefault((r.setting, r.method), set()).add(id(c))
+    warnings += [
+        f"**{setting} {method}: its seeds used different checkpoints of one name** (see the runs counts above)"
+        for (setting, method), ids in by_cell.items()
+        if len(ids) > 1
+    ]
+    groups: dict[tuple[int, str], dict[str, dict]] = {}
+    chosen = {}
+    for path, check in sorted(checks.items()):
+        candidates = [check, *check.get("earlier", [])]
+        chosen[path] = max(candidates, key=lambda c: len(used.get(id(c), [])))  # ties: the checked one
+        for c in candidates:
+            if c is check or id(c) in used:
+                label = checkpoint_label(c, len(used.get(id(c), [])))
+                group = groups.setdefault((belief_horizon(path), c.get("lost", "")), {})
+                group[f"{path.name} {id(c)}"] = {**c, "kind": check["kind"], "label": label}
     lines = []
-    for path, c in sorted(checks.items()):
-        other = [
-            r
-            for r, res in results.items()
-            for kind, name in res.get("beliefs", {}).items()
-            if name == path.name and res.get("belief_sha256", {}).get(kind, c["sha256"]) != c["sha256"]
-        ]
-        if other:
-            lines.append(
-                f"**{len(other)} runs used another `{path.name}` than the checked one** (SHA-256 differs): "
-                + ", ".join(f"{r.setting} {r.method} s{r.seed}" for r in other)
-            )
-    return lines + [""] if lines else []
+    for (horizon, lost), group in sorted(groups.items()):
+        if lost:
+            lines += [f"Earlier checkpoints of these names, since lost ({lost}):", ""]
+        lines += belief_section(group, horizon) + [""]
+    if warnings:
+        lines += [*warnings, ""]
+    return lines, {p: {**c, "kind": checks[p]["kind"]} for p, c in chosen.items()}
 
 
 def saved_results(planned: list[Run], budget: Budget) -> dict[Run, dict]:
@@ -695,12 +764,8 @@ def build_tables(
             command=command,
             machine=f"{machine_description(versions=VERSIONS)}; one torch thread per run",
         )
-        env_checks = {p: c for p, c in checks.items() if slug(env_id) in str(p)}
-        for horizon in sorted({int(p.stem.split("-h")[1].split("-")[0]) for p in env_checks}):
-            lines += belief_section(
-                {c["kind"]: c for p, c in env_checks.items() if f"-h{horizon}-" in p.name}, horizon
-            ) + [""]
-        lines += other_checkpoint_lines(done, env_checks)
+        beliefs, env_checks = belief_lines(done, {p: c for p, c in checks.items() if slug(env_id) in str(p)})
+        lines += beliefs
         rows, norms = [], {}
         for setting in settings:
             for method in methods:

@@ -89,6 +89,15 @@ def utc_date(when: dt.datetime | None = None) -> str:
     return (when or dt.datetime.now(dt.UTC)).astimezone(dt.UTC).strftime(DATE_FORMAT)
 
 
+def parse_utc_date(text: str) -> float:
+    """The POSIX time of a date that :func:`utc_date` wrote (the start of its minute).
+
+    >>> parse_utc_date(utc_date(dt.datetime(2026, 12, 15, 4, 31, 59, tzinfo=dt.UTC)))
+    1797309060.0
+    """
+    return dt.datetime.strptime(text, DATE_FORMAT).replace(tzinfo=dt.UTC).timestamp()
+
+
 def machine_description(*extra: str, versions: Iterable[str] = ()) -> str:
     """CPU model, core count, Python version, the versions of the distributions ``versions`` and ``extra``.
 

@@ -86,21 +86,55 @@ def test_a_belief_check_is_recorded_and_stands_in_where_the_checkpoint_is_not_on
     ckpt.write_bytes(b"weights v2")  # pretrained again: checked again, and the record follows it
     paper_matrix.check_beliefs([run], budget)
     assert calls == [b"weights v1", b"weights v2"]
-    assert json.loads(paper_matrix.check_record(ckpt).read_text())["sha256"] == paper_matrix.file_sha256(ckpt)
+    record = json.loads(paper_matrix.check_record(ckpt).read_text())
+    assert record["sha256"] == paper_matrix.file_sha256(ckpt)
+    (replaced,) = record["earlier"]  # runs may have used v1: its check is kept
+    assert replaced["sha256"] == first["sha256"] != record["sha256"] and "earlier" not in replaced
+    assert paper_matrix.check_beliefs([run], budget)[ckpt]["earlier"][0]["errors"][32] == first["errors"][32]
 
 
-def test_runs_on_another_checkpoint_of_the_same_name_are_named():
-    checks = {Path("dfbt-h32-u20000.pt"): {"sha256": "aaa"}}
-    run = lambda seed: paper_matrix.Run("HalfCheetah-v5", "SAC on DFBT belief", 32, "ordered", seed)  # noqa: E731
-    results = {
-        run(0): {"beliefs": {"dfbt": "dfbt-h32-u20000.pt"}, "belief_sha256": {"dfbt": "aaa"}},
-        run(1): {"beliefs": {"dfbt": "dfbt-h32-u20000.pt"}, "belief_sha256": {"dfbt": "bbb"}},
-        run(2): {"beliefs": {"dfbt": "dfbt-h32-u20000.pt"}},  # from before runs recorded it: unknown, not counted
+def belief_check(sha256, date, lost=""):
+    errors = {h: {"model": 0.1 * h, "no_change": 1.0} for h in (1, 2, 4, 8, 16, 32)}
+    info = {"threads": 1, "updates": 20000, "wall_seconds": 60.0, "date": date} if date else {}
+    return dict(path="dfbt-h32-u20000.pt", kind="dfbt", sha256=sha256, lost=lost, info=info, errors=errors,
+                episodes=3, split="test", dataset="d", split_key=("d", 0.1, 0.1, 0), best_update=20000)  # fmt: skip
+
+
+def test_a_run_is_attributed_to_the_checkpoint_it_used_by_hash_or_else_by_date():
+    lost = belief_check(None, "2026-12-15 03:35 UTC", lost="gone with a machine")
+    remade = belief_check("bbb", "2026-12-17 08:02 UTC") | {"earlier": [lost]}
+    day = lambda d, h: paper_matrix.parse_utc_date(f"2026-12-{d} {h}:00 UTC")  # noqa: E731
+    used = lambda res: paper_matrix.checkpoint_used(res, "dfbt", remade)  # noqa: E731
+    assert used({"belief_sha256": {"dfbt": "bbb"}, "started_at": day(15, 4)}) is remade  # the hash wins
+    assert used({"belief_sha256": {"dfbt": "ccc"}, "started_at": day(18, 4)}) is None  # bytes no record has
+    assert used({"started_at": day(15, 4)}) is lost  # no hash: the newest made before the run began
+    assert used({"started_at": day(17, 9)}) is remade
+    assert used({"started_at": day(14, 4)}) is None  # before any of them
+    assert paper_matrix.checkpoint_used({"started_at": 0.0}, "dfbt", belief_check("aaa", None)) is not None
+
+
+def test_the_belief_section_counts_the_runs_on_each_checkpoint_and_names_mixed_cells():
+    lost = belief_check(None, "2026-12-15 03:35 UTC", lost="gone with a machine")
+    checks = {
+        Path("halfcheetah-v5/dfbt-h32-u20000.pt"): belief_check("bbb", "2026-12-17 08:02 UTC") | {"earlier": [lost]}
     }
-    (line, _) = paper_matrix.other_checkpoint_lines(results, checks)
-    assert line.startswith("**1 runs used another `dfbt-h32-u20000.pt`") and line.endswith("32 SAC on DFBT belief s1")
-    del results[run(1)]
-    assert paper_matrix.other_checkpoint_lines(results, checks) == []
+    run = lambda seed: paper_matrix.Run("HalfCheetah-v5", "SAC on DFBT belief", 32, "ordered", seed)  # noqa: E731
+    on = {"beliefs": {"dfbt": "dfbt-h32-u20000.pt"}}
+    when = paper_matrix.parse_utc_date("2026-12-16 00:00 UTC")
+    done = {run(0): on | {"started_at": when}, run(1): on | {"started_at": when}}
+    lines, chosen = paper_matrix.belief_lines(done, checks)
+    text = "\n".join(lines)
+    assert "`dfbt-h32-u20000.pt` (SHA-256 bbb; 0 runs)" in text  # the checked one, though no run used it
+    assert "Earlier checkpoints of these names, since lost (gone with a machine):" in text
+    assert "`dfbt-h32-u20000.pt` (SHA-256 not recorded; 2 runs)" in text.split("since lost")[1]
+    assert "**" not in text and chosen[Path("halfcheetah-v5/dfbt-h32-u20000.pt")]["sha256"] is None  # most runs
+    done[run(2)] = on | {"belief_sha256": {"dfbt": "bbb"}, "started_at": when}
+    done[run(3)] = on | {"belief_sha256": {"dfbt": "ccc"}, "started_at": when}
+    warnings = [line for line in paper_matrix.belief_lines(done, checks)[0] if line.startswith("**")]
+    assert warnings == [
+        "**32 SAC on DFBT belief s3 used a `dfbt-h32-u20000.pt` no check record has**",
+        "**32 SAC on DFBT belief: its seeds used different checkpoints of one name** (see the runs counts above)",
+    ]
 
 
 def test_delay_shift_scores_are_saved_and_reused_until_the_agent_changes(tmp_path, monkeypatch):
