@@ -225,7 +225,10 @@ def check_belief(path: str, horizon: int, data_root: Path | None = None) -> dict
     if data_root is not None and (root is None or not Path(root).is_dir()):
         root = str(data_root)
     episodes, _ = load_episodes(meta["dataset"], root=root)
-    _, held, split = held_out_split(meta, episodes)
+    try:
+        _, held, split = held_out_split(meta, episodes)
+    except ValueError as err:  # a dataset collected again under the checkpoint's id
+        raise SystemExit(f"{path}: {err}") from None
     if not held:
         raise SystemExit(f"{path}: its dataset split has no held-out episodes to check it on")
     try:
@@ -250,6 +253,8 @@ def check_belief(path: str, horizon: int, data_root: Path | None = None) -> dict
             meta.get("val_fraction", 0.1),
             meta.get("test_fraction", 0.0),
             meta.get("split_seed", 0),
+            # the data's fingerprint: a dataset collected again has its own no-change row
+            *([meta["dataset_sha256"]] if "dataset_sha256" in meta else []),
         ),
         errors={h: errors[h] for h in sorted(errors)},
     )

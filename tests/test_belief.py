@@ -19,8 +19,8 @@ from sb3_dfbt.belief import (
     make_belief,
     train_belief,
 )
-from sb3_dfbt.belief.evaluate import check_beats_no_change
-from sb3_dfbt.data import Episode, NormStats, WindowDataset, collect_random, split_episodes
+from sb3_dfbt.belief.evaluate import check_beats_no_change, held_out_split
+from sb3_dfbt.data import Episode, NormStats, WindowDataset, collect_random, episodes_sha256, split_episodes
 
 OBS, ACT, H = 5, 2, 12
 SMALL = {
@@ -282,6 +282,19 @@ def test_check_beats_no_change():
     assert list(check_beats_no_change(_Integrator(6, bias=0.55), data, horizons=[2, 4])) == [2, 4]
     with pytest.raises(ValueError, match="reaches horizon"):
         check_beats_no_change(_Integrator(40), WindowDataset(episodes, 40), horizons=[31, 32], name="long.pt")
+
+
+def test_the_held_out_split_is_only_taken_from_the_data_the_checkpoint_was_pretrained_on():
+    rng = np.random.default_rng(0)
+    episodes = [Episode(rng.normal(size=(11, 3)), rng.normal(size=(10, 1)), np.zeros(10)) for _ in range(10)]
+    meta = {"dataset": "sb3-dfbt/x-mixed-v0", "val_fraction": 0.2, "test_fraction": 0.2, "split_seed": 0}
+    _, held, kind = held_out_split(meta | {"dataset_sha256": episodes_sha256(episodes)}, episodes)
+    assert kind == "test" and len(held) == 2
+    again = [Episode(e.observations.copy(), e.actions, e.rewards) for e in episodes]  # collected again: one value
+    again[7].observations[3, 1] += 1e-3
+    with pytest.raises(ValueError, match=r"not the ones the checkpoint was pretrained on .* collected again"):
+        held_out_split(meta | {"dataset_sha256": episodes_sha256(episodes)}, again)
+    assert len(held_out_split(meta, again)[1]) == 2  # a checkpoint from before fingerprints: not checked
 
 
 @pytest.mark.parametrize("cls", [DFBT, RecursiveMLP, RecurrentBelief, AutoregressiveTransformer])

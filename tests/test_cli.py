@@ -5,7 +5,9 @@ import sys
 
 import pytest
 
+from sb3_dfbt.belief import load_belief
 from sb3_dfbt.cli import main
+from sb3_dfbt.data import episodes_sha256, load_episodes
 from sb3_dfbt.demo import DEMO_METHODS, DemoBudget, run_demo
 
 
@@ -110,6 +112,8 @@ def test_collect_pretrain_eval_belief_from_the_command_line(tmp_path, capsys):
         assert main(args + (["--resume"] if model == "dfbt" else [])) == 0
         assert "best validation forecast MSE" in capsys.readouterr().out
         assert not (tmp_path / f"{model}.pt.state").exists()  # with --resume, the state goes once training is done
+        episodes, _ = load_episodes("sb3-dfbt/pendulum-random-v0", root=root)
+        assert load_belief(ckpt).checkpoint_metadata["dataset_sha256"] == episodes_sha256(episodes)
         checkpoints.append(str(ckpt))
     (tmp_path / "dfbt.pt.state").write_bytes(b"junk")
     with pytest.raises(SystemExit) as stop:

@@ -16,7 +16,7 @@ import torch
 
 from sb3_dfbt.belief.base import BeliefModel
 from sb3_dfbt.belief.checkpoint import load_belief
-from sb3_dfbt.data import NormStats, WindowDataset, load_episodes, split_train_val_test
+from sb3_dfbt.data import NormStats, WindowDataset, episodes_sha256, load_episodes, split_train_val_test
 from sb3_dfbt.report import markdown_table, new_figure, save_figure, write_csv, write_markdown
 
 #: State-dimension groups for a per-group report (positions vs velocities in MuJoCo's layout).
@@ -92,9 +92,17 @@ def held_out_split(metadata: dict, episodes: list) -> tuple[list, list, str]:
 
     ``kind`` is ``"test"`` when the checkpoint was pretrained with a test split (``test_fraction``
     > 0: episodes neither training nor checkpoint selection saw), else ``"validation"`` (held out
-    from training, but used to pick the checkpoint).
+    from training, but used to pick the checkpoint). Refuses ``episodes`` other than those the
+    checkpoint was pretrained on, where it recorded their fingerprint (a dataset collected again).
     """
-
+    recorded = metadata.get("dataset_sha256")
+    if recorded is not None and recorded != (found := episodes_sha256(episodes)):
+        raise ValueError(
+            f"these episodes of {metadata.get('dataset')!r} are not the ones the checkpoint was pretrained on "
+            f"(content fingerprint {found[:12]}, the checkpoint's {recorded[:12]}): the dataset was collected "
+            "again, so its split is not the checkpoint's. Score the checkpoint on the data it was pretrained on, "
+            "or pretrain it again on this dataset"
+        )
     train, val, test = split_train_val_test(
         episodes, metadata.get("val_fraction", 0.1), metadata.get("test_fraction", 0.0), metadata.get("split_seed", 0)
     )

@@ -14,7 +14,7 @@ import torch
 
 from sb3_dfbt.belief.base import BeliefModel
 from sb3_dfbt.belief.train import TrainResult, make_belief, train_belief
-from sb3_dfbt.data import NormStats, WindowDataset, load_episodes, split_train_val_test
+from sb3_dfbt.data import NormStats, WindowDataset, episodes_sha256, load_episodes, split_train_val_test
 
 
 def pretrain_on_dataset(
@@ -37,7 +37,8 @@ def pretrain_on_dataset(
     the training episodes' statistics, and its initial weights and training are seeded by
     ``seed``. ``train_kwargs`` go to :func:`~sb3_dfbt.belief.train_belief` (budget,
     ``checkpoint_path``, ``resume_path``, ...); the checkpoint's metadata holds the dataset, its
-    root, the env id and the split, then ``metadata``.
+    root and content fingerprint (:func:`~sb3_dfbt.data.episodes_sha256`), the env id and the split,
+    then ``metadata``.
     """
     episodes, meta = load_episodes(dataset, root=root)
     train_eps, val_eps, _test = split_train_val_test(episodes, val_fraction, test_fraction, seed)
@@ -53,6 +54,7 @@ def pretrain_on_dataset(
         metadata=dict(
             dataset=str(dataset),
             dataset_root=None if root is None else str(root),
+            dataset_sha256=episodes_sha256(episodes),  # the same id collected again is other data
             env_id=meta["env_id"],
             val_fraction=val_fraction,
             test_fraction=test_fraction,

@@ -8,7 +8,7 @@ from sb3_dfbt.data.collect import (
     collect_random,
     train_sac_and_record,
 )
-from sb3_dfbt.data.episodes import Episode, split_episodes, split_train_val_test
+from sb3_dfbt.data.episodes import Episode, episodes_sha256, split_episodes, split_train_val_test
 from sb3_dfbt.data.minari_io import (
     check_dataset_absent,
     check_dataset_id,
@@ -39,6 +39,7 @@ __all__ = [
     "collect_random",
     "dataset_name",
     "datasets_root",
+    "episodes_sha256",
     "load_episodes",
     "split_episodes",
     "split_train_val_test",

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 from dataclasses import dataclass
 
 import numpy as np
@@ -75,3 +76,25 @@ def split_train_val_test(
     rest, test = split_episodes(episodes, test_fraction, seed)
     train, val = split_episodes(rest, val_fraction, seed)
     return train, val, test
+
+
+def episodes_sha256(episodes: list[Episode]) -> str:
+    """A fingerprint of the episodes' content (every value and where each episode ends), in order.
+
+    Two datasets collected again under the same id give other episodes, and a checkpoint records the
+    fingerprint of the data it was pretrained on, so its held-out split is only taken from that data.
+
+    >>> ep = Episode(np.zeros((3, 2)), np.zeros((2, 1)), np.zeros(2), terminated=True)
+    >>> episodes_sha256([ep]) == episodes_sha256([Episode(np.zeros((3, 2)), np.zeros((2, 1)), np.zeros(2), True)])
+    True
+    >>> episodes_sha256([ep]) == episodes_sha256([Episode(np.zeros((3, 2)), np.ones((2, 1)), np.zeros(2), True)])
+    False
+    """
+    digest = hashlib.sha256()
+    for ep in episodes:
+        for part in (ep.observations, ep.actions, ep.rewards):
+            array = np.ascontiguousarray(part, dtype=np.float64)  # the value, not the dtype it was stored in
+            digest.update(repr(array.shape).encode())
+            digest.update(array.tobytes())
+        digest.update(bytes([ep.terminated, ep.truncated]))
+    return digest.hexdigest()
