@@ -672,9 +672,13 @@ def checkpoint_used(result: dict, kind: str, check: dict) -> dict | None:
     return max(before, key=lambda tc: tc[0])[1] if before else None
 
 
+def count_runs(n: int) -> str:
+    return f"{n} run" + ("" if n == 1 else "s")
+
+
 def checkpoint_label(c: dict, runs: int) -> str:
     sha = f"SHA-256 {c['sha256'][:12]}" if c.get("sha256") else "SHA-256 not recorded"
-    return f"`{Path(c['path']).name}` ({sha}; {runs} runs)"
+    return f"`{Path(c['path']).name}` ({sha}; {count_runs(runs)})"
 
 
 def belief_lines(done: dict[Run, dict], checks: dict[Path, dict]) -> tuple[list[str], dict[Path, dict]]:
@@ -756,7 +760,7 @@ def build_tables(
             f"runs: {len(done)} of {len(mine)} planned; a cell shows how many of its {len(SEEDS)} seeds are done",
             "runs trained on: "
             + "; ".join(
-                f"{m} ({n} runs)"
+                f"{m} ({count_runs(n)})"
                 for m, n in Counter(res.get("machine", "not recorded") for res in done.values()).items()
             ),
             "paper: the DFBT paper's normalised return for the same cell (1M steps, 5 seeds, D4RL data): a ceiling "
