@@ -667,7 +667,8 @@ def checkpoint_used(result: dict, kind: str, check: dict) -> dict | None:
     sha256 = result.get("belief_sha256", {}).get(kind)
     if sha256 is not None:
         return next((c for c in candidates if c["sha256"] == sha256), None)
-    made = [(parse_utc_date(c["info"]["date"]) if c.get("info") else float("-inf"), c) for c in candidates]
+    dates = [(c.get("info") or {}).get("date") for c in candidates]
+    made = [(parse_utc_date(d) if d else float("-inf"), c) for d, c in zip(dates, candidates, strict=True)]
     before = [(t, c) for t, c in made if t <= result["started_at"]]
     return max(before, key=lambda tc: tc[0])[1] if before else None
 

@@ -110,7 +110,9 @@ def test_a_run_is_attributed_to_the_checkpoint_it_used_by_hash_or_else_by_date()
     assert used({"started_at": day(15, 4)}) is lost  # no hash: the newest made before the run began
     assert used({"started_at": day(17, 9)}) is remade
     assert used({"started_at": day(14, 4)}) is None  # before any of them
-    assert paper_matrix.checkpoint_used({"started_at": 0.0}, "dfbt", belief_check("aaa", None)) is not None
+    given = belief_check("aaa", None)  # a checkpoint someone gave, with no record of when it was made
+    assert paper_matrix.checkpoint_used({"started_at": 0.0}, "dfbt", given) is given
+    assert paper_matrix.checkpoint_used({"started_at": 0.0}, "dfbt", given | {"info": {"threads": 1}}) is not None
 
 
 def test_the_belief_section_counts_the_runs_on_each_checkpoint_and_names_mixed_cells():
