@@ -260,6 +260,11 @@ def check_belief(path: str, horizon: int, data_root: Path | None = None) -> dict
     )
 
 
+def counted(n: int, noun: str) -> str:
+    """``1 run``, ``2 runs``."""
+    return f"{n} {noun}" + ("" if n == 1 else "s")
+
+
 def shown_horizons(horizon: int) -> list[int]:
     return sorted({2**j for j in range(horizon.bit_length()) if 2**j <= horizon} | {horizon})
 
@@ -288,7 +293,7 @@ def belief_section(checks: dict[str, dict], horizon: int) -> list[str]:
             )
         info = c["info"]
         if info:
-            threads = f"{info['threads']} thread" + ("s" if info["threads"] != 1 else "")
+            threads = counted(info["threads"], "thread")
             how = (
                 f"{info['updates']} updates in {info['wall_seconds']:.0f} s ({threads}), "
                 f"best at update {c['best_update']}"

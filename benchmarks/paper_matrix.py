@@ -111,7 +111,15 @@ HERE = Path(__file__).resolve().parent
 # loading this file by its path (tests/test_distributed.py does), where nothing else would.
 sys.path.insert(0, str(HERE))
 from belief_accuracy import ensure_dataset  # noqa: E402
-from delayed_control import BELIEF_MODELS, belief_section, check_belief, delay_label, pretrain, setting_label  # noqa: E402
+from delayed_control import (  # noqa: E402
+    BELIEF_MODELS,
+    belief_section,
+    check_belief,
+    counted,
+    delay_label,
+    pretrain,
+    setting_label,
+)
 
 RESULTS = HERE / "results" / "paper_matrix"
 AGENTS = HERE / "runs" / "paper_matrix"  # trained agents (zip): large, kept out of git
@@ -667,19 +675,17 @@ def checkpoint_used(result: dict, kind: str, check: dict) -> dict | None:
     sha256 = result.get("belief_sha256", {}).get(kind)
     if sha256 is not None:
         return next((c for c in candidates if c["sha256"] == sha256), None)
-    dates = [(c.get("info") or {}).get("date") for c in candidates]
-    made = [(parse_utc_date(d) if d else float("-inf"), c) for d, c in zip(dates, candidates, strict=True)]
-    before = [(t, c) for t, c in made if t <= result["started_at"]]
-    return max(before, key=lambda tc: tc[0])[1] if before else None
 
+    def made_at(c: dict) -> float:
+        date = (c.get("info") or {}).get("date")
+        return parse_utc_date(date) if date else float("-inf")
 
-def count_runs(n: int) -> str:
-    return f"{n} run" + ("" if n == 1 else "s")
+    return max((c for c in candidates if made_at(c) <= result["started_at"]), key=made_at, default=None)
 
 
 def checkpoint_label(c: dict, runs: int) -> str:
     sha = f"SHA-256 {c['sha256'][:12]}" if c.get("sha256") else "SHA-256 not recorded"
-    return f"`{Path(c['path']).name}` ({sha}; {count_runs(runs)})"
+    return f"`{Path(c['path']).name}` ({sha}; {counted(runs, 'run')})"
 
 
 def belief_lines(done: dict[Run, dict], checks: dict[Path, dict]) -> tuple[list[str], dict[Path, dict]]:
@@ -689,7 +695,7 @@ def belief_lines(done: dict[Run, dict], checks: dict[Path, dict]) -> tuple[list[
     own (a lost checkpoint came from other data: its no-change guess differs too), each with how many runs used
     it. A bold line names the runs that no record covers and each cell whose seeds used different checkpoints.
     """
-    used: dict[int, list[Run]] = {}
+    used: Counter[int] = Counter()  # runs per checkpoint (by the id of its check)
     warnings = []
     by_cell: dict[tuple[str, str], set[int]] = {}
     for path, check in sorted(checks.items()):
@@ -701,7 +707,7 @@ def belief_lines(done: dict[Run, dict], checks: dict[Path, dict]) -> tuple[list[
                 if c is None:
                     warnings.append(f"**{r.setting} {r.method} s{r.seed} used a `{path.name}` no check record has**")
                     continue
-                used.setdefault(id(c), []).append(r)
+                used[id(c)] += 1
                 by_cell.setdefault((r.setting, r.method), set()).add(id(c))
     warnings += [
         f"**{setting} {method}: its seeds used different checkpoints of one name** (see the runs counts above)"
@@ -712,10 +718,10 @@ def belief_lines(done: dict[Run, dict], checks: dict[Path, dict]) -> tuple[list[
     chosen = {}
     for path, check in sorted(checks.items()):
         candidates = [check, *check.get("earlier", [])]
-        chosen[path] = max(candidates, key=lambda c: len(used.get(id(c), [])))  # ties: the checked one
+        chosen[path] = max(candidates, key=lambda c: used[id(c)])  # ties: the checked one
         for c in candidates:
-            if c is check or id(c) in used:
-                label = checkpoint_label(c, len(used.get(id(c), [])))
+            if c is check or used[id(c)]:
+                label = checkpoint_label(c, used[id(c)])
                 group = groups.setdefault((belief_horizon(path), c.get("lost", "")), {})
                 group[f"{path.name} {id(c)}"] = {**c, "kind": check["kind"], "label": label}
     lines = []
@@ -761,7 +767,7 @@ def build_tables(
             f"runs: {len(done)} of {len(mine)} planned; a cell shows how many of its {len(SEEDS)} seeds are done",
             "runs trained on: "
             + "; ".join(
-                f"{m} ({count_runs(n)})"
+                f"{m} ({counted(n, 'run')})"
                 for m, n in Counter(res.get("machine", "not recorded") for res in done.values()).items()
             ),
             "paper: the DFBT paper's normalised return for the same cell (1M steps, 5 seeds, D4RL data): a ceiling "

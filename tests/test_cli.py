@@ -93,6 +93,7 @@ def test_collect_pretrain_eval_belief_from_the_command_line(tmp_path, capsys):
     )
     assert "sb3-dfbt/pendulum-random-v0: 6 episodes, 1200 steps" in capsys.readouterr().out
     checkpoints = []
+    fingerprint = episodes_sha256(load_episodes("sb3-dfbt/pendulum-random-v0", root=root)[0])
     for model, config in (("dfbt", ["d_model=32", "n_layers=1", "n_heads=2"]), ("mlp", ["hidden=32"])):
         ckpt = tmp_path / f"{model}.pt"
         args = ["pretrain", "--dataset", "sb3-dfbt/pendulum-random-v0", "--root", str(root), "--model", model]
@@ -112,8 +113,7 @@ def test_collect_pretrain_eval_belief_from_the_command_line(tmp_path, capsys):
         assert main(args + (["--resume"] if model == "dfbt" else [])) == 0
         assert "best validation forecast MSE" in capsys.readouterr().out
         assert not (tmp_path / f"{model}.pt.state").exists()  # with --resume, the state goes once training is done
-        episodes, _ = load_episodes("sb3-dfbt/pendulum-random-v0", root=root)
-        assert load_belief(ckpt).checkpoint_metadata["dataset_sha256"] == episodes_sha256(episodes)
+        assert load_belief(ckpt).checkpoint_metadata["dataset_sha256"] == fingerprint
         checkpoints.append(str(ckpt))
     (tmp_path / "dfbt.pt.state").write_bytes(b"junk")
     with pytest.raises(SystemExit) as stop:
