@@ -695,10 +695,12 @@ def belief_lines(done: dict[Run, dict], checks: dict[Path, dict]) -> tuple[list[
     own (a lost checkpoint came from other data: its no-change guess differs too), each with how many runs used
     it. A bold line names the runs that no record covers and each cell whose seeds used different checkpoints.
     """
-    used: Counter[int] = Counter()  # runs per checkpoint (by the id of its check)
+    # A checkpoint is keyed by its name and its place among the name's records: 0 the checked one, then `earlier`.
+    used: Counter[tuple[Path, int]] = Counter()  # runs per checkpoint
     warnings = []
-    by_cell: dict[tuple[str, str], set[int]] = {}
+    by_cell: dict[tuple[str, str], set[tuple[Path, int]]] = {}
     for path, check in sorted(checks.items()):
+        candidates = [check, *check.get("earlier", [])]
         for r, res in done.items():
             for kind, name in res.get("beliefs", {}).items():
                 if Path(name).name != path.name:
@@ -707,23 +709,22 @@ def belief_lines(done: dict[Run, dict], checks: dict[Path, dict]) -> tuple[list[
                 if c is None:
                     warnings.append(f"**{r.setting} {r.method} s{r.seed} used a `{path.name}` no check record has**")
                     continue
-                used[id(c)] += 1
-                by_cell.setdefault((r.setting, r.method), set()).add(id(c))
+                used[path, candidates.index(c)] += 1
+                by_cell.setdefault((r.setting, r.method), set()).add((path, candidates.index(c)))
     warnings += [
         f"**{setting} {method}: its seeds used different checkpoints of one name** (see the runs counts above)"
-        for (setting, method), ids in by_cell.items()
-        if len(ids) > 1
+        for (setting, method), keys in by_cell.items()
+        if len(keys) > 1
     ]
     groups: dict[tuple[int, str], dict[str, dict]] = {}
     chosen = {}
     for path, check in sorted(checks.items()):
         candidates = [check, *check.get("earlier", [])]
-        chosen[path] = max(candidates, key=lambda c: used[id(c)])  # ties: the checked one
-        for c in candidates:
-            if c is check or used[id(c)]:
-                label = checkpoint_label(c, used[id(c)])
+        chosen[path] = candidates[max(range(len(candidates)), key=lambda i: used[path, i])]  # ties: the checked one
+        for i, c in enumerate(candidates):
+            if i == 0 or used[path, i]:
                 group = groups.setdefault((belief_horizon(path), c.get("lost", "")), {})
-                group[f"{path.name} {id(c)}"] = {**c, "kind": check["kind"], "label": label}
+                group[f"{path.name} {i}"] = {**c, "kind": check["kind"], "label": checkpoint_label(c, used[path, i])}
     lines = []
     for (horizon, lost), group in sorted(groups.items()):
         if lost:
