@@ -709,8 +709,9 @@ def belief_lines(done: dict[Run, dict], checks: dict[Path, dict]) -> tuple[list[
                 if c is None:
                     warnings.append(f"**{r.setting} {r.method} s{r.seed} used a `{path.name}` no check record has**")
                     continue
-                used[path, candidates.index(c)] += 1
-                by_cell.setdefault((r.setting, r.method), set()).add((path, candidates.index(c)))
+                key = (path, candidates.index(c))
+                used[key] += 1
+                by_cell.setdefault((r.setting, r.method), set()).add(key)
     warnings += [
         f"**{setting} {method}: its seeds used different checkpoints of one name** (see the runs counts above)"
         for (setting, method), keys in by_cell.items()
