@@ -664,6 +664,11 @@ def claims_section(norms: dict[tuple[str, str], list[float]], checks: dict[Path,
     return lines + [""]
 
 
+def checkpoint_records(check: dict) -> list[dict]:
+    """The records of ``check``'s name: the checked checkpoint first, then those it replaced (``earlier``)."""
+    return [check, *check.get("earlier", [])]
+
+
 def checkpoint_used(result: dict, kind: str, check: dict) -> dict | None:
     """The checkpoint of ``check``'s name that a run acted on: the checked one or one it replaced (``earlier``).
 
@@ -671,7 +676,7 @@ def checkpoint_used(result: dict, kind: str, check: dict) -> dict | None:
     before it started (the info's ``date``; a given checkpoint without one counts as older than any run): no run
     can use a file made after it began. None: no record has the run's checkpoint.
     """
-    candidates = [check, *check.get("earlier", [])]
+    candidates = checkpoint_records(check)
     sha256 = result.get("belief_sha256", {}).get(kind)
     if sha256 is not None:
         return next((c for c in candidates if c["sha256"] == sha256), None)
@@ -698,9 +703,9 @@ def belief_lines(done: dict[Run, dict], checks: dict[Path, dict]) -> tuple[list[
     # A checkpoint is keyed by its name and its place among the name's records: 0 the checked one, then `earlier`.
     used: Counter[tuple[Path, int]] = Counter()  # runs per checkpoint
     warnings = []
-    by_cell: dict[tuple[str, str], set[tuple[Path, int]]] = {}
+    by_cell: dict[tuple[str, str, Path], set[int]] = {}  # per cell and name: a run may use several beliefs
     for path, check in sorted(checks.items()):
-        candidates = [check, *check.get("earlier", [])]
+        candidates = checkpoint_records(check)
         for r, res in done.items():
             for kind, name in res.get("beliefs", {}).items():
                 if Path(name).name != path.name:
@@ -711,16 +716,16 @@ def belief_lines(done: dict[Run, dict], checks: dict[Path, dict]) -> tuple[list[
                     continue
                 key = (path, candidates.index(c))
                 used[key] += 1
-                by_cell.setdefault((r.setting, r.method), set()).add(key)
+                by_cell.setdefault((r.setting, r.method, path), set()).add(key[1])
     warnings += [
         f"**{setting} {method}: its seeds used different checkpoints of one name** (see the runs counts above)"
-        for (setting, method), keys in by_cell.items()
-        if len(keys) > 1
+        for (setting, method, _), places in by_cell.items()
+        if len(places) > 1
     ]
     groups: dict[tuple[int, str], dict[str, dict]] = {}
     chosen = {}
     for path, check in sorted(checks.items()):
-        candidates = [check, *check.get("earlier", [])]
+        candidates = checkpoint_records(check)
         chosen[path] = candidates[max(range(len(candidates)), key=lambda i: used[path, i])]  # ties: the checked one
         for i, c in enumerate(candidates):
             if i == 0 or used[path, i]:

@@ -137,6 +137,11 @@ def test_the_belief_section_counts_the_runs_on_each_checkpoint_and_names_mixed_c
         "**32 SAC on DFBT belief s3 used a `dfbt-h32-u20000.pt` no check record has**",
         "**32 SAC on DFBT belief: its seeds used different checkpoints of one name** (see the runs counts above)",
     ]
+    # Two beliefs in one cell, each the same checkpoint on every seed: not a mixed cell.
+    checks[Path("halfcheetah-v5/mlp-h32-u20000.pt")] = belief_check("ddd", "2026-12-17 08:02 UTC")
+    both = {"beliefs": {"dfbt": "dfbt-h32-u20000.pt", "mlp": "mlp-h32-u20000.pt"}}
+    done = {run(s): both | {"belief_sha256": {"dfbt": "bbb", "mlp": "ddd"}, "started_at": when} for s in (0, 1)}
+    assert not [line for line in paper_matrix.belief_lines(done, checks)[0] if line.startswith("**")]
 
 
 def test_delay_shift_scores_are_saved_and_reused_until_the_agent_changes(tmp_path, monkeypatch):
