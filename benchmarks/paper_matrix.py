@@ -714,9 +714,9 @@ def belief_lines(done: dict[Run, dict], checks: dict[Path, dict]) -> tuple[list[
                 if c is None:
                     warnings.append(f"**{r.setting} {r.method} s{r.seed} used a `{path.name}` no check record has**")
                     continue
-                key = (path, candidates.index(c))
-                used[key] += 1
-                by_cell.setdefault((r.setting, r.method, path), set()).add(key[1])
+                place = candidates.index(c)
+                used[path, place] += 1
+                by_cell.setdefault((r.setting, r.method, path), set()).add(place)
     warnings += [
         f"**{setting} {method}: its seeds used different checkpoints of one name** (see the runs counts above)"
         for (setting, method, _), places in by_cell.items()
