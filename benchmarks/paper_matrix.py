@@ -342,7 +342,7 @@ def check_beliefs(runs: list[Run], budget: Budget, data_root: Path | None = None
 def train_one(run: Run, budget: Budget, beliefs: dict[str, str]) -> str:
     """One run in a worker process: train, score, save the agent and then the result JSON (last, atomically)."""
     torch.set_num_threads(1)
-    started = time.time()
+    started, cpu_started = time.time(), time.process_time()
     agent = budget.agents / slug(run.env_id) / f"{run.name(budget)}.zip"
     agent.parent.mkdir(parents=True, exist_ok=True)
     # Saved every eval_every steps: a run cut short (a session's end, a loan's limit, a kill) goes on from there
@@ -373,6 +373,7 @@ def train_one(run: Run, budget: Budget, beliefs: dict[str, str]) -> str:
         agent=agent.name,
         started_at=started,
         finished_at=time.time(),
+        cpu_seconds=round(time.process_time() - cpu_started, 1),  # unlike the wall time, not counting any pause
         machine=machine_description(versions=VERSIONS),
     )
     write_text_atomic(run.result_path(budget), json.dumps(result, indent=1) + "\n")
@@ -380,22 +381,24 @@ def train_one(run: Run, budget: Budget, beliefs: dict[str, str]) -> str:
 
 
 def pending_estimate(pending: list[Run], done: dict[Run, dict]) -> str:
-    """The pending runs' CPU time, from the wall time of the finished runs of the same env and method (each ran on
-    one core): a guide for planning. The median, since a run's wall time also counts any pause of its worker."""
+    """The pending runs' CPU time, from the finished runs of the same env and method (each ran on one core): a
+    guide for planning. A run's CPU time where it recorded one, else its wall time, which also counts any pause
+    of its worker; the median, so that a few paused runs do not carry it."""
     if not pending:
         return "nothing pending"
-    walls: dict[tuple[str, str], list[float]] = {}
+    costs: dict[tuple[str, str], list[float]] = {}
     for r, result in done.items():
-        if result.get("resumed_from") is None and "finished_at" in result:  # a resumed run's wall misses its start
-            walls.setdefault((r.env_id, r.method), []).append(result["finished_at"] - result["started_at"])
-    known = [r for r in pending if (r.env_id, r.method) in walls]
+        if result.get("resumed_from") is None and "finished_at" in result:  # a resumed run's time misses its start
+            wall = result["finished_at"] - result["started_at"]
+            costs.setdefault((r.env_id, r.method), []).append(result.get("cpu_seconds", wall))
+    known = [r for r in pending if (r.env_id, r.method) in costs]
     unknown = len(pending) - len(known)
     if not known:
         return f"no estimate: none of the {unknown} pending runs has a finished run of its env and method yet"
-    hours = sum(float(np.median(walls[(r.env_id, r.method)])) for r in known) / 3600
+    hours = sum(float(np.median(costs[(r.env_id, r.method)])) for r in known) / 3600
     return (
-        f"about {hours:.1f} CPU-hours for {len(known)} pending runs (the median wall time of the finished runs of "
-        "the same env and method, one core each)"
+        f"about {hours:.1f} CPU-hours for {len(known)} pending runs (the median time of the finished runs of the "
+        "same env and method, one core each: CPU time where recorded, else wall time)"
         + (f"; {unknown} more with no finished run of their env and method yet" if unknown else "")
     )
 

@@ -72,6 +72,7 @@ def test_workers_share_the_matrix_and_a_dead_workers_run_is_picked_up(tmp_path, 
     assert len(per_worker) >= 2 and all(n >= 1 for n in per_worker.values()), f"{per_worker}\n{logs}"
     assert any(t.state == optuna.trial.TrialState.FAIL for t in trials)  # the dead worker's trial, marked and retried
     assert all("returns" in t.user_attrs["result"] for t in done)
+    assert all(0 < t.user_attrs["result"]["cpu_seconds"] < 600 for t in done)  # what `--list` plans with
     print("runs per worker:", dict(per_worker))
     # The table is built from the study: complete, every cell 3/3.
     table = (tmp_path / "results" / "halfcheetah-v5.md").read_text()

@@ -229,6 +229,17 @@ def test_pending_estimate_uses_the_median_of_finished_runs_of_the_same_env_and_m
     assert paper_matrix.pending_estimate([], done) == "nothing pending"
 
 
+def test_pending_estimate_takes_a_runs_cpu_time_over_its_wall_time_which_counts_pauses():
+    run = lambda seed: paper_matrix.Run("Pendulum-v1", "BPQL", 32, "ordered", seed)  # noqa: E731
+    done = {
+        # paused for 9 h of its 10 h wall: its CPU time is the hour it trained
+        run(0): {"resumed_from": None, "started_at": 0.0, "finished_at": 36000.0, "cpu_seconds": 3600.0},
+        run(1): {"resumed_from": None, "started_at": 0.0, "finished_at": 36000.0, "cpu_seconds": 3600.0},
+        run(2): {"resumed_from": None, "started_at": 0.0, "finished_at": 7200.0},  # from before runs recorded it
+    }
+    assert paper_matrix.pending_estimate([run(3), run(4)], done).startswith("about 2.0 CPU-hours for 2 pending runs")
+
+
 def test_list_times_a_later_phase_by_the_finished_runs_of_an_earlier_one(tmp_path, monkeypatch, capsys):
     budget = paper_matrix.Budget(50_000, 5_000, 10, tmp_path / "results", tmp_path / "agents")
     done = paper_matrix.Run("HalfCheetah-v5", "DFBT-SAC(1)", 32, "ordered", 0)  # a phase-1 run
