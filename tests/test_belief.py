@@ -15,11 +15,12 @@ from sb3_dfbt.belief import (
     AutoregressiveTransformer,
     RecurrentBelief,
     RecursiveMLP,
+    evaluate,
     load_belief,
     make_belief,
     train_belief,
 )
-from sb3_dfbt.belief.evaluate import check_beats_no_change, held_out_split
+from sb3_dfbt.belief.evaluate import check_beats_no_change, forecast_latencies_ms, held_out_split
 from sb3_dfbt.data import Episode, NormStats, WindowDataset, collect_random, episodes_sha256, split_episodes
 
 OBS, ACT, H = 5, 2, 12
@@ -282,6 +283,33 @@ def test_check_beats_no_change():
     assert list(check_beats_no_change(_Integrator(6, bias=0.55), data, horizons=[2, 4])) == [2, 4]
     with pytest.raises(ValueError, match="reaches horizon"):
         check_beats_no_change(_Integrator(40), WindowDataset(episodes, 40), horizons=[31, 32], name="long.pt")
+
+
+def test_latencies_are_timed_interleaved_so_rows_share_the_machines_drift(monkeypatch):
+    # A fake clock: model i's forecast over a window of d steps takes (i + 1) * d ms, so the
+    # medians are known exactly, and the call log shows the order the rows were timed in.
+    clock, calls = [0.0], []
+
+    class Fake:
+        obs_dim, act_dim = OBS, ACT
+
+        def __init__(self, i: int, horizon: int):
+            self.i, self.horizon = i, horizon
+
+        def eval(self):
+            return self
+
+        def forecast(self, obs, actions, rewards, mask):
+            d = actions.shape[1]
+            assert obs.shape == (1, OBS) and actions.shape == (1, d, ACT) and rewards.shape == mask.shape == (1, d)
+            calls.append((self.i, d))
+            clock[0] += (self.i + 1) * d * 1e-3
+
+    monkeypatch.setattr(evaluate.time, "perf_counter", lambda: clock[0])
+    out = forecast_latencies_ms([Fake(0, 128), Fake(1, 16)], [8, 32], calls=5, warmup=2)
+    # The 16-step model gets no 32-step row; each (model, delay) pair is timed once per round.
+    assert out == [{8: pytest.approx(8.0), 32: pytest.approx(32.0)}, {8: pytest.approx(16.0)}]
+    assert calls == [(0, 8), (0, 32), (1, 8)] * 7
 
 
 def test_the_held_out_split_is_only_taken_from_the_data_the_checkpoint_was_pretrained_on():

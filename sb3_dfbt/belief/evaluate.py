@@ -164,23 +164,40 @@ def _threads(n: int):
 
 
 @torch.inference_mode()
-def forecast_latency_ms(
-    model: BeliefModel, delay: int, *, calls: int = 300, warmup: int = 50, threads: int = 1
-) -> float:
-    """Median wall time (ms) of one batch-1 forecast over a window of ``delay`` steps."""
-    model.eval()
-    obs = torch.zeros(1, model.obs_dim)
-    actions = torch.zeros(1, delay, model.act_dim)
-    rewards = torch.zeros(1, delay)
-    mask = torch.ones(1, delay)
-    times = []
+def forecast_latencies_ms(
+    models: Sequence[BeliefModel],
+    delays: Sequence[int],
+    *,
+    calls: int = 300,
+    warmup: int = 50,
+    threads: int = 1,
+) -> list[dict[int, float]]:
+    """Median wall time (ms) of one batch-1 forecast, per model and per delay (window length).
+
+    The calls are interleaved: every round times one call of each (model, delay) pair in turn, so
+    a shared machine's speed drifting during the measurement shifts every row alike and the
+    ratios between rows stay comparable. Timed one row after the other, rows of the same network
+    differed by up to 2x. Returns one ``{delay: ms}`` per model, without the delays beyond its
+    horizon.
+    """
+    cases = [(i, d) for i, m in enumerate(models) for d in delays if d <= m.horizon]
+    inputs = {}
+    for i, d in cases:
+        m = models[i]
+        m.eval()
+        inputs[i, d] = (torch.zeros(1, m.obs_dim), torch.zeros(1, d, m.act_dim), torch.zeros(1, d), torch.ones(1, d))
+    times: dict[tuple[int, int], list[float]] = {case: [] for case in cases}
     with _threads(threads):
-        for i in range(warmup + calls):
-            start = time.perf_counter()
-            model.forecast(obs, actions, rewards, mask)
-            if i >= warmup:
-                times.append(time.perf_counter() - start)
-    return 1e3 * statistics.median(times)
+        for call in range(warmup + calls):
+            for i, d in cases:
+                start = time.perf_counter()
+                models[i].forecast(*inputs[i, d])
+                if call >= warmup:
+                    times[i, d].append(time.perf_counter() - start)
+    out: list[dict[int, float]] = [{} for _ in models]
+    for (i, d), ts in times.items():
+        out[i][d] = 1e3 * statistics.median(ts)
+    return out
 
 
 @dataclass
@@ -235,9 +252,12 @@ def score_checkpoints(
     names = list(labels) if labels is not None else [Path(p).stem for p in checkpoints]
     entries: list[tuple[str, BeliefModel | None]] = [("state does not change", None)]
     entries += list(zip(names, models, strict=True))
+    # Timed together, interleaved, so that the rows' latencies are comparable on a shared machine.
+    latencies: list[dict[int, float]] = [{}] + forecast_latencies_ms(models, latency_delays)
     rows = [
-        _score_row(label, model, data, horizons=hs, groups=groups, std=std, n_windows=n_windows, delays=latency_delays)
-        for label, model in entries
+        _score_row(label, model, data, horizons=hs, groups=groups, std=std, n_windows=n_windows)
+        | {f"ms@{d}": ms.get(d) for d in latency_delays}
+        for (label, model), ms in zip(entries, latencies, strict=True)
     ]
     return HeldOutScores(
         rows=rows,
@@ -261,7 +281,6 @@ def _score_row(
     groups: dict[str, slice],
     std: np.ndarray,
     n_windows: int,
-    delays: Sequence[int],
 ) -> dict[str, Any]:
     usable = [h for h in horizons if model is None or h <= model.horizon]
     errors = horizon_errors(model, data, usable, n_windows=n_windows, groups=groups, norm_std=std)
@@ -274,8 +293,6 @@ def _score_row(
         row[f"L1norm@{h}"] = None if e is None else e["l1_norm"]
         for g in groups:
             row[f"L1norm[{g}]@{h}"] = None if e is None else e[f"l1_norm[{g}]"]
-    for d in delays:
-        row[f"ms@{d}"] = forecast_latency_ms(model, d) if model is not None and d <= model.horizon else None
     return row
 
 
@@ -290,7 +307,8 @@ def write_belief_report(scores: HeldOutScores, out_dir: str | os.PathLike) -> li
         f"Held-out episodes of `{scores.dataset}` ({scores.split_kind} split"
         + ("" if scores.split_kind == "test" else ", also used to pick the checkpoint")
         + f"): {scores.episodes} episodes, {scores.steps} steps; "
-        f"L1 = mean absolute error over state dims, raw units; ms = batch-1 forecast latency, one thread.",
+        "L1 = mean absolute error over state dims, raw units; ms = batch-1 forecast latency "
+        "(one thread; median of 300 calls, interleaved with the other rows' calls).",
         "",
         *markdown_table(rows, shown),
     ]
