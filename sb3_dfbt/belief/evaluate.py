@@ -176,9 +176,9 @@ def forecast_latencies_ms(
 
     The calls are interleaved: every round times one call of each (model, delay) pair in turn, so
     a shared machine's speed drifting during the measurement shifts every row alike and the
-    ratios between rows stay comparable. Timed one row after the other, rows of the same network
-    differed by up to 2x. Returns one ``{delay: ms}`` per model, without the delays beyond its
-    horizon.
+    ratios between rows stay comparable. Timed one row after the other, two rows of the same
+    network differed by up to 1.9x on a busy 2-core machine. Returns one ``{delay: ms}`` per
+    model, without the delays beyond its horizon.
     """
     cases = [(i, d) for i, m in enumerate(models) for d in delays if d <= m.horizon]
     inputs = {}
