@@ -14,8 +14,9 @@ them: L1 error at horizons 1, 8, 32, 64, 128 (raw, normalised, per dimension gro
 batch-1 latency at delays 8, 32, 128 (one thread, median of 300 calls interleaved across the
 beliefs, measured after all training, with nothing else running). Each task ends with the
 paper's Fig. 2 claim, checked: does the recursive beliefs' error compound with the horizon,
-and is DFBT's L1 at h128 at most half the best recursive belief's? Writes ``results/belief_accuracy.md`` and, per task,
-``results/belief_accuracy/<task>/belief_errors.{md,csv,png}`` (``--results`` puts them elsewhere).
+and is DFBT's L1 at h128 at most half the best recursive belief's? Writes
+``results/belief_accuracy.md`` and, per task, ``results/belief_accuracy/<task>/belief_errors.{md,csv,png}``
+(``--results`` puts them elsewhere).
 
 The run survives stops: each finished belief leaves a record beside its checkpoint
 (``runs/belief_accuracy/<task>/<belief>.json``) and is not trained again while its budget is

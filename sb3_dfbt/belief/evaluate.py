@@ -180,11 +180,12 @@ def forecast_latencies_ms(
     network differed by up to 1.9x on a busy 2-core machine. Returns one ``{delay: ms}`` per
     model, without the delays beyond its horizon.
     """
+    for m in models:
+        m.eval()
     cases = [(i, d) for i, m in enumerate(models) for d in delays if d <= m.horizon]
     inputs = {}
     for i, d in cases:
         m = models[i]
-        m.eval()
         inputs[i, d] = (torch.zeros(1, m.obs_dim), torch.zeros(1, d, m.act_dim), torch.zeros(1, d), torch.ones(1, d))
     times: dict[tuple[int, int], list[float]] = {case: [] for case in cases}
     with _threads(threads):
