@@ -394,12 +394,19 @@ def pending_estimate(pending: list[Run], done: dict[Run, dict]) -> str:
     known = [r for r in pending if (r.env_id, r.method) in costs]
     unknown = len(pending) - len(known)
     if not known:
-        return f"no estimate: none of the {unknown} pending runs has a finished run of its env and method yet"
+        return (
+            f"no estimate: none of the {unknown} pending runs has a finished run of its env and method that ran "
+            "from start to end (a resumed run's time misses its start)"
+        )
     hours = sum(float(np.median(costs[(r.env_id, r.method)])) for r in known) / 3600
     return (
         f"about {hours:.1f} CPU-hours for {len(known)} pending runs (the median time of the finished runs of the "
         "same env and method, one core each: CPU time where recorded, else wall time)"
-        + (f"; {unknown} more with no finished run of their env and method yet" if unknown else "")
+        + (
+            f"; {unknown} more with no finished run of their env and method that ran from start to end yet"
+            if unknown
+            else ""
+        )
     )
 
 

@@ -224,7 +224,7 @@ def test_pending_estimate_uses_the_median_of_finished_runs_of_the_same_env_and_m
     }
     text = paper_matrix.pending_estimate([run("BPQL", 3), run("A-SAC", 0)], done)
     assert text.startswith("about 1.5 CPU-hours for 1 pending runs")  # median of 1 h and 2 h (the resumed run skipped)
-    assert text.endswith("; 1 more with no finished run of their env and method yet")
+    assert text.endswith("; 1 more with no finished run of their env and method that ran from start to end yet")
     assert paper_matrix.pending_estimate([run("A-SAC", 0)], done).startswith("no estimate: none of the 1 pending")
     assert paper_matrix.pending_estimate([], done) == "nothing pending"
 
