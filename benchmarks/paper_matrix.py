@@ -861,7 +861,9 @@ def main() -> None:
         "--settings", nargs="+", help="only these rows' runs, as the tables write them: 32, 'U(1,32) independent', ..."
     )
     parser.add_argument("--list", action="store_true", help="print what is done and pending, run nothing")
-    parser.add_argument("--tables", action="store_true", help="only rebuild the tables and plots from saved runs")
+    parser.add_argument(
+        "--tables", action="store_true", help="only rebuild the tables and plots from saved runs (of every phase)"
+    )
     parser.add_argument("--pretrain-threads", type=int, default=1)
     parser.add_argument("--data-root", type=Path, default=HERE / "data" / "minari")
     parser.add_argument(
@@ -909,7 +911,10 @@ def main() -> None:
     train = not args.tables
     if train:
         pretrain_beliefs(pending, budget, args.data_root, args.pretrain_threads)
-    checks = check_beliefs(planned, budget, args.data_root)  # once each, before any run uses it
+    # Each env's table is the whole matrix, whichever phases, methods or rows this call trains: a table of a
+    # selection would overwrite the full one in the same file.
+    tabled = planned_runs(PHASES)
+    checks = check_beliefs(tabled, budget, args.data_root)  # once each, before any run uses it
     command = script_command(__file__)
     if args.storage:
         if train:
@@ -921,7 +926,7 @@ def main() -> None:
         return
     if train and pending:
         run_pending(pending, budget, args.workers, args.stop_after)
-    build_tables(planned, budget, saved_results(planned, budget), checks, command)
+    build_tables(tabled, budget, saved_results(tabled, budget), checks, command)
 
 
 if __name__ == "__main__":

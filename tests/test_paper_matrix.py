@@ -268,6 +268,19 @@ def test_list_times_a_later_phase_by_the_finished_runs_of_an_earlier_one(tmp_pat
     assert capsys.readouterr().out.startswith("144 runs planned, 1 done, 143 pending")
 
 
+def test_a_call_that_trains_one_phase_still_tables_every_phase(tmp_path, monkeypatch):
+    # A lane training phase 2's Hopper runs once rewrote HalfCheetah's table with only its phase-2 cells.
+    tabled = {}
+    monkeypatch.setattr(paper_matrix, "check_simulator", lambda: None)
+    monkeypatch.setattr(paper_matrix, "check_beliefs", lambda runs, budget, root: {})
+    monkeypatch.setattr(paper_matrix, "build_tables", lambda runs, *rest: tabled.update(runs=runs))
+    argv = ["paper_matrix.py", "--phase", "2", "--methods", "BPQL", "--tables", "--results", str(tmp_path)]
+    monkeypatch.setattr("sys.argv", argv)
+    paper_matrix.main()
+    assert set(tabled["runs"]) == set(paper_matrix.planned_runs(paper_matrix.PHASES))
+    assert paper_matrix.Run("HalfCheetah-v5", "DFBT-SAC(1)", 32, "ordered", 0) in tabled["runs"]  # phase 1's
+
+
 def test_belief_accuracy_reuses_a_finished_belief_only_while_its_budget_is_the_same(tmp_path):
     belief_accuracy = load_benchmark("belief_accuracy")
     out = tmp_path / "dfbt.pt"
