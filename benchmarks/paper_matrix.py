@@ -897,6 +897,7 @@ def main() -> None:
         and (args.settings is None or r.setting in args.settings or r.method == REFERENCE)
     ]
     pending = [r for r in selected if not r.result_path(budget).is_file()]
+    every_run = planned_runs(PHASES)
     print(
         f"{len(planned)} runs planned, {sum(r.result_path(budget).is_file() for r in planned)} done, "
         f"{len(pending)} pending in this selection"
@@ -905,24 +906,23 @@ def main() -> None:
         for r in pending:
             print(f"  pending: {r.env_id} {r.setting} {r.method} seed {r.seed}")
         # A phase-2 cell is timed by phase 1's runs too.
-        print(pending_estimate(pending, saved_results(planned_runs(PHASES), budget)))
+        print(pending_estimate(pending, saved_results(every_run, budget)))
         return
     check_simulator()  # the tables' R_random is simulated too
     train = not args.tables
     if train:
         pretrain_beliefs(pending, budget, args.data_root, args.pretrain_threads)
-    # Each env's table is the whole matrix, whichever phases, methods or rows this call trains: a table of a
-    # selection would overwrite the full one in the same file.
-    tabled = planned_runs(PHASES)
+    # A study's grid is this selection, so its table is the selection's. The saved runs' table is the whole
+    # matrix, whichever phases, methods or rows this call trains: a selection's table would overwrite the full
+    # one in the same file.
+    tabled = selected if args.storage else every_run
     checks = check_beliefs(tabled, budget, args.data_root)  # once each, before any run uses it
     command = script_command(__file__)
     if args.storage:
         if train:
             study_worker(selected, budget, args.storage, args.study, args.heartbeat, args.stop_after)
-        # The study's grid is this selection: its table is the selection's.
-        build_tables(
-            selected, budget, study_results(selected, budget, args.storage, args.study, args.heartbeat), checks, command
-        )
+        results = study_results(selected, budget, args.storage, args.study, args.heartbeat)
+        build_tables(tabled, budget, results, checks, command)
         return
     if train and pending:
         run_pending(pending, budget, args.workers, args.stop_after)
