@@ -43,7 +43,10 @@ next time, in a fresh episode, instead of starting over. A segment saved with ot
 ``--workers N`` runs N at once, one torch thread each; ``--stop-after M`` starts no run that
 could not be started before M minutes and, at M minutes, stops the ones still running (their
 result JSON is never written; their last segment is kept and resumed next time) and exits 0
-with every finished run saved.
+with every finished run saved. A call lists its pending runs when it starts, and before each run it
+checks again: a run that another call on the same results folder finished meanwhile is not trained
+again (two calls at once should still take different rows, ``--settings`` or ``--methods``, since a run
+both have started is trained by both).
 
 On a loaned machine (many cores, minutes of time), bring the belief checkpoints and the
 dataset they were checked on (``results/paper_matrix/<env>/*.pt`` and
@@ -340,7 +343,11 @@ def check_beliefs(runs: list[Run], budget: Budget, data_root: Path | None = None
 
 
 def train_one(run: Run, budget: Budget, beliefs: dict[str, str]) -> str:
-    """One run in a worker process: train, score, save the agent and then the result JSON (last, atomically)."""
+    """One run in a worker process: train, score, save the agent and then the result JSON (last, atomically).
+    A run whose result is already saved is not trained again: another call (a second lane on this machine, a
+    loan's collect) may have finished it after this call listed its pending runs."""
+    if run.result_path(budget).is_file():
+        return run.name(budget)
     torch.set_num_threads(1)
     started, cpu_started = time.time(), time.process_time()
     agent = budget.agents / slug(run.env_id) / f"{run.name(budget)}.zip"

@@ -215,6 +215,22 @@ def test_loan_collect_adds_the_runs_the_matrix_lacks_and_keeps_its_own(tmp_path)
     assert json.loads((ours.parent / "a_s1.json").read_text()) == {"ours": False}
 
 
+def test_a_run_another_call_finished_meanwhile_is_not_trained_again(tmp_path, monkeypatch):
+    budget = paper_matrix.Budget(steps=100, results=tmp_path / "results", agents=tmp_path / "agents")
+    run = paper_matrix.Run("Pendulum-v1", "A-SAC", 32, "ordered", 0)
+
+    def trained(*args, **kwargs):
+        raise AssertionError("trained")
+
+    monkeypatch.setattr(paper_matrix, "train_and_evaluate", trained)
+    with pytest.raises(AssertionError, match="trained"):  # nothing saved yet: it trains
+        paper_matrix.train_one(run, budget, {})
+    run.result_path(budget).parent.mkdir(parents=True)
+    run.result_path(budget).write_text(json.dumps({"returns": [1.0]}))
+    assert paper_matrix.train_one(run, budget, {}) == run.name(budget)
+    assert json.loads(run.result_path(budget).read_text()) == {"returns": [1.0]}  # kept as the other call saved it
+
+
 def test_pending_estimate_uses_the_median_of_finished_runs_of_the_same_env_and_method():
     run = lambda method, seed: paper_matrix.Run("Pendulum-v1", method, 32, "ordered", seed)  # noqa: E731
     done = {
