@@ -157,7 +157,15 @@ PHASE1_METHODS = (
 REFERENCE = "SAC (no delay)"
 #: DFBT-SAC's 8-step target alone (SB3 SAC with n_steps=8, no delay, no belief): does it cost the controller?
 EIGHT_STEP_SAC = "SAC (no delay, 8-step)"
-TABLE_COLUMNS = ("delay", "method", "runs", "normalised (mean ± std)", "return (mean ± std)", "paper")
+TABLE_COLUMNS = (
+    "delay",
+    "method",
+    "runs",
+    "normalised (mean ± std)",
+    "return (mean ± std)",
+    "curve mean, normalised",
+    "paper",
+)
 
 
 @dataclass(frozen=True)
@@ -758,6 +766,30 @@ def belief_lines(done: dict[Run, dict], checks: dict[Path, dict]) -> tuple[list[
     return lines, {p: {**c, "kind": checks[p]["kind"]} for p, c in chosen.items()}
 
 
+def curve_mean(curve: list[list[float]], after: int) -> float:
+    """Mean return of a learning curve's evaluations after ``after`` env steps.
+
+    Those at or before ``learning_starts`` score a policy that has not been trained yet. While the agents are
+    still learning, this mean is a steadier reading than the final score, where one seed's last episodes can
+    move a cell by more than the gap between methods.
+
+    >>> curve_mean([[5000, 20.0], [10000, 100.0], [15000, 300.0]], after=5000)
+    200.0
+    """
+    points = [ret for step, ret in curve if step > after]
+    if not points:
+        raise ValueError(f"the curve has no evaluation after step {after}: train longer than learning_starts")
+    return float(np.mean(points))
+
+
+def normalised_curve_cell(curves: list[list[list[float]]], r_random: float, r_sac: float | None) -> str | None:
+    """A cell's ``curve_mean`` per seed, normalised, as mean ± std (None before any run or reference)."""
+    if not curves or r_sac is None:
+        return None
+    means = [normalized_return(curve_mean(c, SAC_KWARGS["learning_starts"]), r_random, r_sac) for c in curves]
+    return f"{np.mean(means):.2f} ± {np.std(means):.2f}"
+
+
 def saved_results(planned: list[Run], budget: Budget) -> dict[Run, dict]:
     return {r: json.loads(r.result_path(budget).read_text()) for r in planned if r.result_path(budget).is_file()}
 
@@ -794,6 +826,8 @@ def build_tables(
                 f"{m} ({counted(n, 'run')})"
                 for m, n in Counter(res.get("machine", "not recorded") for res in done.values()).items()
             ),
+            f"curve mean: the normalised mean over each run's learning curve after step "
+            f"{SAC_KWARGS['learning_starts']} (learning_starts), mean ± std over the seeds",
             "paper: the DFBT paper's normalised return for the same cell (1M steps, 5 seeds, D4RL data): a ceiling "
             "for this budget",
             command=command,
@@ -810,6 +844,7 @@ def build_tables(
                 rets = [float(np.mean(done[r]["returns"])) for r in cell if r in done]
                 norm = [normalized_return(x, r_random, r_sac) for x in rets] if r_sac is not None else []
                 norms[(setting, method)] = norm
+                curves = [done[r]["curve"] for r in cell if r in done]
                 rows.append(
                     {
                         "delay": setting,
@@ -817,6 +852,7 @@ def build_tables(
                         "runs": f"{len(rets)}/{len(cell)}",
                         "normalised (mean ± std)": f"{np.mean(norm):.2f} ± {np.std(norm):.2f}" if norm else None,
                         "return (mean ± std)": f"{np.mean(rets):.1f} ± {np.std(rets):.1f}" if rets else None,
+                        "curve mean, normalised": normalised_curve_cell(curves, r_random, r_sac),
                         "paper": paper_value(env_id, method, setting),
                     }
                 )
@@ -829,10 +865,13 @@ def build_tables(
                     "runs": f"{len(sac)}/{len(SEEDS)}",
                     "normalised (mean ± std)": "1.00",
                     "return (mean ± std)": f"{np.mean(sac):.1f} ± {np.std(sac):.1f}",
+                    "curve mean, normalised": normalised_curve_cell(
+                        [done[r]["curve"] for r in mine if r.method == REFERENCE and r in done], r_random, r_sac
+                    ),
                     "paper": "1.00",
                 }
             )
-        lines += markdown_table(rows, list(TABLE_COLUMNS), align="llrlrl") + [""]
+        lines += markdown_table(rows, list(TABLE_COLUMNS), align="llrlrll") + [""]
         lines += claims_section(norms, env_checks)
         stem = budget.results / f"{slug(env_id)}"
         write_markdown(stem.with_suffix(".md"), lines)

@@ -331,3 +331,15 @@ def test_the_matrix_refuses_another_mujoco_than_its_runs_were_made_under(tmp_pat
         paper_matrix.check_simulator("4.1.0", pins)
     # the project's own file pins the version this venv has (make installs with it)
     paper_matrix.check_simulator()
+
+
+def test_the_curve_column_averages_each_seeds_evaluations_after_learning_starts_then_normalises():
+    start = paper_matrix.SAC_KWARGS["learning_starts"]
+    # The evaluation at learning_starts scores an untrained policy: ±999 must not count.
+    seed_a = [[start, 999.0], [start + 5000, 50.0], [start + 10000, 70.0]]  # mean 60 -> 0.60
+    seed_b = [[start, -999.0], [start + 5000, 20.0], [start + 10000, 40.0]]  # mean 30 -> 0.30
+    assert paper_matrix.normalised_curve_cell([seed_a, seed_b], r_random=0.0, r_sac=100.0) == "0.45 ± 0.15"
+    assert paper_matrix.normalised_curve_cell([seed_a], r_random=0.0, r_sac=None) is None  # no reference yet
+    assert paper_matrix.normalised_curve_cell([], r_random=0.0, r_sac=100.0) is None
+    with pytest.raises(ValueError, match="train longer than learning_starts"):
+        paper_matrix.curve_mean([[start, 1.0]], after=start)
