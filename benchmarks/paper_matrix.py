@@ -766,28 +766,31 @@ def belief_lines(done: dict[Run, dict], checks: dict[Path, dict]) -> tuple[list[
     return lines, {p: {**c, "kind": checks[p]["kind"]} for p, c in chosen.items()}
 
 
-def curve_mean(curve: list[list[float]], after: int) -> float:
-    """Mean return of a learning curve's evaluations after ``after`` env steps.
+def curve_mean(curve: list[list[float]], after: int) -> float | None:
+    """Mean return of a learning curve's evaluations after ``after`` env steps (None where it has none).
 
     Those at or before ``learning_starts`` score a policy that has not been trained yet. While the agents are
     still learning, this mean is a steadier reading than the final score, where one seed's last episodes can
-    move a cell by more than the gap between methods.
+    move a cell by more than the gap between methods. A quick look shorter than ``learning_starts`` has no
+    such evaluation.
 
     >>> curve_mean([[5000, 20.0], [10000, 100.0], [15000, 300.0]], after=5000)
     200.0
     """
     points = [ret for step, ret in curve if step > after]
-    if not points:
-        raise ValueError(f"the curve has no evaluation after step {after}: train longer than learning_starts")
-    return float(np.mean(points))
+    return float(np.mean(points)) if points else None
 
 
 def normalised_curve_cell(curves: list[list[list[float]]], r_random: float, r_sac: float | None) -> str | None:
-    """A cell's ``curve_mean`` per seed, normalised, as mean ± std (None before any run or reference)."""
-    if not curves or r_sac is None:
+    """A cell's ``curve_mean`` per seed, normalised, as mean ± std.
+
+    None before any run or reference, and where a run has no evaluation after ``learning_starts``.
+    """
+    means = [curve_mean(c, SAC_KWARGS["learning_starts"]) for c in curves]
+    if not means or r_sac is None or None in means:
         return None
-    means = [normalized_return(curve_mean(c, SAC_KWARGS["learning_starts"]), r_random, r_sac) for c in curves]
-    return f"{np.mean(means):.2f} ± {np.std(means):.2f}"
+    scores = [normalized_return(m, r_random, r_sac) for m in means]
+    return f"{np.mean(scores):.2f} ± {np.std(scores):.2f}"
 
 
 def saved_results(planned: list[Run], budget: Budget) -> dict[Run, dict]:

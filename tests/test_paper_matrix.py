@@ -341,5 +341,6 @@ def test_the_curve_column_averages_each_seeds_evaluations_after_learning_starts_
     assert paper_matrix.normalised_curve_cell([seed_a, seed_b], r_random=0.0, r_sac=100.0) == "0.45 ± 0.15"
     assert paper_matrix.normalised_curve_cell([seed_a], r_random=0.0, r_sac=None) is None  # no reference yet
     assert paper_matrix.normalised_curve_cell([], r_random=0.0, r_sac=100.0) is None
-    with pytest.raises(ValueError, match="train longer than learning_starts"):
-        paper_matrix.curve_mean([[start, 1.0]], after=start)
+    # A quick look shorter than learning_starts has nothing to average: the cell stays empty, the table is built.
+    assert paper_matrix.curve_mean([[start, 1.0]], after=start) is None
+    assert paper_matrix.normalised_curve_cell([seed_a, [[start, 1.0]]], r_random=0.0, r_sac=100.0) is None
