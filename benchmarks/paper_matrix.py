@@ -804,7 +804,8 @@ def build_tables(
     for env_id in dict.fromkeys(r.env_id for r in planned):
         mine = [r for r in planned if r.env_id == env_id]
         done = {r: results[r] for r in mine if r in results}
-        sac = [np.mean(done[r]["returns"]) for r in mine if r.method == REFERENCE and r in done]
+        reference_runs = [r for r in mine if r.method == REFERENCE and r in done]
+        sac = [np.mean(done[r]["returns"]) for r in reference_runs]
         r_random = float(np.mean(random_returns(env_id, budget.episodes)))
         r_sac = float(np.mean(sac)) if sac else None
         settings = list(dict.fromkeys(r.setting for r in mine if r.method != REFERENCE))
@@ -869,7 +870,7 @@ def build_tables(
                     "normalised (mean ± std)": "1.00",
                     "return (mean ± std)": f"{np.mean(sac):.1f} ± {np.std(sac):.1f}",
                     "curve mean, normalised": normalised_curve_cell(
-                        [done[r]["curve"] for r in mine if r.method == REFERENCE and r in done], r_random, r_sac
+                        [done[r]["curve"] for r in reference_runs], r_random, r_sac
                     ),
                     "paper": "1.00",
                 }
