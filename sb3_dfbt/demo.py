@@ -3,8 +3,8 @@
 1. collect an offline dataset of the task (random actions, a short SAC run's replay, that
    policy's rollouts), written as a Minari dataset;
 2. pretrain DFBT on it for the delay's horizon and score its forecasts per horizon;
-3. train DFBT-SAC (the measured best variant, and the paper's), SAC on the same DFBT belief, BPQL and A-SAC
-   in the delayed env, and
+3. train DFBT-SAC (the tuned config where one ships for the setting, else the best shared-settings variant;
+   and the paper's), SAC on the same DFBT belief, BPQL and A-SAC in the delayed env, and
    delay-free SAC for the reference, with the same SAC settings, budget and seed, several at
    once (one thread each);
 4. evaluate each on held-out seeds in the delayed env and print the normalised returns;
@@ -54,6 +54,7 @@ from sb3_dfbt.report import (
     new_figure,
     plot_learning_curves,
     save_figure,
+    slug,
     write_csv,
     write_markdown,
 )
@@ -64,10 +65,25 @@ with needs_extra("report", "the sb3-dfbt command (its demo's tables, plots and p
     from rich.table import Table
     from tqdm.auto import tqdm
 
-#: DFBT-SAC(1) with the actor on the inputs it acted on is the best DFBT-SAC variant measured in the demo's
-#: setting (benchmarks/results/dfbt_sac_variants: Pendulum-v1 Δ16, 6000 steps); the paper's N = 8 with the
-#: actor on forecasts runs beside it, so the demo shows what the choice is worth.
-DEMO_METHODS = ("DFBT-SAC(1) (acted)", "DFBT-SAC (forecast)", "SAC on DFBT belief", "BPQL", "A-SAC", "SAC (no delay)")
+#: Where a tuned DFBT-SAC config ships for the demo's task and delay (``hyperparams/dfbt_sac.yml``, from an Optuna
+#: study checked on unseen seeds), the demo runs it. Elsewhere it runs DFBT-SAC(1) on the inputs it acted on, the
+#: best variant under SB3's shared SAC settings (benchmarks/results/dfbt_sac_variants: Pendulum-v1 Δ16, 6000 steps).
+TUNED_METHODS = {("Pendulum-v1", 16): "DFBT-SAC (tuned, Pendulum Δ16)"}
+#: The paper's DFBT-SAC (N = 8, the actor on forecasts) runs beside it, so the demo shows what the choice is worth.
+COMPARED_METHODS = ("DFBT-SAC (forecast)", "SAC on DFBT belief", "BPQL", "A-SAC", "SAC (no delay)")
+
+
+def demo_methods(env_id: str, delay: int) -> tuple[str, ...]:
+    """The demo's methods for ``env_id`` at ``delay``: our DFBT-SAC first, the reference last.
+
+    >>> demo_methods("Pendulum-v1", 16)[0], demo_methods("Pendulum-v1", 8)[0]
+    ('DFBT-SAC (tuned, Pendulum Δ16)', 'DFBT-SAC(1) (acted)')
+    """
+    return (TUNED_METHODS.get((env_id, delay), "DFBT-SAC(1) (acted)"), *COMPARED_METHODS)
+
+
+#: The default setting's methods.
+DEMO_METHODS = demo_methods("Pendulum-v1", 16)
 
 
 @dataclass
@@ -124,7 +140,7 @@ def run_demo(
     budget: DemoBudget | None = None,
     progress: bool = True,
 ) -> list[DemoRow]:
-    """Run the pipeline; return one row per method (``DEMO_METHODS``) and write table and plots to ``out``."""
+    """Run the pipeline; return one row per method (:func:`demo_methods`) and write table and plots to ``out``."""
 
     budget = budget or DemoBudget()
     for name, value in (("delay", delay), ("jobs", jobs)):  # checked before the minutes of data collection
@@ -155,7 +171,7 @@ def run_demo(
         + ", ".join(f"h{h}: {forecast.l1('dfbt', h)} vs {forecast.l1('guess', h)}" for h in forecast.horizons)
     )
 
-    console.rule(f"[3/4] train {', '.join(DEMO_METHODS)}: Δ = {delay}, {budget.agent_steps} steps each")
+    console.rule(f"[3/4] train {', '.join(demo_methods(env_id, delay))}: Δ = {delay}, {budget.agent_steps} steps each")
     t0 = time.perf_counter()
     job_list = _agent_jobs(env_id, delay=delay, seed=seed, budget=budget, checkpoint=checkpoint, out=out)
     results = _train_all(job_list, jobs, progress)
@@ -254,6 +270,15 @@ def _pretrain_dfbt(
     return checkpoint, ForecastCheck(horizons, errors, guess)
 
 
+def agent_name(method: str) -> str:
+    """The file name (no suffix) a method's agent is saved under: ASCII, one ``-`` between words.
+
+    >>> agent_name("DFBT-SAC(1) (acted)"), agent_name("DFBT-SAC (tuned, Pendulum Δ16)")
+    ('dfbt-sac-1-acted', 'dfbt-sac-tuned-pendulum-d16')
+    """
+    return "-".join(word for word in slug(method.replace("Δ", "d")).split("-") if word)
+
+
 def _agent_jobs(
     env_id: str, *, delay: int, seed: int, budget: DemoBudget, checkpoint: Path, out: Path
 ) -> list[dict[str, Any]]:
@@ -270,9 +295,9 @@ def _agent_jobs(
             eval_every=budget.eval_every,
             episodes=budget.episodes,
             sac_kwargs=budget.sac_kwargs,
-            save_path=str(out / "agents" / m.replace(" ", "_").replace("(", "").replace(")", "")),
+            save_path=str(out / "agents" / agent_name(m)),
         )
-        for m in DEMO_METHODS
+        for m in demo_methods(env_id, delay)
     ]
 
 
@@ -288,7 +313,7 @@ def _score(env_id: str, budget: DemoBudget, results: dict[str, dict[str, Any]]) 
             results[m]["seconds_per_step"],
             results[m]["curve"],
         )
-        for m in DEMO_METHODS
+        for m in results
     ]
     return rows, r_random, r_sac
 
@@ -376,8 +401,8 @@ def _write_results(
         f"sb3-dfbt demo: {env_id}, Δ = {delay}",
         f"data: {budget.random_steps} random + {budget.sac_data_steps} SAC-replay + {budget.policy_steps} policy "
         f"steps; DFBT pretrained for {budget.pretrain_updates} updates",
-        f"agents: {budget.agent_steps} env steps each, SB3 SAC defaults, {budget.episodes} deterministic "
-        "evaluation episodes",
+        f"agents: {budget.agent_steps} env steps each, SB3 SAC defaults (a tuned config: its own), "
+        f"{budget.episodes} deterministic evaluation episodes",
         f"R_random = {r_random:.1f}, R_sac = {r_sac:.1f}; wall time {total:.0f} s "
         f"({', '.join(f'{k} {v:.0f} s' for k, v in stage_seconds.items())})",
         command=command_line(),

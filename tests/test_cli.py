@@ -8,7 +8,7 @@ import pytest
 from sb3_dfbt.belief import load_belief
 from sb3_dfbt.cli import main
 from sb3_dfbt.data import episodes_sha256, load_episodes
-from sb3_dfbt.demo import DEMO_METHODS, DemoBudget, learns_on, run_demo
+from sb3_dfbt.demo import DEMO_METHODS, DemoBudget, demo_methods, learns_on, run_demo
 
 
 def test_module_entry_point_prints_help():
@@ -41,7 +41,7 @@ def test_demo_runs_the_whole_pipeline_and_writes_table_and_plots(tmp_path, capsy
         sac_kwargs=dict(learning_starts=100),
     )
     rows = run_demo(delay=4, out=tmp_path, seed=1, jobs=2, budget=budget, progress=False)
-    assert [r.method for r in rows] == list(DEMO_METHODS)
+    assert [r.method for r in rows] == list(demo_methods("Pendulum-v1", 4)) != list(DEMO_METHODS)
     r_random = float(np.mean(random_returns("Pendulum-v1", 1)))
     r_sac = rows[-1].mean
     for r in rows:
@@ -62,15 +62,15 @@ def test_demo_runs_the_whole_pipeline_and_writes_table_and_plots(tmp_path, capsy
     episodes, meta = load_episodes("sb3-dfbt/pendulum-mixed-v0", root=tmp_path / "datasets")
     assert sum(len(e) for e in episodes) == 1200 and meta["env_id"] == "Pendulum-v1"
     table = (tmp_path / "demo.md").read_text()
-    assert all(f"| {m} | {learns_on(m)} |" in table for m in DEMO_METHODS)
+    assert all(f"| {m} | {learns_on(m)} |" in table for m in demo_methods("Pendulum-v1", 4))
     assert "DFBT pretrained for 40 updates" in table  # a number of updates, not seconds: the same on any machine
     assert sorted(p.name for p in (tmp_path / "agents").iterdir()) == [
-        "A-SAC.zip",
-        "BPQL.zip",
-        "DFBT-SAC1_acted.zip",
-        "DFBT-SAC_forecast.zip",
-        "SAC_no_delay.zip",
-        "SAC_on_DFBT_belief.zip",
+        "a-sac.zip",
+        "bpql.zip",
+        "dfbt-sac-1-acted.zip",  # no tuned config ships for Δ4: the shared-settings variant
+        "dfbt-sac-forecast.zip",
+        "sac-no-delay.zip",
+        "sac-on-dfbt-belief.zip",
     ]
 
 

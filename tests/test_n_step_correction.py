@@ -247,7 +247,7 @@ def test_a_saved_agent_with_a_bad_correction_is_refused(tmp_path):
 
 
 def test_the_registered_variants_build_with_their_settings():
-    from sb3_dfbt.evaluation.methods import NEEDS_BELIEF, TARGET_VARIANTS, method_model
+    from sb3_dfbt.evaluation.methods import NEEDS_BELIEF, TARGET_VARIANTS, method_model, method_spec
 
     expected = {
         "DFBT-SAC(1) (acted)": (1, "acted", None),
@@ -255,6 +255,7 @@ def test_the_registered_variants_build_with_their_settings():
         "DFBT-SAC (retrace)": (8, "forecast", "retrace"),
         "DFBT-SAC (cut)": (8, "forecast", "cut"),
         "DFBT-SAC (retrace, acted)": (8, "acted", "retrace"),
+        "DFBT-SAC (mixture, acted)": (8, "acted", "mixture"),
     }
     assert set(TARGET_VARIANTS) == set(expected)
     for method, settings in expected.items():
@@ -262,3 +263,14 @@ def test_the_registered_variants_build_with_their_settings():
         assert (model.n_steps, model.actor_input, model.n_step_correction) == settings and NEEDS_BELIEF[
             method
         ] == "dfbt"
+    tuned = "DFBT-SAC (tuned, Pendulum Δ16)"
+    for _ in range(2):  # SB3 writes into policy_kwargs: the registry's own stays as it was
+        model = method_model(tuned, belief_env(16, horizon=16), seed=0)
+        assert (model.n_steps, model.actor_input, model.n_step_correction, model.batch_size) == (
+            12,
+            "acted",
+            "mixture",
+            1024,
+        )
+        assert model.policy_kwargs["net_arch"] == [400, 300]
+    assert dict(method_spec(tuned).kwargs["policy_kwargs"]) == {"net_arch": [400, 300]}

@@ -565,3 +565,22 @@ def test_two_zoo_workers_share_one_study_on_postgresql(zoo_dir, postgres_url):
     done = [t for t in study.trials if t.state == optuna.trial.TrialState.COMPLETE]
     assert len(study.trials) == len(done) == 2, [t.state for t in study.trials]
     assert all(1 <= t.params["n_steps"] <= 8 and t.user_attrs["sb3_dfbt_max_n_steps"] == 8 for t in done)
+
+
+def _zoo_policy_kwargs(text: str) -> dict:
+    """rl-zoo3 evaluates a yml ``policy_kwargs`` string; here only ``dict(key=<literal>, ...)`` is read, safely."""
+    import ast
+
+    call = ast.parse(text, mode="eval").body
+    assert isinstance(call, ast.Call) and isinstance(call.func, ast.Name) and call.func.id == "dict" and not call.args
+    return {kw.arg: ast.literal_eval(kw.value) for kw in call.keywords}
+
+
+def test_the_demos_tuned_method_is_the_shipped_pendulum_d16_config():
+    from sb3_dfbt.evaluation.methods import PENDULUM_D16_TUNED, method_spec
+
+    entry = load_config("dfbt_sac")["Pendulum-Delay16-v1"]
+    algo = {k: v for k, v in entry.items() if k not in ("n_timesteps", "policy", "env_wrapper")}
+    algo["policy_kwargs"] = _zoo_policy_kwargs(algo["policy_kwargs"])
+    assert dict(PENDULUM_D16_TUNED) == algo
+    assert dict(method_spec("DFBT-SAC (tuned, Pendulum Δ16)").kwargs) == algo

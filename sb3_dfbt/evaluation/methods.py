@@ -19,6 +19,10 @@ method                                agent and the env it learns in
 ``DFBT-SAC (cut)``                    ``DFBT-SAC`` with ``n_step_correction="cut"``: those rows dropped once an
                                       intermediate action's π/μ is below ``cut_ratio``
 ``DFBT-SAC (retrace, acted)``         ``DFBT-SAC (retrace)`` with ``actor_input="acted"``
+``DFBT-SAC (mixture, acted)``         ``DFBT-SAC (mixture)`` with ``actor_input="acted"`` (what the Pendulum studies'
+                                      best trials share, at the paper's N = 8)
+``DFBT-SAC (tuned, Pendulum Δ16)``    the shipped ``Pendulum-Delay16-v1`` config (``PENDULUM_D16_TUNED``: the Optuna
+                                      study's winner, N = 12, mixture, acted, its own SAC settings)
 ``DFBT-SAC (fine-tuned)``             ``DFBT-SAC (forecast)`` with online belief fine-tuning (the paper's Table 4)
 ``A-SAC``                             SB3 SAC on ``DelayedObservation(flatten=True)``
 ``BPQL``                              :class:`~sb3_dfbt.BPQL` on the Dict ``DelayedObservation``
@@ -44,6 +48,7 @@ per n' = 1..n).
 
 from __future__ import annotations
 
+import copy
 import functools
 import inspect
 import io
@@ -128,6 +133,24 @@ def _sac_on_belief(name: str, belief: str, forecast: str) -> MethodSpec:
     return MethodSpec(name, SAC, "belief", belief=belief, inputs=(forecast, "the same forecast, 1-step target"))
 
 
+#: ``hyperparams/dfbt_sac.yml``'s ``Pendulum-Delay16-v1`` entry as DFBTSAC arguments (a test keeps the two equal):
+#: the winner of the Optuna study ``benchmarks/results/tuning/pendulum-d16``, checked on 5 unseen seeds there.
+PENDULUM_D16_TUNED: Mapping[str, Any] = MappingProxyType(
+    {
+        "learning_rate": 0.001308159342262921,
+        "actor_learning_rate": 0.0005539717370920638,
+        "gamma": 0.9733822187731392,
+        "batch_size": 1024,
+        "tau": 0.03000008812598715,
+        "train_freq": 7,
+        "gradient_steps": 7,
+        "policy_delay": 2,
+        "n_steps": 12,
+        "n_step_correction": "mixture",
+        "actor_input": "acted",
+        "policy_kwargs": {"net_arch": [400, 300]},
+    }
+)
 _AUGMENTED = "the augmented state x_t (flattened)"
 _TRUE_STATE = "the true state s_t (no delay)"
 #: Every method, in the order of ``METHODS``. ``actor_input`` is given only where the method names it.
@@ -173,6 +196,15 @@ METHOD_SPECS: Mapping[str, MethodSpec] = MappingProxyType(
                 n_step_correction="retrace",
                 target_variant=True,
             ),
+            _dfbt_sac(
+                "DFBT-SAC (mixture, acted)",
+                n_steps=8,
+                actor_input="acted",
+                n_step_correction="mixture",
+                target_variant=True,
+            ),
+            # Not a variant of the shared SAC settings: the tuned config brings its own (the demo runs it).
+            _dfbt_sac("DFBT-SAC (tuned, Pendulum Δ16)", **PENDULUM_D16_TUNED),
             # The mixture correction of DFBT-SAC's target, with no delay and no belief (issue #30's diagnostic).
             MethodSpec(
                 "SAC (no delay, 8-step mixture)",
@@ -245,7 +277,7 @@ def method_env(
 def method_model(method: str, env: gym.Env, seed: int, **sac_kwargs: Any) -> OffPolicyAlgorithm:
     """A fresh agent for ``method``, with the same SAC settings for every method."""
     spec = method_spec(method)
-    kwargs = {**spec.kwargs, **sac_kwargs}
+    kwargs = {**copy.deepcopy(dict(spec.kwargs)), **sac_kwargs}  # SB3 writes into policy_kwargs: never the spec's
     if kwargs.get("replay_buffer_class") is MixtureNStepReplayBuffer:
         # SB3 hands its own n-step buffer the agent's gamma; a custom one gets it here, so the two never differ.
         buffer_kwargs = {"n_steps": 8, **kwargs.get("replay_buffer_kwargs", {})}
