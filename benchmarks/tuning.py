@@ -18,6 +18,9 @@ rl-zoo3's TPE with its median pruner after 10 start-up trials. The search space 
 entry (``<study>.md``), the parameters' importance (Optuna's PED-ANOVA, which needs no scikit-learn) and the
 objective against ``n_steps`` (``importance.png``, ``n_steps.png``).
 
+``budget`` says why a reduced budget ranks like the full one: Spearman's ρ over the paper matrix's finished cells
+between the score at each budget and the score at 50k (``budget.md``).
+
 ``check`` trains the best trial's config and the shipped one (``hyperparams/dfbt_sac.yml``'s entry) with
 :func:`sb3_dfbt.evaluation.methods.train_and_evaluate` on seeds the study never used (rl-zoo3 seeds no trial,
 and these are 1000+), beside delay-free SAC on the same seeds and budget, and scores them normalised:
@@ -108,6 +111,19 @@ PENDULUM_SHIPPED = dict(
     one_minus_gamma=0.01, batch_size_pow=8, learning_rate=1e-3, train_freq=1, tau=0.005, net_arch="medium",
     n_steps=1, n_step_correction=None, actor_input="acted", actor_lr_ratio=1.0, policy_delay=1,
 )  # fmt: skip
+HALFCHEETAH_BELIEF = "benchmarks/results/paper_matrix/halfcheetah-v5/dfbt-h32-u20000.pt"
+#: hyperparams/dfbt_sac.yml's MuJoCo entry (the paper's: N = 8, actor on forecasts, critic lr 1e-3, actor 0.3 of it,
+#: policy_delay 2, γ 0.99, batch 2^8, τ 0.005, [256, 256]) in the sampler's parameters.
+HALFCHEETAH_SHIPPED = dict(
+    one_minus_gamma=0.01, batch_size_pow=8, learning_rate=1e-3, train_freq=1, tau=0.005, net_arch="medium",
+    n_steps=8, n_step_correction=None, actor_input="forecast", actor_lr_ratio=0.3, policy_delay=2,
+)  # fmt: skip
+#: The HalfCheetah study's budget: 25k env steps (5000 random, then 20k updates), half the matrix's 50k. ``budget``
+#: measures how it ranks like 50k: over the matrix's 33 finished cells, ρ = 0.90 between the score at 25k and at
+#: 50k (0.69 at 20k). Among the 9 DFBT-SAC cells alone, whose scores lie within each other's spread, ρ is 0.32 and
+#: reaches 0.8 only at 35k, so the winner is checked at the full 50k (the matrix's phase 3), never trusted on its own.
+HALFCHEETAH_STEPS = 25_000
+MATRIX_AGENTS = HERE / "results" / "paper_matrix" / "halfcheetah-v5" / "agents"
 STUDIES = {
     # The demo's setting: Δ16, 6000 steps, the variants' 3000-update DFBT belief.
     "pendulum-d16": Study(
@@ -130,6 +146,18 @@ STUDIES = {
         arrival="independent",
         env_kwargs={"arrival": "'independent'"},
         shipped_params=PENDULUM_SHIPPED,
+    ),
+    # The paper's protocol at a reduced budget: HalfCheetah-v5 Δ32, the matrix's regenerated DFBT checkpoint, the
+    # yml's MuJoCo settings for everything the sampler leaves alone (5000 random steps, policy_delay_mode catch_up).
+    "halfcheetah-d32": Study(
+        "HalfCheetah-Delay32-v5",
+        "HalfCheetah-v5",
+        32,
+        HALFCHEETAH_BELIEF,
+        trials=20,
+        steps=HALFCHEETAH_STEPS,
+        eval_episodes=5,  # 1000-step episodes; HalfCheetah's return varies little between start states
+        shipped_params=HALFCHEETAH_SHIPPED,
     ),
 }
 
@@ -483,10 +511,105 @@ def check_table(name: str, configs: dict[str, tuple[str, dict[str, Any]]], seeds
     print("\n".join(lines))
 
 
+def rank_correlation(a: Sequence[float], b: Sequence[float]) -> float:
+    """Spearman's ρ: the correlation of the two samples' ranks (tied values share their mean rank).
+
+    >>> rank_correlation([1, 2, 3, 4], [10, 20, 40, 30]), rank_correlation([1, 2, 3], [3, 2, 1])
+    (0.8, -1.0)
+    """
+
+    def ranks(x: Sequence[float]) -> np.ndarray:
+        x = np.asarray(x, dtype=float)
+        r = np.empty(len(x))
+        r[x.argsort(kind="stable")] = np.arange(len(x))
+        for value in np.unique(x):
+            r[x == value] = r[x == value].mean()
+        return r
+
+    return round(float(np.corrcoef(ranks(a), ranks(b))[0, 1]), 12)
+
+
+def matrix_cells(folder: Path = MATRIX_AGENTS, steps: int = 50_000, seeds: int = 3) -> dict[str, dict[str, Any]]:
+    """The matrix's finished cells (method, setting) with all ``seeds``: the mean curve per evaluation step, and
+    the final score (the mean over seeds of each run's final evaluation)."""
+    runs: dict[str, list[dict[str, Any]]] = {}
+    for path in sorted(folder.glob(f"*_{steps}steps.json")):
+        run = json.loads(path.read_text())
+        runs.setdefault(f"{run['method']} @ {run['setting']}", []).append(run)
+    cells = {}
+    for cell, cell_runs in runs.items():
+        if len(cell_runs) < seeds:
+            continue
+        curves = [dict(map(tuple, r["curve"])) for r in cell_runs]
+        common = sorted(set.intersection(*(set(c) for c in curves)))
+        cells[cell] = {
+            "curve": {step: float(np.mean([c[step] for c in curves])) for step in common},
+            "final": float(np.mean([np.mean(r["returns"]) for r in cell_runs])),
+        }
+    return cells
+
+
+def budget(name: str) -> None:
+    """Why a study's reduced budget ranks like the matrix's 50k: Spearman's ρ, over the matrix's finished cells,
+    between the mean score at each earlier evaluation and the final score at 50k (``budget.{md,csv,png}``)."""
+    spec = STUDIES[name]
+    cells = matrix_cells(MATRIX_AGENTS)
+    if len(cells) < 4:
+        raise SystemExit(f"{MATRIX_AGENTS.relative_to(ROOT)} has {len(cells)} finished cell(s): too few to rank")
+    steps = sorted(set.intersection(*(set(c["curve"]) for c in cells.values())))
+    dfbt = [k for k in cells if k.startswith("DFBT-SAC")]
+    rows = []
+    for step in steps:
+        row = {"env steps": step, "ρ, all cells": rank_correlation(*_at(cells, list(cells), step))}
+        row["ρ, DFBT-SAC cells"] = rank_correlation(*_at(cells, dfbt, step))
+        best_early = max(cells, key=lambda k: cells[k]["curve"][step])
+        row["best cell at this budget"] = best_early
+        row["its rank at 50k"] = 1 + sorted(cells, key=lambda k: -cells[k]["final"]).index(best_early)
+        rows.append(row)
+    folder = FOLDER / name
+    folder.mkdir(parents=True, exist_ok=True)
+    write_csv(folder / "budget.csv", rows)
+    lines = header(
+        f"Study {name}: {spec.steps} env steps per trial, and why that budget ranks like 50k",
+        f"{len(cells)} finished cells of the paper matrix (HalfCheetah-v5, 50k steps, 3 seeds; {len(dfbt)} of them "
+        "DFBT-SAC's): Spearman's ρ between each cell's mean evaluation return at a budget (its learning curve, 3 "
+        "episodes per seed) and its final score at 50k (10 episodes per seed)",
+        command=script_command(__file__),
+        machine=machine_description(versions=["torch"]),
+    )
+    lines += markdown_table(rows, float_format=".2f")
+    write_markdown(folder / "budget.md", lines)
+    save_figure(_budget_figure(cells, rows, spec.steps, name), folder / "budget.png")
+    print("\n".join(lines))
+
+
+def _at(cells: dict[str, dict[str, Any]], keys: list[str], step: int) -> tuple[list[float], list[float]]:
+    return [cells[k]["curve"][step] for k in keys], [cells[k]["final"] for k in keys]
+
+
+def _budget_figure(cells: dict[str, dict[str, Any]], rows: list[dict[str, Any]], steps: int, title: str):
+    fig = new_figure((11.0, 4.0))
+    left, right = fig.subplots(1, 2)
+    for key in ("ρ, all cells", "ρ, DFBT-SAC cells"):
+        left.plot([r["env steps"] for r in rows], [r[key] for r in rows], marker="o", label=key)
+    left.axvline(steps, color="grey", linestyle="--", linewidth=1, label=f"the study's budget ({steps})")
+    left.set(xlabel="env steps", ylabel="Spearman's ρ with the score at 50k", title=f"{title}: rank agreement")
+    left.legend(fontsize=8)
+    early, final = _at(
+        cells, list(cells), max((r["env steps"] for r in rows if r["env steps"] <= steps), default=steps)
+    )
+    right.scatter(early, final, s=14)
+    right.set(xlabel=f"mean return at {steps} steps", ylabel="final return at 50k", title="the matrix's cells")
+    for ax in (left, right):
+        ax.grid(alpha=0.3)
+    fig.tight_layout()
+    return fig
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = parser.add_subparsers(dest="action", required=True)
-    for action in ("run", "report", "check"):
+    for action in ("run", "report", "check", "budget"):
         p = sub.add_parser(action)
         p.add_argument("study", choices=sorted(STUDIES))
         if action == "run":
@@ -499,6 +622,8 @@ def main() -> None:
         run(args.study, args.workers)
     elif args.action == "report":
         report(args.study)
+    elif args.action == "budget":
+        budget(args.study)
     else:
         check(args.study, args.seeds, args.jobs)
 

@@ -1,0 +1,100 @@
+"""benchmarks/tuning.py without training: the studies' shipped configs, the journal's bookkeeping, the budget check."""
+
+import inspect
+import json
+
+import pytest
+from helpers import load_benchmark
+
+
+@pytest.fixture
+def tuning(tmp_path, monkeypatch):
+    """The script with its repository moved to ``tmp_path`` (journals, scratch and the yml it records)."""
+    bench = load_benchmark("tuning")
+    (tmp_path / "hyperparams").mkdir()
+    (tmp_path / "hyperparams" / "dfbt_sac.yml").write_bytes(bench.CONFIG.read_bytes())
+    monkeypatch.setattr(bench, "ROOT", tmp_path)
+    monkeypatch.setattr(bench, "CONFIG", tmp_path / "hyperparams" / "dfbt_sac.yml")
+    monkeypatch.setattr(bench, "FOLDER", tmp_path / "benchmarks" / "results" / "tuning")
+    monkeypatch.setattr(bench, "SCRATCH", tmp_path / "benchmarks" / "runs" / "tuning")
+    return bench
+
+
+def test_the_halfcheetah_study_starts_from_the_shipped_mujoco_config(tuning):
+    from sb3_dfbt import DFBTSAC
+
+    # The enqueued trial 0, converted as rl-zoo3 converts a trial, is the yml's entry: the study measures the default.
+    shipped = tuning.tuned_kwargs(tuning.STUDIES["halfcheetah-d32"].shipped_params)
+    yml = tuning.shipped_kwargs("HalfCheetah-Delay32-v5")
+    policy_kwargs = yml.pop("policy_kwargs")
+    assert policy_kwargs == "dict(net_arch=[256, 256])" and shipped.pop("policy_kwargs") == {"net_arch": [256, 256]}
+    left_to_the_yml = {"buffer_size", "learning_starts", "policy_delay_mode"}  # the sampler never touches these
+    assert yml["policy_delay_mode"] == "catch_up" and yml["learning_starts"] == 5000
+    defaults = {k: p.default for k, p in inspect.signature(DFBTSAC).parameters.items()}
+    yml = {k: yml.get(k, defaults[k]) for k in {*yml, *shipped} if k not in left_to_the_yml}  # the yml omits defaults
+    assert yml == {**shipped, "actor_learning_rate": pytest.approx(shipped["actor_learning_rate"])}
+    assert tuning.STUDIES["halfcheetah-d32"].steps == tuning.HALFCHEETAH_STEPS < 50_000
+
+
+def test_a_new_study_records_a_relative_command_and_enqueues_the_shipped_config(tuning):
+    import optuna
+
+    tuning.storage_of("halfcheetah-d32").parent.mkdir(parents=True)
+    tuning.prepare_study("halfcheetah-d32")
+    tuning.prepare_study("halfcheetah-d32")  # a resumed run adds nothing
+    study = tuning.load_study("halfcheetah-d32")
+    command = study.user_attrs["command"]
+    assert command.startswith(
+        "python benchmarks/tuning.py run halfcheetah-d32: python -m rl_zoo3.train --algo dfbt_sac"
+    )
+    assert "--env HalfCheetah-Delay32-v5" in command and "-n 25000" in command and "--eval-episodes 5" in command
+    assert "--conf-file hyperparams/dfbt_sac.yml" in command and str(tuning.ROOT) not in command
+    [trial] = study.get_trials(states=[optuna.trial.TrialState.WAITING])
+    assert (
+        trial.params == tuning.HALFCHEETAH_SHIPPED or trial.system_attrs["fixed_params"] == tuning.HALFCHEETAH_SHIPPED
+    )
+
+
+def test_trials_a_killed_worker_left_running_are_marked_failed(tuning):
+    import optuna
+
+    tuning.storage_of("pendulum-d16").parent.mkdir(parents=True)
+    study = optuna.create_study(storage=tuning.journal("pendulum-d16"), study_name="pendulum-d16", direction="maximize")
+    study.ask()  # RUNNING, as a killed worker leaves it
+    done = study.ask()
+    study.tell(done, -200.0)
+    assert tuning.fail_abandoned_trials("pendulum-d16") == 1
+    states = [t.state for t in tuning.load_study("pendulum-d16").trials]
+    assert states == [optuna.trial.TrialState.FAIL, optuna.trial.TrialState.COMPLETE]
+    assert tuning.finished("pendulum-d16") == (1, 0, -200.0)
+
+
+def test_rank_correlation_is_spearmans_rho():
+    bench = load_benchmark("tuning")
+    assert bench.rank_correlation([1, 2, 3, 4], [1, 2, 3, 4]) == 1.0
+    assert bench.rank_correlation([1, 2, 3, 4], [4, 3, 2, 1]) == -1.0
+    # ranks (1, 2, 3, 4) against (1, 2.5, 2.5, 4): 1 - 6·Σd²/(n(n²-1)) does not hold with ties; Pearson of ranks does
+    assert bench.rank_correlation([1, 2, 3, 4], [1, 5, 5, 9]) == pytest.approx(0.9486832980505138)
+
+
+def _matrix_run(folder, method, setting, seed, curve, final):
+    run = dict(method=method, setting=setting, seed=seed, curve=curve, returns=[final, final])
+    (folder / f"{method}_{setting}_s{seed}_50000steps.json").write_text(json.dumps(run))
+
+
+def test_budget_ranks_the_matrix_cells_at_each_evaluation_against_their_final_score(tuning, tmp_path, monkeypatch):
+    agents = tmp_path / "agents"
+    agents.mkdir()
+    # Four cells of three seeds: at 25k they are in their final order, at 10k in the reverse order.
+    for i, (method, setting) in enumerate([("A-SAC", "32"), ("BPQL", "32"), ("DFBT-SAC", "32"), ("DFBT-SAC", "128")]):
+        for seed in range(3):
+            _matrix_run(agents, method, setting, seed, [[10_000, 10.0 - i], [25_000, float(i)]], 100.0 * i + seed)
+    _matrix_run(agents, "ADRL", "32", 0, [[10_000, 0.0], [25_000, 0.0]], 0.0)  # one seed: not a finished cell
+    monkeypatch.setattr(tuning, "MATRIX_AGENTS", agents)
+    cells = tuning.matrix_cells(agents)
+    assert set(cells) == {"A-SAC @ 32", "BPQL @ 32", "DFBT-SAC @ 32", "DFBT-SAC @ 128"}
+    assert cells["BPQL @ 32"] == {"curve": {10_000: 9.0, 25_000: 1.0}, "final": 101.0}
+    tuning.budget("halfcheetah-d32")
+    rows = (tuning.FOLDER / "halfcheetah-d32" / "budget.csv").read_text().splitlines()
+    assert rows[1].startswith("10000,-1.0,-1.0,A-SAC @ 32,4") and rows[2].startswith("25000,1.0,1.0,DFBT-SAC @ 128,1")
+    assert (tuning.FOLDER / "halfcheetah-d32" / "budget.png").stat().st_size > 0
