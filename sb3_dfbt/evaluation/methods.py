@@ -1,43 +1,55 @@
 """The compared methods, built one way for the demo, the benchmarks and anyone's own study.
 
-====================================  =======================================================
-method                                agent and the env it learns in
-====================================  =======================================================
-``DFBT-SAC``                          :class:`~sb3_dfbt.DFBTSAC` (N = 8, the class's default ``actor_input``) on
-                                      ``BeliefObservation`` (DFBT)
-``DFBT-SAC (forecast)``               the same with ``actor_input="forecast"`` (the paper: the actor learns on
-                                      forecast n from s_j's own window)
-``DFBT-SAC (acted)``                  the same with ``actor_input="acted"`` (the actor learns on the input the
-                                      agent acted on at j + n)
-``DFBT-SAC(1)``                       :class:`~sb3_dfbt.DFBTSAC` with N = 1 and ``actor_input="forecast"`` (the paper's)
-``DFBT-SAC(1) (acted)``               :class:`~sb3_dfbt.DFBTSAC` with N = 1 and ``actor_input="acted"`` (a 1-step
-                                      critic, the actor on the inputs it acts on)
-``DFBT-SAC (mixture)``                ``DFBT-SAC`` with ``n_step_correction="mixture"``: a row for each n' = 1..n (the
-                                      authors' code in effect)
-``DFBT-SAC (retrace)``                ``DFBT-SAC`` with ``n_step_correction="retrace"``: those rows weighted by
-                                      Π λ min(1, π/μ) of their intermediate actions
-``DFBT-SAC (cut)``                    ``DFBT-SAC`` with ``n_step_correction="cut"``: those rows dropped once an
-                                      intermediate action's π/μ is below ``cut_ratio``
-``DFBT-SAC (retrace, acted)``         ``DFBT-SAC (retrace)`` with ``actor_input="acted"``
-``DFBT-SAC (mixture, acted)``         ``DFBT-SAC (mixture)`` with ``actor_input="acted"`` (what the Pendulum studies'
-                                      best trials share, at the paper's N = 8)
-``DFBT-SAC (tuned, Pendulum Δ16)``    the shipped ``Pendulum-Delay16-v1`` config (``PENDULUM_D16_TUNED``: the Optuna
-                                      study's winner, N = 12, mixture, acted, its own SAC settings)
-``DFBT-SAC (fine-tuned)``             ``DFBT-SAC (forecast)`` with online belief fine-tuning (the paper's Table 4)
-``A-SAC``                             SB3 SAC on ``DelayedObservation(flatten=True)``
-``BPQL``                              :class:`~sb3_dfbt.BPQL` on the Dict ``DelayedObservation``
-``ADRL``                              :class:`~sb3_dfbt.ADRL` (AD-SAC, N = 3, auxiliary delay 0) on the Dict
-                                      ``DelayedObservation``
-``SAC on recursive belief``           SB3 SAC on ``BeliefObservation`` with a recursive belief (the DATS-like MLP)
-``SAC on GRU belief``                 the same with the D-Dreamer-like ``RecurrentBelief``
-``SAC on AR belief``                  the same with the D-SAC-like ``AutoregressiveTransformer``
-``SAC on DFBT belief``                SB3 SAC on ``BeliefObservation`` with the DFBT checkpoint DFBT-SAC uses
-``SAC (no delay)``                    SB3 SAC on the base env: the reference R_sac
-``SAC (no delay, 8-step)``            SB3 SAC with ``n_steps=8`` (SB3's n-step replay buffer) on the base env:
-                                      DFBT-SAC's 8-step target alone, with no delay and no belief (a diagnostic)
-``SAC (no delay, 8-step mixture)``    the same with the mixture correction (``MixtureNStepReplayBuffer``: n' ~ U{1..8}
-                                      per sampled row), DFBT-SAC's ``n_step_correction="mixture"`` with no delay
-====================================  =======================================================
+==================================================  ====================================================================
+method                                              agent and the env it learns in
+==================================================  ====================================================================
+``DFBT-SAC``                                        :class:`~sb3_dfbt.DFBTSAC` (N = 8, the class's default
+                                                    ``actor_input``) on ``BeliefObservation`` (DFBT)
+``DFBT-SAC (forecast)``                             the same with ``actor_input="forecast"`` (the paper: the actor
+                                                    learns on forecast n from s_j's own window)
+``DFBT-SAC (acted)``                                the same with ``actor_input="acted"`` (the actor learns on the input
+                                                    the agent acted on at j + n)
+``DFBT-SAC(1)``                                     :class:`~sb3_dfbt.DFBTSAC` with N = 1 and ``actor_input="forecast"``
+                                                    (the paper's)
+``DFBT-SAC(1) (acted)``                             :class:`~sb3_dfbt.DFBTSAC` with N = 1 and ``actor_input="acted"`` (a
+                                                    1-step critic, the actor on the inputs it acts on)
+``DFBT-SAC (mixture)``                              ``DFBT-SAC`` with ``n_step_correction="mixture"``: a row for each n'
+                                                    = 1..n (the authors' code in effect)
+``DFBT-SAC (retrace)``                              ``DFBT-SAC`` with ``n_step_correction="retrace"``: those rows
+                                                    weighted by Π λ min(1, π/μ) of their intermediate actions
+``DFBT-SAC (cut)``                                  ``DFBT-SAC`` with ``n_step_correction="cut"``: those rows dropped
+                                                    once an intermediate action's π/μ is below ``cut_ratio``
+``DFBT-SAC (retrace, acted)``                       ``DFBT-SAC (retrace)`` with ``actor_input="acted"``
+``DFBT-SAC (mixture, acted)``                       ``DFBT-SAC (mixture)`` with ``actor_input="acted"`` (what the
+                                                    Pendulum studies' best trials share, at the paper's N = 8)
+``DFBT-SAC(1) (acted, policy delay 2)``             ``DFBT-SAC(1) (acted)`` with ``policy_delay=2``: the actor and α
+                                                    update every second critic update (SB3's and TD3's way), so half as
+                                                    often
+``DFBT-SAC(1) (acted, policy delay 2, catch-up)``   the same with ``policy_delay_mode="catch_up"``: two actor updates
+                                                    every second step, as the authors' code runs it
+``DFBT-SAC (tuned, Pendulum Δ16)``                  the shipped ``Pendulum-Delay16-v1`` config (``PENDULUM_D16_TUNED``:
+                                                    the Optuna study's winner, N = 12, mixture, acted, its own SAC
+                                                    settings)
+``DFBT-SAC (fine-tuned)``                           ``DFBT-SAC (forecast)`` with online belief fine-tuning (the paper's
+                                                    Table 4)
+``A-SAC``                                           SB3 SAC on ``DelayedObservation(flatten=True)``
+``BPQL``                                            :class:`~sb3_dfbt.BPQL` on the Dict ``DelayedObservation``
+``ADRL``                                            :class:`~sb3_dfbt.ADRL` (AD-SAC, N = 3, auxiliary delay 0) on the
+                                                    Dict ``DelayedObservation``
+``SAC on recursive belief``                         SB3 SAC on ``BeliefObservation`` with a recursive belief (the
+                                                    DATS-like MLP)
+``SAC on GRU belief``                               the same with the D-Dreamer-like ``RecurrentBelief``
+``SAC on AR belief``                                the same with the D-SAC-like ``AutoregressiveTransformer``
+``SAC on DFBT belief``                              SB3 SAC on ``BeliefObservation`` with the DFBT checkpoint DFBT-SAC
+                                                    uses
+``SAC (no delay)``                                  SB3 SAC on the base env: the reference R_sac
+``SAC (no delay, 8-step)``                          SB3 SAC with ``n_steps=8`` (SB3's n-step replay buffer) on the base
+                                                    env: DFBT-SAC's 8-step target alone, with no delay and no belief (a
+                                                    diagnostic)
+``SAC (no delay, 8-step mixture)``                  the same with the mixture correction (``MixtureNStepReplayBuffer``:
+                                                    n' ~ U{1..8} per sampled row), DFBT-SAC's
+                                                    ``n_step_correction="mixture"`` with no delay
+==================================================  ====================================================================
 
 :func:`train_and_evaluate` also reports ``transitions_per_step`` (with ``dropped_transitions`` and the final
 evaluation's ``stale_episodes`` beside it): the transitions an agent built on the
@@ -202,6 +214,15 @@ METHOD_SPECS: Mapping[str, MethodSpec] = MappingProxyType(
                 actor_input="acted",
                 n_step_correction="mixture",
                 target_variant=True,
+            ),
+            # policy_delay 2 as SB3 runs it (the actor gets half the critic's updates) and as the authors' code does.
+            _dfbt_sac("DFBT-SAC(1) (acted, policy delay 2)", n_steps=1, actor_input="acted", policy_delay=2),
+            _dfbt_sac(
+                "DFBT-SAC(1) (acted, policy delay 2, catch-up)",
+                n_steps=1,
+                actor_input="acted",
+                policy_delay=2,
+                policy_delay_mode="catch_up",
             ),
             # Not a variant of the shared SAC settings: the tuned config brings its own (the demo runs it).
             _dfbt_sac("DFBT-SAC (tuned, Pendulum Δ16)", **PENDULUM_D16_TUNED),
