@@ -100,9 +100,10 @@ def test_every_block_is_run_or_checked():
     assert {kind(b) for b in found} == set(HOW), "a kind of block this file expects is gone from the README"
 
 
-def test_the_quickstart_is_short():
-    (quickstart,) = of_kind("python")
-    assert len(quickstart.text.splitlines()) <= 25
+def test_the_quickstart_is_short_and_the_readme_fits_its_budget():
+    quickstart = of_kind("python")[0]  # the first Python block; the realistic-delays example follows it
+    assert "DFBTSAC" in quickstart.text and len(quickstart.text.splitlines()) <= 25
+    assert len(README.read_text(encoding="utf-8").splitlines()) <= 250
 
 
 def test_the_zoo_block_is_what_test_zoo_runs():

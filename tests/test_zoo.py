@@ -584,3 +584,36 @@ def test_the_demos_tuned_method_is_the_shipped_pendulum_d16_config():
     algo["policy_kwargs"] = _zoo_policy_kwargs(algo["policy_kwargs"])
     assert dict(PENDULUM_D16_TUNED) == algo
     assert dict(method_spec("DFBT-SAC (tuned, Pendulum Δ16)").kwargs) == algo
+
+
+def test_the_realistic_delays_recipe_trains_dfbt_sac_on_halfcheetah_from_the_command_line(tmp_path):
+    """Gamma latencies, 5% loss and a one-step action delay, through rl-zoo3's env_wrapper list as the page has it."""
+    from sb3_dfbt import DFBTSAC
+    from sb3_dfbt.belief import DFBT
+    from sb3_dfbt.belief.checkpoint import save_belief
+    from sb3_dfbt.delays import Gamma
+
+    entry = yaml.safe_load(page_block("byo-realistic-yml"))["HalfCheetah-v5"]
+    (pretrain, train) = page_commands("byo-realistic-commands")
+    belief = entry["env_wrapper"][1]["sb3_dfbt.BeliefObservation"]["belief"]
+    assert pretrain[pretrain.index("--out") + 1] == belief and pretrain[pretrain.index("--horizon") + 1] == "33"
+    # A tiny belief of the pretrain command's horizon stands in for the dataset's (minutes to collect).
+    save_belief(DFBT(17, 6, horizon=33, d_model=16, n_layers=1, n_heads=2), tmp_path / belief)
+    (tmp_path / "realistic.yml").write_text(page_block("byo-realistic-yml"))
+    run_command([*train, "-n", "300", "--hyperparams", "learning_starts:100"], tmp_path)
+    run = tmp_path / "logs" / "dfbt_sac" / "HalfCheetah-v5_1"
+    model = DFBTSAC.load(run / "HalfCheetah-v5.zip", env=None)
+    assert model.num_timesteps == 300 and model.n_transitions > 0
+    config = (run / "HalfCheetah-v5" / "config.yml").read_text()
+    assert "action_delay: 1" in config and "loss: 0.05" in config and "gamma" in config
+    from rl_zoo3.utils import get_wrapper_class
+
+    cwd = os.getcwd()
+    os.chdir(tmp_path)
+    try:
+        env = get_wrapper_class(entry)(gym.make("HalfCheetah-v5"))
+    finally:
+        os.chdir(cwd)
+    delayed = env.env
+    assert isinstance(delayed, DelayedObservation) and delayed.window_length == 33
+    assert delayed.delay_process == Gamma(mean=8, shape=2, max=32) and (delayed.loss, delayed.action_delay) == (0.05, 1)
