@@ -36,14 +36,14 @@ from pathlib import Path
 import gymnasium as gym
 import numpy as np
 import torch
-from paper_matrix import (  # a sibling script: Python puts benchmarks/ on sys.path to run one
+from matrix.beliefs import belief_path  # the paper matrix's package: Python puts benchmarks/ on sys.path to run one
+from matrix.plan import (
     AGENTS,
     PHASE1_METHODS,
     REFERENCE,
     RESULTS,
     Budget,
     Run,
-    belief_path,
     check_simulator,
     phase_runs,
     saved_results,

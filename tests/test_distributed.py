@@ -85,7 +85,7 @@ def test_workers_that_start_together_on_an_empty_database_all_connect(postgres_u
 
     import psycopg
 
-    paper_matrix = load_benchmark("paper_matrix")
+    study = load_benchmark("matrix.study")
     with psycopg.connect(postgres_url, autocommit=True) as connection:
         connection.execute("CREATE DATABASE race_test")
     url = postgres_url.rsplit("/", 1)[0] + "/race_test"
@@ -94,7 +94,7 @@ def test_workers_that_start_together_on_an_empty_database_all_connect(postgres_u
     def connect() -> None:
         start.wait()
         try:
-            storages.append(paper_matrix.rdb_storage(url, heartbeat=1))
+            storages.append(study.rdb_storage(url, heartbeat=1))
         except Exception as error:  # noqa: BLE001 - the test reports every failure
             errors.append(repr(error))
 
@@ -112,12 +112,12 @@ def test_of_two_trials_that_run_one_cell_at_once_exactly_one_gives_way():
     If both gave way, the cell would never run (the grid counts a pruned trial as visited)."""
     from types import SimpleNamespace
 
-    paper_matrix = load_benchmark("paper_matrix")
+    study = load_benchmark("matrix.study")
     state = optuna.trial.TrialState
     trial = lambda number, st, cell="x": SimpleNamespace(number=number, state=st, params={"cell": cell})  # noqa: E731
     first, second = trial(4, state.RUNNING), trial(7, state.RUNNING)
-    assert not paper_matrix.held_elsewhere(4, "x", [second])  # the earlier trial trains it
-    assert paper_matrix.held_elsewhere(7, "x", [first])  # the later one gives way
-    assert paper_matrix.held_elsewhere(2, "x", [trial(9, state.COMPLETE)])  # done already, by any trial
-    assert not paper_matrix.held_elsewhere(7, "x", [trial(4, state.FAIL), trial(5, state.PRUNED)])
-    assert not paper_matrix.held_elsewhere(7, "x", [trial(4, state.RUNNING, "y")])
+    assert not study.held_elsewhere(4, "x", [second])  # the earlier trial trains it
+    assert study.held_elsewhere(7, "x", [first])  # the later one gives way
+    assert study.held_elsewhere(2, "x", [trial(9, state.COMPLETE)])  # done already, by any trial
+    assert not study.held_elsewhere(7, "x", [trial(4, state.FAIL), trial(5, state.PRUNED)])
+    assert not study.held_elsewhere(7, "x", [trial(4, state.RUNNING, "y")])

@@ -15,7 +15,16 @@ import numpy as np
 import pytest
 from helpers import load_benchmark
 
-paper_matrix = load_benchmark("paper_matrix")
+from sb3_dfbt.evaluation.methods import NEEDS_BELIEF
+from sb3_dfbt.files import file_sha256
+from sb3_dfbt.report import parse_utc_date
+
+paper_matrix = load_benchmark("paper_matrix")  # the command line: main() and the names it looks up
+plan = load_benchmark("matrix.plan")
+beliefs = load_benchmark("matrix.beliefs")
+execute = load_benchmark("matrix.execute")
+tables = load_benchmark("matrix.tables")
+belief_section = load_benchmark("delayed_control").belief_section
 SCRIPT = Path(paper_matrix.__file__)
 
 
@@ -30,7 +39,7 @@ SCRIPT = Path(paper_matrix.__file__)
     ],
 )
 def test_verdict(ours, theirs, expected):
-    assert paper_matrix.verdict(ours, theirs) == expected
+    assert tables.verdict(ours, theirs) == expected
 
 
 def test_claims_section_compares_with_the_best_rival_and_checks_the_belief_ratio():
@@ -48,9 +57,9 @@ def test_claims_section_compares_with_the_best_rival_and_checks_the_belief_ratio
         Path("dfbt-h32-u20000.pt"): {"kind": "dfbt", "errors": errors([0.3, 0.4])},
         Path("mlp-h32-u20000.pt"): {"kind": "recursive", "errors": errors([0.2, 0.9])},
     }
-    norms[("none", paper_matrix.REFERENCE)] = [1.1, 0.9]  # the 8-step target alone, with no delay
-    norms[("none", paper_matrix.EIGHT_STEP_SAC)] = [0.5, 0.6]
-    text = "\n".join(paper_matrix.claims_section(norms, checks))
+    norms[("none", plan.REFERENCE)] = [1.1, 0.9]  # the 8-step target alone, with no delay
+    norms[("none", plan.EIGHT_STEP_SAC)] = [0.5, 0.6]
+    text = "\n".join(tables.claims_section(norms, checks))
     assert "- delay none: with no delay, 1-step targets beat 8-step ones (SAC against SAC with SB3's 8-step" in text
     assert "**holds**. SAC (no delay) 1.00 (2 of 3 seeds); SAC (no delay, 8-step) 0.55 (2 of 3 seeds)." in text
     assert "delay none: DFBT-SAC is the best method" not in text  # no DFBT-SAC run with no delay
@@ -67,9 +76,9 @@ def test_claims_section_compares_with_the_best_rival_and_checks_the_belief_ratio
 def test_a_belief_check_is_recorded_and_stands_in_where_the_checkpoint_is_not_on_this_machine(tmp_path, monkeypatch):
     """The committed check record keeps a belief's table row without a re-check (a fresh clone has no dataset),
     even where the checkpoint itself is absent."""
-    budget = paper_matrix.Budget(results=tmp_path, agents=tmp_path / "runs")
-    run = paper_matrix.Run("HalfCheetah-v5", "SAC on DFBT belief", 32, "ordered", 0)
-    (ckpt,) = (path for *_, path in paper_matrix.needed_beliefs([run], budget))
+    budget = plan.Budget(results=tmp_path, agents=tmp_path / "runs")
+    run = plan.Run("HalfCheetah-v5", "SAC on DFBT belief", 32, "ordered", 0)
+    (ckpt,) = (path for *_, path in beliefs.needed_beliefs([run], budget))
     ckpt.parent.mkdir(parents=True)
     ckpt.write_bytes(b"weights v1")
     calls = []
@@ -80,24 +89,24 @@ def test_a_belief_check_is_recorded_and_stands_in_where_the_checkpoint_is_not_on
         return dict(path=path, model="DFBTBelief", dataset="d", split="test", episodes=3, steps=30,
                     best_update=20000, info={}, split_key=("d", 0.1, 0.1, 0), errors=errors)  # fmt: skip
 
-    monkeypatch.setattr(paper_matrix, "check_belief", fake_check)
-    first = paper_matrix.check_beliefs([run], budget)[ckpt]
-    record = json.loads(paper_matrix.check_record(ckpt).read_text())
-    assert record["path"] == ckpt.name and record["sha256"] == paper_matrix.file_sha256(ckpt)
-    assert paper_matrix.check_beliefs([run], budget)[ckpt] == first and len(calls) == 1  # same bytes: not again
+    monkeypatch.setattr(beliefs, "check_belief", fake_check)
+    first = beliefs.check_beliefs([run], budget)[ckpt]
+    record = json.loads(beliefs.check_record(ckpt).read_text())
+    assert record["path"] == ckpt.name and record["sha256"] == file_sha256(ckpt)
+    assert beliefs.check_beliefs([run], budget)[ckpt] == first and len(calls) == 1  # same bytes: not again
     ckpt.unlink()
-    kept = paper_matrix.check_beliefs([run], budget)[ckpt]
+    kept = beliefs.check_beliefs([run], budget)[ckpt]
     assert kept == first and len(calls) == 1
     assert kept["errors"][32]["model"] == pytest.approx(3.2) and kept["split_key"] == ("d", 0.1, 0.1, 0)
-    assert "`dfbt-h32-u20000.pt`" in "\n".join(paper_matrix.belief_section({"dfbt": kept}, 32))
+    assert "`dfbt-h32-u20000.pt`" in "\n".join(belief_section({"dfbt": kept}, 32))
     ckpt.write_bytes(b"weights v2")  # pretrained again: checked again, and the record follows it
-    paper_matrix.check_beliefs([run], budget)
+    beliefs.check_beliefs([run], budget)
     assert calls == [b"weights v1", b"weights v2"]
-    record = json.loads(paper_matrix.check_record(ckpt).read_text())
-    assert record["sha256"] == paper_matrix.file_sha256(ckpt)
+    record = json.loads(beliefs.check_record(ckpt).read_text())
+    assert record["sha256"] == file_sha256(ckpt)
     (replaced,) = record["earlier"]  # runs may have used v1: its check is kept
     assert replaced["sha256"] == first["sha256"] != record["sha256"] and "earlier" not in replaced
-    assert paper_matrix.check_beliefs([run], budget)[ckpt]["earlier"][0]["errors"][32] == first["errors"][32]
+    assert beliefs.check_beliefs([run], budget)[ckpt]["earlier"][0]["errors"][32] == first["errors"][32]
 
 
 def belief_check(sha256, date, lost=""):
@@ -110,16 +119,16 @@ def belief_check(sha256, date, lost=""):
 def test_a_run_is_attributed_to_the_checkpoint_it_used_by_hash_or_else_by_date():
     lost = belief_check(None, "2026-12-15 03:35 UTC", lost="gone with a machine")
     remade = belief_check("bbb", "2026-12-17 08:02 UTC") | {"earlier": [lost]}
-    day = lambda d, h: paper_matrix.parse_utc_date(f"2026-12-{d} {h}:00 UTC")  # noqa: E731
-    used = lambda res: paper_matrix.checkpoint_used(res, "dfbt", remade)  # noqa: E731
+    day = lambda d, h: parse_utc_date(f"2026-12-{d} {h}:00 UTC")  # noqa: E731
+    used = lambda res: beliefs.checkpoint_used(res, "dfbt", remade)  # noqa: E731
     assert used({"belief_sha256": {"dfbt": "bbb"}, "started_at": day(15, 4)}) is remade  # the hash wins
     assert used({"belief_sha256": {"dfbt": "ccc"}, "started_at": day(18, 4)}) is None  # bytes no record has
     assert used({"started_at": day(15, 4)}) is lost  # no hash: the newest made before the run began
     assert used({"started_at": day(17, 9)}) is remade
     assert used({"started_at": day(14, 4)}) is None  # before any of them
     given = belief_check("aaa", None)  # a checkpoint someone gave, with no record of when it was made
-    assert paper_matrix.checkpoint_used({"started_at": 0.0}, "dfbt", given) is given
-    assert paper_matrix.checkpoint_used({"started_at": 0.0}, "dfbt", given | {"info": {"threads": 1}}) is not None
+    assert beliefs.checkpoint_used({"started_at": 0.0}, "dfbt", given) is given
+    assert beliefs.checkpoint_used({"started_at": 0.0}, "dfbt", given | {"info": {"threads": 1}}) is not None
 
 
 def test_the_belief_section_counts_the_runs_on_each_checkpoint_and_names_mixed_cells():
@@ -127,11 +136,11 @@ def test_the_belief_section_counts_the_runs_on_each_checkpoint_and_names_mixed_c
     checks = {
         Path("halfcheetah-v5/dfbt-h32-u20000.pt"): belief_check("bbb", "2026-12-17 08:02 UTC") | {"earlier": [lost]}
     }
-    run = lambda seed: paper_matrix.Run("HalfCheetah-v5", "SAC on DFBT belief", 32, "ordered", seed)  # noqa: E731
+    run = lambda seed: plan.Run("HalfCheetah-v5", "SAC on DFBT belief", 32, "ordered", seed)  # noqa: E731
     on = {"beliefs": {"dfbt": "dfbt-h32-u20000.pt"}}
-    when = paper_matrix.parse_utc_date("2026-12-16 00:00 UTC")
+    when = parse_utc_date("2026-12-16 00:00 UTC")
     done = {run(0): on | {"started_at": when}, run(1): on | {"started_at": when}}
-    lines, chosen = paper_matrix.belief_lines(done, checks)
+    lines, chosen = tables.belief_lines(done, checks)
     text = "\n".join(lines)
     assert "`dfbt-h32-u20000.pt` (SHA-256 bbb; 0 runs)" in text  # the checked one, though no run used it
     assert "Earlier checkpoints of these names, since lost (gone with a machine):" in text
@@ -139,7 +148,7 @@ def test_the_belief_section_counts_the_runs_on_each_checkpoint_and_names_mixed_c
     assert "**" not in text and chosen[Path("halfcheetah-v5/dfbt-h32-u20000.pt")]["sha256"] is None  # most runs
     done[run(2)] = on | {"belief_sha256": {"dfbt": "bbb"}, "started_at": when}
     done[run(3)] = on | {"belief_sha256": {"dfbt": "ccc"}, "started_at": when}
-    warnings = [line for line in paper_matrix.belief_lines(done, checks)[0] if line.startswith("**")]
+    warnings = [line for line in tables.belief_lines(done, checks)[0] if line.startswith("**")]
     assert warnings == [
         "**32 SAC on DFBT belief s3 used a `dfbt-h32-u20000.pt` no check record has**",
         "**32 SAC on DFBT belief: its seeds used different checkpoints of one name** (see the runs counts above)",
@@ -148,7 +157,7 @@ def test_the_belief_section_counts_the_runs_on_each_checkpoint_and_names_mixed_c
     checks[Path("halfcheetah-v5/mlp-h32-u20000.pt")] = belief_check("ddd", "2026-12-17 08:02 UTC")
     both = {"beliefs": {"dfbt": "dfbt-h32-u20000.pt", "mlp": "mlp-h32-u20000.pt"}}
     done = {run(s): both | {"belief_sha256": {"dfbt": "bbb", "mlp": "ddd"}, "started_at": when} for s in (0, 1)}
-    assert not [line for line in paper_matrix.belief_lines(done, checks)[0] if line.startswith("**")]
+    assert not [line for line in tables.belief_lines(done, checks)[0] if line.startswith("**")]
 
 
 def test_delay_shift_scores_are_saved_and_reused_until_the_agent_changes(tmp_path, monkeypatch):
@@ -156,8 +165,8 @@ def test_delay_shift_scores_are_saved_and_reused_until_the_agent_changes(tmp_pat
     from sb3_dfbt.report import slug
 
     delay_shift = load_benchmark("delay_shift")
-    budget = paper_matrix.Budget(steps=100, results=tmp_path / "results", agents=tmp_path / "agents")
-    run = paper_matrix.Run("Pendulum-v1", "A-SAC", (1, 32), "independent", 0)
+    budget = plan.Budget(steps=100, results=tmp_path / "results", agents=tmp_path / "agents")
+    run = plan.Run("Pendulum-v1", "A-SAC", (1, 32), "independent", 0)
     agent = method_model("A-SAC", method_env("Pendulum-v1", "A-SAC", (1, 32), arrival="independent"), seed=0)
     (budget.agents / "pendulum-v1").mkdir(parents=True)
     agent.save(budget.agents / "pendulum-v1" / "agent.zip")
@@ -188,8 +197,8 @@ def test_delay_shift_at_delay_zero_gives_a_belief_agent_the_true_state(tmp_path)
     from sb3_dfbt.wrappers.delay import find_delayed_observation
 
     delay_shift = load_benchmark("delay_shift")
-    budget = paper_matrix.Budget(steps=100, results=tmp_path / "results", agents=tmp_path / "agents")
-    env = delay_shift.shift_env(paper_matrix.Run("Pendulum-v1", "DFBT-SAC(1)", 32, "ordered", 0), 0, "ordered", budget)
+    budget = plan.Budget(steps=100, results=tmp_path / "results", agents=tmp_path / "agents")
+    env = delay_shift.shift_env(plan.Run("Pendulum-v1", "DFBT-SAC(1)", 32, "ordered", 0), 0, "ordered", budget)
     assert env is not None and env.spec.id == "Pendulum-v1" and find_delayed_observation(env) is None
     obs, _ = env.reset(seed=0)
     assert obs.shape == (3,) and np.isclose(np.hypot(obs[0], obs[1]), 1.0)  # (cos θ, sin θ, θ̇) of now
@@ -223,50 +232,50 @@ def test_loan_collect_adds_the_runs_the_matrix_lacks_and_keeps_its_own(tmp_path)
 
 
 def test_a_run_another_call_finished_meanwhile_is_not_trained_again(tmp_path, monkeypatch):
-    budget = paper_matrix.Budget(steps=100, results=tmp_path / "results", agents=tmp_path / "agents")
-    run = paper_matrix.Run("Pendulum-v1", "A-SAC", 32, "ordered", 0)
+    budget = plan.Budget(steps=100, results=tmp_path / "results", agents=tmp_path / "agents")
+    run = plan.Run("Pendulum-v1", "A-SAC", 32, "ordered", 0)
 
     def trained(*args, **kwargs):
         raise AssertionError("trained")
 
-    monkeypatch.setattr(paper_matrix, "train_and_evaluate", trained)
+    monkeypatch.setattr(execute, "train_and_evaluate", trained)
     with pytest.raises(AssertionError, match="trained"):  # nothing saved yet: it trains
-        paper_matrix.train_one(run, budget, {})
+        execute.train_one(run, budget, {})
     run.result_path(budget).parent.mkdir(parents=True)
     run.result_path(budget).write_text(json.dumps({"returns": [1.0]}))
-    assert paper_matrix.train_one(run, budget, {}) == run.name(budget)
+    assert execute.train_one(run, budget, {}) == run.name(budget)
     assert json.loads(run.result_path(budget).read_text()) == {"returns": [1.0]}  # kept as the other call saved it
 
 
 def test_pending_estimate_uses_the_median_of_finished_runs_of_the_same_env_and_method():
-    run = lambda method, seed: paper_matrix.Run("Pendulum-v1", method, 32, "ordered", seed)  # noqa: E731
+    run = lambda method, seed: plan.Run("Pendulum-v1", method, 32, "ordered", seed)  # noqa: E731
     done = {
         run("BPQL", 0): {"resumed_from": None, "started_at": 0.0, "finished_at": 3600.0},
         run("BPQL", 1): {"resumed_from": None, "started_at": 0.0, "finished_at": 7200.0},
         run("BPQL", 2): {"resumed_from": 20000, "started_at": 0.0, "finished_at": 60.0},  # resumed: its wall is short
     }
-    text = paper_matrix.pending_estimate([run("BPQL", 3), run("A-SAC", 0)], done)
+    text = plan.pending_estimate([run("BPQL", 3), run("A-SAC", 0)], done)
     assert text.startswith("about 1.5 CPU-hours for 1 pending runs")  # median of 1 h and 2 h (the resumed run skipped)
     assert text.endswith("; 1 more with no finished run of their env and method that ran from start to end yet")
-    assert paper_matrix.pending_estimate([run("A-SAC", 0)], done).startswith("no estimate: none of the 1 pending")
-    assert paper_matrix.pending_estimate([], done) == "nothing pending"
+    assert plan.pending_estimate([run("A-SAC", 0)], done).startswith("no estimate: none of the 1 pending")
+    assert plan.pending_estimate([], done) == "nothing pending"
 
 
 def test_pending_estimate_takes_a_runs_cpu_time_over_its_wall_time_which_counts_pauses():
-    run = lambda seed: paper_matrix.Run("Pendulum-v1", "BPQL", 32, "ordered", seed)  # noqa: E731
+    run = lambda seed: plan.Run("Pendulum-v1", "BPQL", 32, "ordered", seed)  # noqa: E731
     done = {
         # paused for 9 h of its 10 h wall: its CPU time is the hour it trained
         run(0): {"resumed_from": None, "started_at": 0.0, "finished_at": 36000.0, "cpu_seconds": 3600.0},
         run(1): {"resumed_from": None, "started_at": 0.0, "finished_at": 36000.0, "cpu_seconds": 3600.0},
         run(2): {"resumed_from": None, "started_at": 0.0, "finished_at": 7200.0},  # from before runs recorded it
     }
-    assert paper_matrix.pending_estimate([run(3), run(4)], done).startswith("about 2.0 CPU-hours for 2 pending runs")
+    assert plan.pending_estimate([run(3), run(4)], done).startswith("about 2.0 CPU-hours for 2 pending runs")
 
 
 def test_list_times_a_later_phase_by_the_finished_runs_of_an_earlier_one(tmp_path, monkeypatch, capsys):
-    budget = paper_matrix.Budget(50_000, 5_000, 10, tmp_path / "results", tmp_path / "agents")
-    done = paper_matrix.Run("HalfCheetah-v5", "DFBT-SAC(1)", 32, "ordered", 0)  # a phase-1 run
-    assert done in paper_matrix.phase_runs(1) and done not in paper_matrix.phase_runs(2)
+    budget = plan.Budget(50_000, 5_000, 10, tmp_path / "results", tmp_path / "agents")
+    done = plan.Run("HalfCheetah-v5", "DFBT-SAC(1)", 32, "ordered", 0)  # a phase-1 run
+    assert done in plan.phase_runs(1) and done not in plan.phase_runs(2)
     done.result_path(budget).parent.mkdir(parents=True)
     done.result_path(budget).write_text(json.dumps({"resumed_from": None, "started_at": 0.0, "finished_at": 1800.0}))
     argv = [
@@ -300,8 +309,8 @@ def test_a_call_that_trains_one_phase_still_tables_every_phase(tmp_path, monkeyp
     argv = ["paper_matrix.py", "--phase", "2", "--methods", "BPQL", "--tables", "--results", str(tmp_path)]
     monkeypatch.setattr("sys.argv", argv)
     paper_matrix.main()
-    assert set(tabled["runs"]) == set(paper_matrix.planned_runs(paper_matrix.PHASES))
-    assert paper_matrix.Run("HalfCheetah-v5", "DFBT-SAC(1)", 32, "ordered", 0) in tabled["runs"]  # phase 1's
+    assert set(tabled["runs"]) == set(plan.planned_runs(plan.PHASES))
+    assert plan.Run("HalfCheetah-v5", "DFBT-SAC(1)", 32, "ordered", 0) in tabled["runs"]  # phase 1's
 
 
 def test_belief_accuracy_reuses_a_finished_belief_only_while_its_budget_is_the_same(tmp_path):
@@ -332,25 +341,25 @@ def test_belief_accuracy_claim_names_which_recursive_beliefs_compound():
 def test_the_matrix_refuses_another_mujoco_than_its_runs_were_made_under(tmp_path):
     pins = tmp_path / "constraints.txt"
     pins.write_text("# comment\nmujoco==4.0.1  # the simulator\ngymnasium==1.4.0\n")
-    assert paper_matrix.pinned_versions(pins) == {"mujoco": "4.0.1", "gymnasium": "1.4.0"}
-    paper_matrix.check_simulator("4.0.1", pins)
+    assert plan.pinned_versions(pins) == {"mujoco": "4.0.1", "gymnasium": "1.4.0"}
+    plan.check_simulator("4.0.1", pins)
     with pytest.raises(SystemExit, match=r"mujoco 4\.1\.0 is installed, but .* under mujoco 4\.0\.1 .*pip install -c"):
-        paper_matrix.check_simulator("4.1.0", pins)
+        plan.check_simulator("4.1.0", pins)
     # the project's own file pins the version this venv has (make installs with it)
-    paper_matrix.check_simulator()
+    plan.check_simulator()
 
 
 def test_the_curve_column_averages_each_seeds_evaluations_after_learning_starts_then_normalises():
-    start = paper_matrix.SAC_KWARGS["learning_starts"]
+    start = plan.SAC_KWARGS["learning_starts"]
     # The evaluation at learning_starts scores an untrained policy: ±999 must not count.
     seed_a = [[start, 999.0], [start + 5000, 50.0], [start + 10000, 70.0]]  # mean 60 -> 0.60
     seed_b = [[start, -999.0], [start + 5000, 20.0], [start + 10000, 40.0]]  # mean 30 -> 0.30
-    assert paper_matrix.normalised_curve_cell([seed_a, seed_b], r_random=0.0, r_sac=100.0) == "0.45 ± 0.15"
-    assert paper_matrix.normalised_curve_cell([seed_a], r_random=0.0, r_sac=None) is None  # no reference yet
-    assert paper_matrix.normalised_curve_cell([], r_random=0.0, r_sac=100.0) is None
+    assert tables.normalised_curve_cell([seed_a, seed_b], r_random=0.0, r_sac=100.0) == "0.45 ± 0.15"
+    assert tables.normalised_curve_cell([seed_a], r_random=0.0, r_sac=None) is None  # no reference yet
+    assert tables.normalised_curve_cell([], r_random=0.0, r_sac=100.0) is None
     # A quick look shorter than learning_starts has nothing to average: the cell stays empty, the table is built.
-    assert paper_matrix.curve_mean([[start, 1.0]], after=start) is None
-    assert paper_matrix.normalised_curve_cell([seed_a, [[start, 1.0]]], r_random=0.0, r_sac=100.0) is None
+    assert tables.curve_mean([[start, 1.0]], after=start) is None
+    assert tables.normalised_curve_cell([seed_a, [[start, 1.0]]], r_random=0.0, r_sac=100.0) is None
 
 
 # -- issue 29 item 9: the workers die with the matrix, also by kill -9 ---------------------------------------------
@@ -424,8 +433,9 @@ def test_without_the_kernels_signal_a_worker_still_ends_soon_after_its_parent(tm
     started = tmp_path / "started"
     code = (
         "import time\n"
-        "import helpers, paper_matrix\n"
-        "pool = paper_matrix.worker_pool(1, kernel=False)  # the portable fallback: a thread that watches the parent\n"
+        "import helpers\n"
+        "from matrix import execute\n"
+        "pool = execute.worker_pool(1, kernel=False)  # the portable fallback: a thread that watches the parent\n"
         f"pool.apply_async(helpers.touch_then_sleep, ({str(started)!r}, 120))\n"
         "time.sleep(120)\n"
     )
@@ -453,8 +463,8 @@ def test_a_pool_that_outlives_its_replacement_workers_thread_still_ends_cleanly(
     """The kernel's signal also comes when the pool's own thread that started a worker ends: it must not kill it."""
     code = (
         "import time\n"
-        "import paper_matrix\n"
-        "pool = paper_matrix.worker_pool(2)  # one run per worker: the third task runs on a replacement\n"
+        "from matrix import execute\n"
+        "pool = execute.worker_pool(2)  # one run per worker: the third task runs on a replacement\n"
         "handles = [pool.apply_async(time.sleep, (0.3,)) for _ in range(3)]\n"
         "pool.close()\n"
         "[h.get() for h in handles]\n"
@@ -469,8 +479,8 @@ def test_a_pool_that_outlives_its_replacement_workers_thread_still_ends_cleanly(
 
 
 def test_a_run_another_process_is_training_is_skipped_with_the_holder_named(tmp_path, capsys):
-    budget = paper_matrix.Budget(steps=100, results=tmp_path / "results", agents=tmp_path / "agents")
-    run = paper_matrix.Run("Pendulum-v1", "A-SAC", 4, "ordered", 0)
+    budget = plan.Budget(steps=100, results=tmp_path / "results", agents=tmp_path / "agents")
+    run = plan.Run("Pendulum-v1", "A-SAC", 4, "ordered", 0)
     folder = budget.agents / "pendulum-v1" / "segments" / run.name(budget)
     folder.mkdir(parents=True)
     holder = json.dumps({"host": "elsewhere", "pid": 4242, "started": "2026-12-18 10:00:00 UTC"})
@@ -478,7 +488,7 @@ def test_a_run_another_process_is_training_is_skipped_with_the_holder_named(tmp_
     lock.write_text(holder)  # a run in training on another machine that shares this disk
     sigterm = signal.getsignal(signal.SIGTERM)
     try:
-        assert paper_matrix.run_pending([run], budget, 1, None) == (0, 1)
+        assert execute.run_pending([run], budget, 1, None) == (0, 1)
     finally:
         signal.signal(signal.SIGTERM, sigterm)
     out = capsys.readouterr().out
@@ -488,12 +498,12 @@ def test_a_run_another_process_is_training_is_skipped_with_the_holder_named(tmp_
 
 
 def test_phase_3_plans_the_new_variants_on_the_papers_settings_with_their_references():
-    runs = paper_matrix.phase_runs(3)
-    settings = {r.setting for r in runs if r.method != paper_matrix.REFERENCE}
+    runs = plan.phase_runs(3)
+    settings = {r.setting for r in runs if r.method != plan.REFERENCE}
     assert settings == {"32", "128", "U(1,32) independent"}
-    assert {r.method for r in runs} == {*paper_matrix.PHASE3_METHODS, paper_matrix.REFERENCE}
-    assert len(runs) == 3 * (1 + 3 * len(paper_matrix.PHASE3_METHODS))  # per seed: R_sac, then 3 rows
-    assert all(m in paper_matrix.NEEDS_BELIEF for m in paper_matrix.PHASE3_METHODS)
+    assert {r.method for r in runs} == {*plan.PHASE3_METHODS, plan.REFERENCE}
+    assert len(runs) == 3 * (1 + 3 * len(plan.PHASE3_METHODS))  # per seed: R_sac, then 3 rows
+    assert all(m in NEEDS_BELIEF for m in plan.PHASE3_METHODS)
 
 
 def test_pretrain_only_makes_the_selections_beliefs_and_trains_no_run(tmp_path, monkeypatch, capsys):
@@ -505,6 +515,6 @@ def test_pretrain_only_makes_the_selections_beliefs_and_trains_no_run(tmp_path, 
     argv = ["paper_matrix.py", "--phase", "3", "--pretrain-only", "--results", str(tmp_path / "r")]
     monkeypatch.setattr("sys.argv", [*argv, "--agents", str(tmp_path / "a")])
     paper_matrix.main()
-    assert {r.method for r in made} >= set(paper_matrix.PHASE3_METHODS)
+    assert {r.method for r in made} >= set(plan.PHASE3_METHODS)
     out = capsys.readouterr().out
     assert "dfbt-h32-u20000.pt (missing)" in out and "dfbt-h128-u20000.pt (missing)" in out
