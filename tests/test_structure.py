@@ -13,6 +13,16 @@ import pytest
 PACKAGE = Path(__file__).resolve().parents[1] / "sb3_dfbt"
 #: The benchmark scripts: not layered (they sit above the package), but held to the same function length.
 BENCHMARKS = PACKAGE.parent / "benchmarks"
+#: The paper matrix's package (``benchmarks/paper_matrix.py`` is its command line), lowest first: a module imports
+#: only modules of lower layers. None imports the script (run as ``__main__``, it would be loaded a second time), and
+#: ``__init__`` imports none of them: an importer names the module that defines what it uses.
+MATRIX = BENCHMARKS / "matrix"
+MATRIX_LAYERS: list[tuple[str, ...]] = [
+    ("matrix.plan",),
+    ("matrix.beliefs",),
+    ("matrix.execute", "matrix.tables"),
+    ("matrix.study",),
+]
 
 #: Lowest first. A module imports only modules of its own layer or a lower one, and never the
 #: package root (``sb3_dfbt/__init__.py``, the public face at the very top). The belief wrappers
@@ -165,6 +175,36 @@ def test_every_lazy_import_says_why():
     assert not unexplained, "imports inside functions need a '# Lazy ...: why' comment: " + ", ".join(unexplained)
 
 
+def matrix_imports(node: ast.stmt) -> list[str]:
+    """The modules of the matrix's package, and its script, that an import statement loads."""
+    if isinstance(node, ast.Import):
+        names = [a.name for a in node.names]
+    elif isinstance(node, ast.ImportFrom) and not node.level:
+        names = [node.module or ""]
+        if node.module == "matrix":  # from matrix import plan: the submodule
+            names = [f"matrix.{a.name}" for a in node.names]
+    else:
+        names = []
+    return [n for n in names if n.split(".")[0] in ("matrix", "paper_matrix")]
+
+
+def test_the_matrix_package_is_layered_and_never_imports_its_script():
+    layer = {m: i for i, modules in enumerate(MATRIX_LAYERS) for m in modules}
+    wrong = []
+    for path in sorted(MATRIX.glob("*.py")):
+        module = "matrix" if path.stem == "__init__" else f"matrix.{path.stem}"
+        if module != "matrix" and module not in layer:
+            wrong.append(f"{module} is in no layer: add it to MATRIX_LAYERS")
+            continue
+        for node in ast.walk(ast.parse(path.read_text())):
+            for target in matrix_imports(node):
+                if module == "matrix" or target.split(".")[0] == "paper_matrix":
+                    wrong.append(f"{module}:{node.lineno} imports {target}")
+                elif target not in layer or layer[target] >= layer[module]:
+                    wrong.append(f"{module}:{node.lineno} imports {target}, not a lower layer")
+    assert not wrong, "\n".join(wrong)
+
+
 def _body_lines(fn: ast.FunctionDef | ast.AsyncFunctionDef) -> int:
     body = fn.body
     has_doc = (
@@ -195,6 +235,9 @@ def test_functions_are_short(module):
 def test_the_checker_sees_a_violation():
     """The rules above are not vacuous: a higher-layer import and a long function are caught, benchmarks too."""
     assert "benchmarks/paper_matrix.py" in SHORT_FUNCTION_FILES
+    assert {f"benchmarks/matrix/{m.split('.')[1]}.py" for ms in MATRIX_LAYERS for m in ms} <= set(SHORT_FUNCTION_FILES)
+    assert matrix_imports(ast.parse("from matrix import plan, tables").body[0]) == ["matrix.plan", "matrix.tables"]
+    assert matrix_imports(ast.parse("import paper_matrix").body[0]) == ["paper_matrix"]
     assert layer_of("sb3_dfbt.belief.dfbt") < layer_of("sb3_dfbt.zoo")
     assert imported_modules("sb3_dfbt.belief.base", ast.parse("from sb3_dfbt.zoo import register").body[0]) == [
         "sb3_dfbt.zoo"
