@@ -12,7 +12,7 @@ from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
-import torch
+import torch as th
 from stable_baselines3 import SAC
 from stable_baselines3.common.base_class import BaseAlgorithm
 
@@ -119,7 +119,7 @@ THREADS_HELP = "torch CPU threads (default 1: small networks gain little from mo
 
 def _set_threads(threads: int) -> None:
 
-    torch.set_num_threads(threads)
+    th.set_num_threads(threads)
 
 
 def _collect_ids(args: argparse.Namespace) -> dict[str, str]:

@@ -29,7 +29,7 @@ from queue import Empty, Queue
 from typing import Any
 
 import numpy as np
-import torch
+import torch as th
 
 from sb3_dfbt.belief import make_belief, train_belief
 from sb3_dfbt.belief.evaluate import horizon_errors
@@ -111,7 +111,7 @@ def _report(queue: Queue, n: int) -> None:
 
 
 def _train_worker(job: dict[str, Any], queue: Queue) -> dict[str, Any]:
-    torch.set_num_threads(1)
+    th.set_num_threads(1)
     return train_and_evaluate(**job, on_steps=functools.partial(_report, queue))
 
 
@@ -201,12 +201,12 @@ def _collect_data(
     env_id: str, *, budget: DemoBudget, seed: int, out: Path, progress: bool
 ) -> tuple[str, list[Episode]]:
     """Random, SAC-replay and policy data, written as one Minari dataset under ``out/datasets``."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)  # SAC's small networks gain nothing from more, and lose much when a core is busy
+    threads = th.get_num_threads()
+    th.set_num_threads(1)  # SAC's small networks gain nothing from more, and lose much when a core is busy
     mixed = collect_mixed(
         env_id, budget.random_steps, budget.sac_data_steps, budget.policy_steps, seed=seed, progress=progress
     )
-    torch.set_num_threads(threads)
+    th.set_num_threads(threads)
     dataset_id = dataset_name(env_id, "mixed")
     write_minari_dataset(
         dataset_id, mixed.mixed, env_id, root=out / "datasets", algorithm_name="sb3-dfbt demo", overwrite=True
@@ -226,7 +226,7 @@ def _pretrain_dfbt(
     progress: bool,
 ) -> tuple[Path, ForecastCheck]:
     """DFBT pretrained for the demo's number of updates, saved as ``out/dfbt-h<Δ>.pt``, and its forecast check."""
-    torch.manual_seed(seed)
+    th.manual_seed(seed)
     train_eps, val_eps = split_episodes(episodes, 0.1, seed)
     belief = make_belief(
         "dfbt",

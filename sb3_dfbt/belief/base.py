@@ -17,7 +17,7 @@ from pathlib import Path
 from typing import Any, ClassVar, TypeVar
 
 import numpy as np
-import torch
+import torch as th
 from torch import nn
 
 from sb3_dfbt.belief.layers import masked_mean
@@ -104,12 +104,12 @@ class BeliefModel(nn.Module):
     default_lr: ClassVar[float] = 1e-3
 
     # Normalisation buffers (registered in __init__, so they travel with the weights).
-    obs_mean: torch.Tensor
-    obs_std: torch.Tensor
-    act_mean: torch.Tensor
-    act_std: torch.Tensor
-    rew_mean: torch.Tensor
-    rew_std: torch.Tensor
+    obs_mean: th.Tensor
+    obs_std: th.Tensor
+    act_mean: th.Tensor
+    act_std: th.Tensor
+    rew_mean: th.Tensor
+    rew_std: th.Tensor
     #: The ``metadata`` of the checkpoint the model was loaded from (empty for a new model).
     checkpoint_metadata: dict[str, Any]
 
@@ -118,12 +118,12 @@ class BeliefModel(nn.Module):
         check_dims(type(self).__name__, obs_dim=obs_dim, act_dim=act_dim, horizon=horizon)
         self.config: dict[str, Any] = check_config(type(self), config)
         self.obs_dim, self.act_dim, self.horizon = int(obs_dim), int(act_dim), int(horizon)
-        self.register_buffer("obs_mean", torch.zeros(obs_dim))
-        self.register_buffer("obs_std", torch.ones(obs_dim))
-        self.register_buffer("act_mean", torch.zeros(act_dim))
-        self.register_buffer("act_std", torch.ones(act_dim))
-        self.register_buffer("rew_mean", torch.zeros(()))
-        self.register_buffer("rew_std", torch.ones(()))
+        self.register_buffer("obs_mean", th.zeros(obs_dim))
+        self.register_buffer("obs_std", th.ones(obs_dim))
+        self.register_buffer("act_mean", th.zeros(act_dim))
+        self.register_buffer("act_std", th.ones(act_dim))
+        self.register_buffer("rew_mean", th.zeros(()))
+        self.register_buffer("rew_std", th.ones(()))
         self.checkpoint_metadata = {}
 
     # -- normalisation ------------------------------------------------------------------------
@@ -134,13 +134,13 @@ class BeliefModel(nn.Module):
     def set_normalization(self, stats: NormStats) -> None:
         """Use ``stats`` (finite means, finite stds > 0) to standardise inputs and outputs."""
         for name in ("obs_mean", "obs_std", "act_mean", "act_std", "rew_mean", "rew_std"):
-            value = torch.as_tensor(getattr(stats, name), dtype=torch.float32)
+            value = th.as_tensor(getattr(stats, name), dtype=th.float32)
             buffer = getattr(self, name)
             if value.shape != buffer.shape:
                 raise ValueError(
                     f"normalisation {name} has shape {tuple(value.shape)}; this belief needs {tuple(buffer.shape)}"
                 )
-            if not torch.isfinite(value).all() or (name.endswith("_std") and (value <= 0).any()):
+            if not th.isfinite(value).all() or (name.endswith("_std") and (value <= 0).any()):
                 raise ValueError(
                     f"normalisation {name} is not finite{' and > 0' if name.endswith('_std') else ''}: "
                     f"{value.tolist()}; "
@@ -149,21 +149,19 @@ class BeliefModel(nn.Module):
             buffer.copy_(value)
 
     def normalize_inputs(
-        self, observation: torch.Tensor, actions: torch.Tensor, rewards: torch.Tensor
-    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        self, observation: th.Tensor, actions: th.Tensor, rewards: th.Tensor
+    ) -> tuple[th.Tensor, th.Tensor, th.Tensor]:
         return (
             (observation - self.obs_mean) / self.obs_std,
             (actions - self.act_mean) / self.act_std,
             (rewards - self.rew_mean) / self.rew_std,
         )
 
-    def normalize_states(self, states: torch.Tensor) -> torch.Tensor:
+    def normalize_states(self, states: th.Tensor) -> th.Tensor:
         return (states - self.obs_mean) / self.obs_std
 
     # -- the public interface -----------------------------------------------------------------
-    def forecast(
-        self, observation: torch.Tensor, actions: torch.Tensor, rewards: torch.Tensor, mask: torch.Tensor
-    ) -> torch.Tensor:
+    def forecast(self, observation: th.Tensor, actions: th.Tensor, rewards: th.Tensor, mask: th.Tensor) -> th.Tensor:
         """Forecasts (B, L, obs_dim): row i is ŝ_{k+i+1}, for windows of any length L <= horizon."""
         B, L = actions.shape[:2]
         if observation.shape != (B, self.obs_dim) or actions.shape[2:] != (self.act_dim,):
@@ -184,16 +182,14 @@ class BeliefModel(nn.Module):
         s, a, r = self.normalize_inputs(observation, actions, rewards)
         return self._forecast_normalized(s, a, r, mask) * self.obs_std + self.obs_mean
 
-    def _forecast_normalized(
-        self, s: torch.Tensor, a: torch.Tensor, r: torch.Tensor, mask: torch.Tensor
-    ) -> torch.Tensor:
+    def _forecast_normalized(self, s: th.Tensor, a: th.Tensor, r: th.Tensor, mask: th.Tensor) -> th.Tensor:
         raise NotImplementedError
 
-    def loss(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
+    def loss(self, batch: dict[str, th.Tensor]) -> th.Tensor:
         """The model's own training objective on a batch of windows (normalised units)."""
         raise NotImplementedError
 
-    def forecast_mse(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
+    def forecast_mse(self, batch: dict[str, th.Tensor]) -> th.Tensor:
         """Mean squared forecast error over valid rows, in normalised units: the common yardstick."""
         pred = self.forecast(batch["observation"], batch["actions"], batch["rewards"], batch["mask"])
         err = ((self.normalize_states(pred) - self.normalize_states(batch["targets"])) ** 2).mean(-1)
@@ -220,11 +216,11 @@ class BeliefModel(nn.Module):
             "horizon": self.horizon,
             "config": dict(self.config),
             "state_dict": state,
-            "versions": {"sb3_dfbt": __version__, "torch": str(torch.__version__)},
+            "versions": {"sb3_dfbt": __version__, "torch": str(th.__version__)},
             "metadata": dict(metadata or {}),
         }
         with atomic_write(path) as tmp, open(tmp, "wb") as f:
-            torch.save(payload, f)
+            th.save(payload, f)
         return path
 
 
@@ -232,7 +228,7 @@ class BeliefModel(nn.Module):
 FINITE_CHECK_CHUNK = 1 << 22
 
 
-def dense_elements(tensor: torch.Tensor, where: str, key: str) -> torch.Tensor:
+def dense_elements(tensor: th.Tensor, where: str, key: str) -> th.Tensor:
     """``tensor``'s elements as a flat view of its storage, refusing any tensor that is not laid out densely.
 
     A tensor from an untrusted file may be expanded (stride 0: one stored number repeated over a huge
@@ -243,7 +239,7 @@ def dense_elements(tensor: torch.Tensor, where: str, key: str) -> torch.Tensor:
     """
     what = f"{where}: tensor {key!r} ({tuple(tensor.shape)}, strides {tuple(tensor.stride())})"
     redo = "sb3-dfbt never writes one, so the file is forged or damaged; make it again (`sb3-dfbt pretrain`)"
-    if tensor.layout != torch.strided:
+    if tensor.layout != th.strided:
         raise ValueError(f"{where}: tensor {key!r} is {tensor.layout}, not a dense tensor; {redo}")
     numel = tensor.numel()
     if numel == 0:
@@ -263,7 +259,7 @@ def dense_elements(tensor: torch.Tensor, where: str, key: str) -> torch.Tensor:
     return tensor.as_strided((numel,), (1,), tensor.storage_offset())
 
 
-def check_finite_state(state: Mapping[str, torch.Tensor], where: str) -> None:
+def check_finite_state(state: Mapping[str, th.Tensor], where: str) -> None:
     """Refuse NaN/inf weights and standard deviations that are not > 0: they would forecast NaN.
 
     Every tensor must be laid out densely (:func:`dense_elements`), so the check reads only the
@@ -272,12 +268,12 @@ def check_finite_state(state: Mapping[str, torch.Tensor], where: str) -> None:
     if not isinstance(state, Mapping):
         raise ValueError(f"{where}: the weights must map names to tensors, got {type(state).__name__}")
     for key, tensor in state.items():
-        if not isinstance(tensor, torch.Tensor):
+        if not isinstance(tensor, th.Tensor):
             raise ValueError(f"{where}: {key!r} must be a tensor, got {type(tensor).__name__}")
         flat = dense_elements(tensor, where, key)
         for start in range(0, flat.numel(), FINITE_CHECK_CHUNK):
             chunk = flat[start : start + FINITE_CHECK_CHUNK]
-            if chunk.is_floating_point() and not torch.isfinite(chunk).all():
+            if chunk.is_floating_point() and not th.isfinite(chunk).all():
                 raise ValueError(f"{where}: tensor {key!r} holds NaN or inf; retrain the belief on finite data")
             if key.endswith("_std") and (chunk <= 0).any():
                 raise ValueError(f"{where}: normalisation {key!r} must be > 0, got {flat[:16].tolist()}")

@@ -14,7 +14,7 @@ import pickle
 from pathlib import Path
 from typing import Any
 
-import torch
+import torch as th
 
 from sb3_dfbt.belief.base import (
     CHECKPOINT_CLASSES,
@@ -39,7 +39,7 @@ from sb3_dfbt.belief.recursive import AutoregressiveTransformer, RecurrentBelief
 MAX_BELIEF_BYTES = 2_000_000_000
 
 
-def check_belief_size(where: str, tensors: dict[str, torch.Tensor], what: str) -> None:
+def check_belief_size(where: str, tensors: dict[str, th.Tensor], what: str) -> None:
     """Refuse ``tensors`` (a belief's state, real or on the ``meta`` device) above :data:`MAX_BELIEF_BYTES`.
 
     ``what`` says whose tensors they are (the stored config's belief, or the stored weights), for the message.
@@ -69,7 +69,7 @@ def load_plain_data(path: Path, what: str) -> Any:
     holds objects that would run code (refused), its pickle stream is broken, or it is not a torch file at all.
     ``what`` names the kind of file expected, for the messages."""
     try:
-        return torch.load(path, map_location="cpu", weights_only=True)
+        return th.load(path, map_location="cpu", weights_only=True)
     except pickle.UnpicklingError as exc:
         refused = [ln.strip() for ln in str(exc).splitlines() if "global" in ln.lower()]
         if not refused:  # the pickle stream itself is broken: junk, not an attack
@@ -106,7 +106,7 @@ def read_checkpoint(path: str | os.PathLike) -> dict[str, Any]:
             raise ValueError(f"{path}: {key} must be a {kind.__name__}, got {type(payload[key]).__name__}")
     if not isinstance(payload.get("metadata", {}), dict):
         raise ValueError(f"{path}: metadata must be a dict, got {type(payload['metadata']).__name__}")
-    bad = [k for k, v in payload["state_dict"].items() if not isinstance(k, str) or not isinstance(v, torch.Tensor)]
+    bad = [k for k, v in payload["state_dict"].items() if not isinstance(k, str) or not isinstance(v, th.Tensor)]
     if bad:
         raise ValueError(f"{path}: state_dict must map names to tensors; {bad[:3]} do not")
     return payload
@@ -125,7 +125,7 @@ def belief_skeleton(where: str, name: Any, *, obs_dim: Any, act_dim: Any, horizo
     try:
         check_dims(name, obs_dim=obs_dim, act_dim=act_dim, horizon=horizon)
         config = check_config(cls, config)
-        with torch.device("meta"):
+        with th.device("meta"):
             return cls(obs_dim, act_dim, horizon, **config)
     except (TypeError, ValueError) as exc:
         raise ValueError(f"{where}: the stored belief config is not valid: {exc}") from None
@@ -163,7 +163,7 @@ def load_belief(
     obs_dim: int | None = None,
     act_dim: int | None = None,
     min_horizon: int | None = None,
-    device: str | torch.device = "cpu",
+    device: str | th.device = "cpu",
 ) -> BeliefModel:
     """Rebuild a belief from its checkpoint, in eval mode, and check it fits the env it is for.
 

@@ -10,9 +10,9 @@ from __future__ import annotations
 
 from typing import Any
 
-import torch
-import torch.nn.functional as F
+import torch as th
 from torch import nn
+from torch.nn import functional as F
 
 from sb3_dfbt.belief.base import BeliefModel, ConfigKey, checkpointable
 from sb3_dfbt.belief.layers import CausalBlock, masked_mean
@@ -29,10 +29,10 @@ class DFBT(BeliefModel):
     HalfCheetah-v5, see benchmarks/README.md); :data:`PAPER_CONFIG` is the paper's size.
 
     Example:
-        >>> import torch
+        >>> import torch as th
         >>> from sb3_dfbt.belief import DFBT
         >>> belief = DFBT(obs_dim=3, act_dim=1, horizon=8, d_model=16, n_layers=1)
-        >>> s, a, r, m = torch.zeros(2, 3), torch.zeros(2, 5, 1), torch.zeros(2, 5), torch.ones(2, 5)
+        >>> s, a, r, m = th.zeros(2, 3), th.zeros(2, 5, 1), th.zeros(2, 5), th.ones(2, 5)
         >>> belief.forecast(s, a, r, m).shape  # ŝ_{k+1}, ..., ŝ_{k+5} for both windows
         torch.Size([2, 5, 3])
     """
@@ -67,7 +67,7 @@ class DFBT(BeliefModel):
         )
         self.kernel = int(c["action_kernel"])
         self.window_in = nn.Conv1d(act_dim + int(c["use_rewards"]), d, self.kernel, bias=False)
-        self.position = nn.Parameter(torch.randn(horizon, d) * 0.02)
+        self.position = nn.Parameter(th.randn(horizon, d) * 0.02)
         self.drop = nn.Dropout(c["dropout"])
         self.blocks = nn.ModuleList(
             CausalBlock(d, c["n_heads"], c["dropout"], c["ff_mult"]) for _ in range(c["n_layers"])
@@ -77,10 +77,10 @@ class DFBT(BeliefModel):
         nn.init.zeros_(self.head.weight)  # start at "the state does not change"
         nn.init.zeros_(self.head.bias)
 
-    def _heads(self, s: torch.Tensor, a: torch.Tensor, r: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
+    def _heads(self, s: th.Tensor, a: th.Tensor, r: th.Tensor) -> tuple[th.Tensor, th.Tensor | None]:
         L = a.shape[1]
         # token_i = W_s s_k + sum_{j<K} W_j [a_{k+i-j}, r_{k+i-j}] + p_i   (rows before the window are 0)
-        inputs = torch.cat([a, r[..., None]], dim=-1) if self.config["use_rewards"] else a
+        inputs = th.cat([a, r[..., None]], dim=-1) if self.config["use_rewards"] else a
         inputs = F.pad(inputs.transpose(1, 2), (self.kernel - 1, 0))  # left padding keeps it causal
         x = self.state_in(s)[:, None] + self.window_in(inputs).transpose(1, 2) + self.position[:L]
         x = self.drop(x)
@@ -92,12 +92,10 @@ class DFBT(BeliefModel):
             mean = s[:, None] + mean
         return mean, log_std
 
-    def _forecast_normalized(
-        self, s: torch.Tensor, a: torch.Tensor, r: torch.Tensor, mask: torch.Tensor
-    ) -> torch.Tensor:
+    def _forecast_normalized(self, s: th.Tensor, a: th.Tensor, r: th.Tensor, mask: th.Tensor) -> th.Tensor:
         return self._heads(s, a, r)[0]
 
-    def loss(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
+    def loss(self, batch: dict[str, th.Tensor]) -> th.Tensor:
         s, a, r = self.normalize_inputs(batch["observation"], batch["actions"], batch["rewards"])
         target = self.normalize_states(batch["targets"])
         mean, log_std = self._heads(s, a, r)

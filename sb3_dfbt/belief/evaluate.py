@@ -12,7 +12,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import torch
+import torch as th
 
 from sb3_dfbt.belief.base import BeliefModel
 from sb3_dfbt.belief.checkpoint import load_belief
@@ -35,7 +35,7 @@ def dim_groups(env_id: str | None, obs_dim: int) -> dict[str, slice]:
     return {}
 
 
-@torch.no_grad()
+@th.no_grad()
 def horizon_errors(
     model: BeliefModel | None,
     data: WindowDataset,
@@ -71,7 +71,7 @@ def horizon_errors(
         if model is None:
             pred = np.repeat(batch["observation"][:, None], H, axis=1)
         else:
-            t = {k: torch.as_tensor(v) for k, v in batch.items()}
+            t = {k: th.as_tensor(v) for k, v in batch.items()}
             pred = model.forecast(t["observation"], t["actions"], t["rewards"], t["mask"]).numpy()
         err = np.abs(pred - batch["targets"])
         for h in horizons:
@@ -158,15 +158,15 @@ def check_beats_no_change(
 
 @contextmanager
 def _threads(n: int):
-    before = torch.get_num_threads()
-    torch.set_num_threads(n)
+    before = th.get_num_threads()
+    th.set_num_threads(n)
     try:
         yield
     finally:
-        torch.set_num_threads(before)
+        th.set_num_threads(before)
 
 
-@torch.inference_mode()
+@th.inference_mode()
 def forecast_latencies_ms(
     models: Sequence[BeliefModel],
     delays: Sequence[int],
@@ -189,7 +189,7 @@ def forecast_latencies_ms(
     inputs = {}
     for i, d in cases:
         m = models[i]
-        inputs[i, d] = (torch.zeros(1, m.obs_dim), torch.zeros(1, d, m.act_dim), torch.zeros(1, d), torch.ones(1, d))
+        inputs[i, d] = (th.zeros(1, m.obs_dim), th.zeros(1, d, m.act_dim), th.zeros(1, d), th.ones(1, d))
     times: dict[tuple[int, int], list[float]] = {case: [] for case in cases}
     with _threads(threads):
         for call in range(warmup + calls):

@@ -2,9 +2,9 @@
 
 from __future__ import annotations
 
-import torch
-import torch.nn.functional as F
+import torch as th
 from torch import nn
+from torch.nn import functional as F
 
 
 class CausalBlock(nn.Module):
@@ -23,7 +23,7 @@ class CausalBlock(nn.Module):
         )
         self.drop = nn.Dropout(dropout)
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
+    def forward(self, x: th.Tensor) -> th.Tensor:
         B, L, D = x.shape
         q, k, v = self.qkv(self.ln1(x)).view(B, L, 3, self.n_heads, D // self.n_heads).permute(2, 0, 3, 1, 4)
         attn = F.scaled_dot_product_attention(q, k, v, is_causal=True, dropout_p=self.dropout if self.training else 0.0)
@@ -41,6 +41,6 @@ def mlp(sizes: list[int], activation: type[nn.Module] = nn.ReLU) -> nn.Sequentia
     return nn.Sequential(*layers)
 
 
-def masked_mean(values: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+def masked_mean(values: th.Tensor, mask: th.Tensor) -> th.Tensor:
     """Mean of ``values`` (B, L) over the positions where ``mask`` (B, L) is 1."""
     return (values * mask).sum() / mask.sum().clamp_min(1.0)

@@ -12,7 +12,7 @@ from contextlib import nullcontext
 from dataclasses import dataclass
 from typing import Any
 
-import torch
+import torch as th
 
 from sb3_dfbt.belief.base import BeliefModel
 from sb3_dfbt.belief.train import TrainResult, make_belief, train_belief
@@ -52,7 +52,7 @@ def prepare_pretraining(
     train_eps, val_eps, _test = split_train_val_test(episodes, val_fraction, test_fraction, seed)
     stats = NormStats.from_episodes(train_eps)
     obs_dim, act_dim = train_eps[0].observations.shape[1], train_eps[0].actions.shape[1]
-    torch.manual_seed(seed)  # the initial weights too: same data, same seed, same checkpoint
+    th.manual_seed(seed)  # the initial weights too: same data, same seed, same checkpoint
     belief = make_belief(model, obs_dim, act_dim, horizon, stats, **(config or {}))
     return Pretraining(
         belief,

@@ -17,9 +17,9 @@ from __future__ import annotations
 
 from typing import Any
 
-import torch
-import torch.nn.functional as F
+import torch as th
 from torch import nn
+from torch.nn import functional as F
 
 from sb3_dfbt.belief.base import BeliefModel, ConfigKey, checkpointable
 from sb3_dfbt.belief.layers import CausalBlock, masked_mean, mlp
@@ -30,10 +30,10 @@ class RecursiveMLP(BeliefModel):
     """DATS-like one-step MLP, ŝ_{j+1} = ŝ_j + f(ŝ_j, a_j), rolled out over the window.
 
     Example:
-        >>> import torch
+        >>> import torch as th
         >>> from sb3_dfbt.belief import RecursiveMLP
         >>> belief = RecursiveMLP(obs_dim=3, act_dim=1, horizon=8, hidden=32)
-        >>> belief.forecast(torch.zeros(1, 3), torch.zeros(1, 4, 1), torch.zeros(1, 4), torch.ones(1, 4)).shape
+        >>> belief.forecast(th.zeros(1, 3), th.zeros(1, 4, 1), th.zeros(1, 4), th.ones(1, 4)).shape
         torch.Size([1, 4, 3])
     """
 
@@ -52,19 +52,17 @@ class RecursiveMLP(BeliefModel):
         nn.init.zeros_(last.weight)  # start at "the state does not change"
         nn.init.zeros_(last.bias)
 
-    def step(self, s: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
-        return s + self.net(torch.cat([s, a], dim=-1))  # ŝ_{j+1} = ŝ_j + f(ŝ_j, a_j)
+    def step(self, s: th.Tensor, a: th.Tensor) -> th.Tensor:
+        return s + self.net(th.cat([s, a], dim=-1))  # ŝ_{j+1} = ŝ_j + f(ŝ_j, a_j)
 
-    def _forecast_normalized(
-        self, s: torch.Tensor, a: torch.Tensor, r: torch.Tensor, mask: torch.Tensor
-    ) -> torch.Tensor:
+    def _forecast_normalized(self, s: th.Tensor, a: th.Tensor, r: th.Tensor, mask: th.Tensor) -> th.Tensor:
         out = []
         for i in range(a.shape[1]):
             s = self.step(s, a[:, i])
             out.append(s)
-        return torch.stack(out, dim=1)
+        return th.stack(out, dim=1)
 
-    def loss(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
+    def loss(self, batch: dict[str, th.Tensor]) -> th.Tensor:
         states = self.normalize_states(batch["states"])
         a = (batch["actions"] - self.act_mean) / self.act_std
         pred = self.step(states[:, :-1], a)  # every (s_j, a_j) -> s_{j+1} pair of the window
@@ -76,10 +74,10 @@ class RecurrentBelief(BeliefModel):
     """D-Dreamer-like recurrent state-space model, rolled out open loop with its prior.
 
     Example:
-        >>> import torch
+        >>> import torch as th
         >>> from sb3_dfbt.belief import RecurrentBelief
         >>> belief = RecurrentBelief(obs_dim=3, act_dim=1, horizon=8, deter=16, stoch=4, hidden=16)
-        >>> belief.forecast(torch.zeros(1, 3), torch.zeros(1, 4, 1), torch.zeros(1, 4), torch.ones(1, 4)).shape
+        >>> belief.forecast(th.zeros(1, 3), th.zeros(1, 4, 1), th.zeros(1, 4), th.ones(1, 4)).shape
         torch.Size([1, 4, 3])
     """
 
@@ -104,48 +102,46 @@ class RecurrentBelief(BeliefModel):
         self.decoder = mlp([D + Z, H, H, obs_dim], nn.ELU)
 
     @staticmethod
-    def _gaussian(params: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def _gaussian(params: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
         mean, std = params.chunk(2, dim=-1)
         return mean, F.softplus(std) + 0.1
 
-    def _posterior(self, h: torch.Tensor, s: torch.Tensor):
-        return self._gaussian(self.post_net(torch.cat([h, self.embed(s)], dim=-1)))
+    def _posterior(self, h: th.Tensor, s: th.Tensor):
+        return self._gaussian(self.post_net(th.cat([h, self.embed(s)], dim=-1)))
 
-    def _decode(self, h: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
-        return self.decoder(torch.cat([h, z], dim=-1))
+    def _decode(self, h: th.Tensor, z: th.Tensor) -> th.Tensor:
+        return self.decoder(th.cat([h, z], dim=-1))
 
-    def _forecast_normalized(
-        self, s: torch.Tensor, a: torch.Tensor, r: torch.Tensor, mask: torch.Tensor
-    ) -> torch.Tensor:
+    def _forecast_normalized(self, s: th.Tensor, a: th.Tensor, r: th.Tensor, mask: th.Tensor) -> th.Tensor:
         h = s.new_zeros(s.shape[0], self.config["deter"])
         z, _ = self._posterior(h, s)  # the observed state is the last one the model can condition on
         out = []
         for i in range(a.shape[1]):
-            h = self.gru(self.img_in(torch.cat([z, a[:, i]], dim=-1)), h)
+            h = self.gru(self.img_in(th.cat([z, a[:, i]], dim=-1)), h)
             z, _ = self._gaussian(self.prior_net(h))  # open loop: the prior's mean
             out.append(self._decode(h, z))
-        return torch.stack(out, dim=1)
+        return th.stack(out, dim=1)
 
-    def loss(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
+    def loss(self, batch: dict[str, th.Tensor]) -> th.Tensor:
         states = self.normalize_states(batch["states"])
         a = (batch["actions"] - self.act_mean) / self.act_std
         mask = batch["mask"]
         h = states.new_zeros(states.shape[0], self.config["deter"])
         mean, std = self._posterior(h, states[:, 0])
-        z = mean + std * torch.randn_like(std)
+        z = mean + std * th.randn_like(std)
         recon = [((self._decode(h, z) - states[:, 0]) ** 2).mean(-1)]
         kls = []
         for i in range(a.shape[1]):
-            h = self.gru(self.img_in(torch.cat([z, a[:, i]], dim=-1)), h)
-            prior = torch.distributions.Normal(*self._gaussian(self.prior_net(h)))
+            h = self.gru(self.img_in(th.cat([z, a[:, i]], dim=-1)), h)
+            prior = th.distributions.Normal(*self._gaussian(self.prior_net(h)))
             post_mean, post_std = self._posterior(h, states[:, i + 1])
-            z = post_mean + post_std * torch.randn_like(post_std)
+            z = post_mean + post_std * th.randn_like(post_std)
             recon.append(((self._decode(h, z) - states[:, i + 1]) ** 2).mean(-1))
-            kl = torch.distributions.kl_divergence(torch.distributions.Normal(post_mean, post_std), prior).sum(-1)
+            kl = th.distributions.kl_divergence(th.distributions.Normal(post_mean, post_std), prior).sum(-1)
             kls.append(kl.clamp_min(self.config["free_nats"]))
-        full_mask = torch.cat([torch.ones_like(mask[:, :1]), mask], dim=1)
-        return masked_mean(torch.stack(recon, 1), full_mask) + self.config["kl_scale"] * masked_mean(
-            torch.stack(kls, 1), mask
+        full_mask = th.cat([th.ones_like(mask[:, :1]), mask], dim=1)
+        return masked_mean(th.stack(recon, 1), full_mask) + self.config["kl_scale"] * masked_mean(
+            th.stack(kls, 1), mask
         )
 
 
@@ -156,10 +152,10 @@ class AutoregressiveTransformer(BeliefModel):
     The same size and learning rate as DFBT's defaults, so the two transformers compare fairly.
 
     Example:
-        >>> import torch
+        >>> import torch as th
         >>> from sb3_dfbt.belief import AutoregressiveTransformer
         >>> belief = AutoregressiveTransformer(obs_dim=3, act_dim=1, horizon=8, d_model=16, n_layers=1)
-        >>> belief.forecast(torch.zeros(1, 3), torch.zeros(1, 4, 1), torch.zeros(1, 4), torch.ones(1, 4)).shape
+        >>> belief.forecast(th.zeros(1, 3), th.zeros(1, 4, 1), th.zeros(1, 4), th.ones(1, 4)).shape
         torch.Size([1, 4, 3])
     """
 
@@ -178,7 +174,7 @@ class AutoregressiveTransformer(BeliefModel):
         d = c["d_model"]
         self.state_in = nn.Linear(obs_dim, d)
         self.action_in = nn.Linear(act_dim, d, bias=False)
-        self.position = nn.Parameter(torch.randn(horizon, d) * 0.02)
+        self.position = nn.Parameter(th.randn(horizon, d) * 0.02)
         self.blocks = nn.ModuleList(
             CausalBlock(d, c["n_heads"], c["dropout"], c["ff_mult"]) for _ in range(c["n_layers"])
         )
@@ -187,23 +183,21 @@ class AutoregressiveTransformer(BeliefModel):
         nn.init.zeros_(self.head.weight)
         nn.init.zeros_(self.head.bias)
 
-    def _next_states(self, states: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
+    def _next_states(self, states: th.Tensor, a: th.Tensor) -> th.Tensor:
         """Token j = (s_j, a_j); output j is ŝ_{j+1} = s_j + g(tokens 0..j)."""
         x = self.state_in(states) + self.action_in(a) + self.position[: a.shape[1]]
         for block in self.blocks:
             x = block(x)
         return states + self.head(self.ln_out(x))
 
-    def _forecast_normalized(
-        self, s: torch.Tensor, a: torch.Tensor, r: torch.Tensor, mask: torch.Tensor
-    ) -> torch.Tensor:
+    def _forecast_normalized(self, s: th.Tensor, a: th.Tensor, r: th.Tensor, mask: th.Tensor) -> th.Tensor:
         states = s[:, None]
         for j in range(a.shape[1]):  # each step feeds the model its own previous predictions
             nxt = self._next_states(states, a[:, : j + 1])[:, -1:]
-            states = torch.cat([states, nxt], dim=1)
+            states = th.cat([states, nxt], dim=1)
         return states[:, 1:]
 
-    def loss(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
+    def loss(self, batch: dict[str, th.Tensor]) -> th.Tensor:
         states = self.normalize_states(batch["states"])
         a = (batch["actions"] - self.act_mean) / self.act_std
         pred = self._next_states(states[:, :-1], a)  # teacher forcing: true states as inputs

@@ -16,7 +16,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import torch
+import torch as th
 
 from sb3_dfbt.belief.base import BeliefModel
 from sb3_dfbt.belief.checkpoint import belief_classes
@@ -75,11 +75,11 @@ def check_budget(max_updates: Any, time_budget_s: Any, batch_size: Any = 64, lr:
         raise ValueError(f"lr={lr!r} must be a number > 0")
 
 
-def to_tensors(batch: dict[str, np.ndarray], device: torch.device | str = "cpu") -> dict[str, torch.Tensor]:
-    return {k: torch.as_tensor(v, device=device) for k, v in batch.items()}
+def to_tensors(batch: dict[str, np.ndarray], device: th.device | str = "cpu") -> dict[str, th.Tensor]:
+    return {k: th.as_tensor(v, device=device) for k, v in batch.items()}
 
 
-@torch.no_grad()
+@th.no_grad()
 def validation_mse(model: BeliefModel, data: WindowDataset, starts: np.ndarray, batch_size: int = 256) -> float:
     """Forecast MSE (normalised units) over the model's full horizon, averaged over valid rows."""
     was_training = model.training
@@ -156,14 +156,12 @@ def window_lengths(
     return lengths, weights / weights.sum()
 
 
-def update_step(
-    model: BeliefModel, opt: torch.optim.Optimizer, batch: dict[str, torch.Tensor], grad_clip: float
-) -> float:
+def update_step(model: BeliefModel, opt: th.optim.Optimizer, batch: dict[str, th.Tensor], grad_clip: float) -> float:
     """One gradient step on the model's own objective; returns the loss (refused when not finite)."""
     loss = model.loss(batch)
     opt.zero_grad(set_to_none=True)
     loss.backward()
-    torch.nn.utils.clip_grad_norm_(model.parameters(), grad_clip)
+    th.nn.utils.clip_grad_norm_(model.parameters(), grad_clip)
     opt.step()
     return loss.item()
 
@@ -189,7 +187,7 @@ class BestKeeper:
         self.starts = val.fixed_starts(val_windows, seed) if val is not None and len(val) else None
         self.baseline = no_change_mse(model, val, self.starts) if val is not None and self.starts is not None else None
         self.running = None if target is None else temp_path(target, "running")
-        self.best_state: dict[str, torch.Tensor] | None = None
+        self.best_state: dict[str, th.Tensor] | None = None
         self.best_metadata: dict[str, Any] | None = None
         self.best_written = False  # whether `running` holds the best weights (not so after a resume)
         self.result = TrainResult(0, 0.0, None, 0, self.baseline)
@@ -321,11 +319,11 @@ def train_belief(
     )
     target = _checkpoint_target(checkpoint_path, model, resume_path)
     with _guarded(target):
-        torch.manual_seed(seed)
+        th.manual_seed(seed)
         rng = np.random.default_rng(seed)
         warmup = warmup_updates if max_updates is None else max(1, min(warmup_updates, max_updates // 10))
         schedule = Schedule(max_updates, time_budget_s, warmup)
-        opt = torch.optim.AdamW(model.parameters(), lr=lr, weight_decay=weight_decay, betas=(0.9, 0.999))
+        opt = th.optim.AdamW(model.parameters(), lr=lr, weight_decay=weight_decay, betas=(0.9, 0.999))
         keeper = BestKeeper(model, val, val_windows=val_windows, seed=seed, target=target, metadata=metadata)
         settings = dict(
             **asdict(schedule), batch_size=batch_size, lr=lr, weight_decay=weight_decay, grad_clip=grad_clip
@@ -397,7 +395,7 @@ def _reporting(model: BeliefModel, schedule: Schedule, progress: bool, log_dir: 
             writer.close()
 
 
-def _set_lr(opt: torch.optim.Optimizer, lr: float) -> None:
+def _set_lr(opt: th.optim.Optimizer, lr: float) -> None:
     for group in opt.param_groups:
         group["lr"] = lr
 
@@ -459,7 +457,7 @@ class _Resume:
     path: Path | None
     every_s: float
     model: BeliefModel
-    opt: torch.optim.Optimizer
+    opt: th.optim.Optimizer
     rng: np.random.Generator
     keeper: BestKeeper
     signature: dict[str, Any]
@@ -474,7 +472,7 @@ class _Resume:
         path: str | os.PathLike | None,
         every_s: float,
         model: BeliefModel,
-        opt: torch.optim.Optimizer,
+        opt: th.optim.Optimizer,
         rng: np.random.Generator,
         keeper: BestKeeper,
         signature: dict[str, Any],
@@ -488,7 +486,7 @@ class _Resume:
             model.load_state_dict(state.model)
             opt.load_state_dict(state.optimizer)
             rng.bit_generator.state = state.numpy_rng
-            torch.set_rng_state(state.torch_rng)
+            th.set_rng_state(state.torch_rng)
             keeper.restore(state)
             resume.updates, resume.train_seconds, resume.next_eval = state.updates, state.train_seconds, state.next_eval
         return resume
@@ -507,7 +505,7 @@ class _Resume:
             model=self.model.state_dict(),
             optimizer=self.opt.state_dict(),
             numpy_rng=dict(self.rng.bit_generator.state),
-            torch_rng=torch.get_rng_state(),
+            torch_rng=th.get_rng_state(),
             best_state=self.keeper.best_state,
             best_metadata=self.keeper.best_metadata,
             best_val_mse=self.keeper.result.best_val_mse,

@@ -17,7 +17,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import torch
+import torch as th
 
 from sb3_dfbt.belief.checkpoint import load_plain_data
 from sb3_dfbt.files import InputError, atomic_write
@@ -40,11 +40,11 @@ class TrainingState:
     updates: int
     train_seconds: float
     next_eval: float
-    model: dict[str, torch.Tensor]
+    model: dict[str, th.Tensor]
     optimizer: dict[str, Any]
     numpy_rng: dict[str, Any]
-    torch_rng: torch.Tensor
-    best_state: dict[str, torch.Tensor] | None
+    torch_rng: th.Tensor
+    best_state: dict[str, th.Tensor] | None
     best_metadata: dict[str, Any] | None
     best_val_mse: float | None
     best_update: int
@@ -54,7 +54,7 @@ class TrainingState:
         """Write the state in one rename: a run killed while writing leaves the previous state."""
         payload = {"format": FORMAT, "format_version": FORMAT_VERSION, **self.__dict__}
         with atomic_write(path) as tmp:
-            torch.save(payload, tmp)
+            th.save(payload, tmp)
         return path
 
     @classmethod

@@ -37,7 +37,6 @@ from typing import Any, Literal, Protocol, TypeVar
 
 import numpy as np
 import torch as th
-import torch.nn.functional as F
 from gymnasium import spaces
 from stable_baselines3 import SAC
 from stable_baselines3.common.buffers import ReplayBuffer
@@ -46,6 +45,7 @@ from stable_baselines3.common.noise import ActionNoise
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
 from stable_baselines3.common.utils import FloatSchedule, polyak_update, update_learning_rate
 from stable_baselines3.sac.policies import SACPolicy
+from torch.nn import functional as F
 
 # The buffer and its file format live in buffers.py; they are named here too, where they were first.
 from sb3_dfbt.common.buffers import BUFFER_FORMAT, DelayFreeReplayBuffer, DelayFreeSamples  # noqa: F401

@@ -89,7 +89,7 @@ from dataclasses import dataclass
 from typing import Any, Literal
 
 import numpy as np
-import torch
+import torch as th
 
 from sb3_dfbt.belief.base import BeliefModel
 from sb3_dfbt.wrappers.belief import forecast_batch
@@ -523,7 +523,7 @@ class DelayedTransitionBuilder:
 
 
 def forecast_requests(
-    belief: BeliefModel, requests: Sequence[ForecastRequest], device: torch.device | str = "cpu"
+    belief: BeliefModel, requests: Sequence[ForecastRequest], device: th.device | str = "cpu"
 ) -> list[np.ndarray]:
     """Forecast n of every request's window with ``belief``, in one batched call."""
     B, L = len(requests), max(r.n for r in requests)

@@ -33,7 +33,7 @@ import pathlib
 from typing import Any, TypeVar
 
 import numpy as np
-import torch
+import torch as th
 from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.noise import ActionNoise
@@ -188,7 +188,7 @@ class DFBTSAC(DelayFreeCriticSAC):
         policy_kwargs: dict[str, Any] | None = None,
         verbose: int = 0,
         seed: int | None = None,
-        device: torch.device | str = "auto",
+        device: th.device | str = "auto",
         _init_setup_model: bool = True,
     ):
         if actor_input not in ACTOR_INPUTS:
@@ -281,7 +281,7 @@ class DFBTSAC(DelayFreeCriticSAC):
         vec = self._vec_belief()
         return [vec.belief] if vec is not None else self._vec_env().get_attr("belief")
 
-    def _env_device(self) -> torch.device:
+    def _env_device(self) -> th.device:
         vec = self._vec_belief()
         return vec.device if vec is not None else self._vec_env().get_attr("device")[0]
 
@@ -344,7 +344,7 @@ class DFBTSAC(DelayFreeCriticSAC):
         cls: type[SelfDFBTSAC],
         path: str | pathlib.Path | io.BufferedIOBase,
         env: GymEnv | None = None,
-        device: torch.device | str = "auto",
+        device: th.device | str = "auto",
         custom_objects: dict[str, Any] | None = None,
         print_system_info: bool = False,
         force_reset: bool = True,
@@ -372,7 +372,7 @@ class DFBTSAC(DelayFreeCriticSAC):
         raise error
 
     def set_parameters(
-        self, load_path_or_dict: str | TensorDict, exact_match: bool = True, device: torch.device | str = "auto"
+        self, load_path_or_dict: str | TensorDict, exact_match: bool = True, device: th.device | str = "auto"
     ) -> None:
         if not isinstance(load_path_or_dict, dict):
             _, load_path_or_dict, _ = load_from_zip_file(load_path_or_dict, device=device, load_data=False)

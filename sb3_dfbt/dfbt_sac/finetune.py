@@ -10,7 +10,7 @@ from __future__ import annotations
 from typing import Any
 
 import numpy as np
-import torch
+import torch as th
 
 from sb3_dfbt.belief.base import BeliefModel
 from sb3_dfbt.data.episodes import Episode
@@ -91,7 +91,7 @@ class BeliefFinetuner:
     def __init__(self, belief: BeliefModel, lr: float, batch_size: int, max_episodes: int, seed: int | None):
         self.belief, self.batch_size, self.max_episodes = belief, batch_size, max_episodes
         self.episodes: list[Episode] = []
-        self.optimizer = torch.optim.AdamW(belief.parameters(), lr=lr, weight_decay=1e-4)
+        self.optimizer = th.optim.AdamW(belief.parameters(), lr=lr, weight_decay=1e-4)
         self.rng = np.random.default_rng(seed)
         self.updates = 0
 
@@ -106,11 +106,11 @@ class BeliefFinetuner:
         self.belief.train()
         losses = []
         for _ in range(updates):
-            batch = {k: torch.as_tensor(v) for k, v in data.sample(self.batch_size, self.rng, L).items()}
+            batch = {k: th.as_tensor(v) for k, v in data.sample(self.batch_size, self.rng, L).items()}
             loss = self.belief.loss(batch)
             self.optimizer.zero_grad(set_to_none=True)
             loss.backward()
-            torch.nn.utils.clip_grad_norm_(self.belief.parameters(), 1.0)
+            th.nn.utils.clip_grad_norm_(self.belief.parameters(), 1.0)
             self.optimizer.step()
             losses.append(loss.item())
         self.belief.eval()

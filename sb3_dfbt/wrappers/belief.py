@@ -14,7 +14,7 @@ from typing import Any, SupportsFloat
 
 import gymnasium as gym
 import numpy as np
-import torch
+import torch as th
 
 from sb3_dfbt.belief.base import BeliefModel
 from sb3_dfbt.belief.checkpoint import load_belief
@@ -101,7 +101,7 @@ def resolve_belief(
     device: str = "auto",
     env_id: str | None = None,
     allow_env_mismatch: bool = False,
-) -> tuple[BeliefModel, torch.device, str | None]:
+) -> tuple[BeliefModel, th.device, str | None]:
     """The belief model for an env, from a model or a checkpoint path, checked to fit it.
 
     Returns ``(model in eval mode on its device, device, checkpoint path or None)``. A missing
@@ -109,7 +109,7 @@ def resolve_belief(
     the belief kind the file name names, see :func:`belief_kind`). A belief pretrained on another
     env than ``env_id`` is refused unless ``allow_env_mismatch`` (see :func:`check_belief_env`).
     """
-    torch_device = torch.device(("cuda" if torch.cuda.is_available() else "cpu") if device == "auto" else device)
+    torch_device = th.device(("cuda" if th.cuda.is_available() else "cpu") if device == "auto" else device)
     path = str(belief) if isinstance(belief, (str, os.PathLike)) else None
     if path is not None:
         if not os.path.isfile(path):
@@ -136,7 +136,7 @@ def resolve_belief(
 
 
 def forecast_batch(
-    belief: BeliefModel, x: dict[str, np.ndarray], device: torch.device | str
+    belief: BeliefModel, x: dict[str, np.ndarray], device: th.device | str
 ) -> tuple[np.ndarray, list[np.ndarray]]:
     """Belief states and forecasts 1..d_i for a batch of delayed observations (leading dim B).
 
@@ -148,9 +148,9 @@ def forecast_batch(
     forecasts = [np.zeros((0, belief.obs_dim), np.float32) for _ in delays]
     L = int(delays.max(initial=0))
     if L > 0:
-        with torch.inference_mode():
+        with th.inference_mode():
             t = {
-                k: torch.as_tensor(np.asarray(x[k]), dtype=torch.float32, device=device)
+                k: th.as_tensor(np.asarray(x[k]), dtype=th.float32, device=device)
                 for k in ("observation", "actions", "rewards", "mask")
             }
             out = (
