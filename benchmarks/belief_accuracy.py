@@ -35,7 +35,7 @@ from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
 from pathlib import Path
 
-import torch
+import torch as th
 from tqdm.auto import tqdm
 
 from sb3_dfbt.belief import pretrain_on_dataset, resume_path_for
@@ -120,7 +120,7 @@ def finished(job: Job) -> dict | None:
 
 def train_one(job: Job) -> dict:
     """Train ``job``'s belief (in a worker process, one thread) and save its record; a stopped one resumes."""
-    torch.set_num_threads(1)
+    th.set_num_threads(1)
     _, result = pretrain_on_dataset(
         job.dataset_id,
         job.name,

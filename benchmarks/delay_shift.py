@@ -35,7 +35,7 @@ from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
-import torch
+import torch as th
 from matrix.beliefs import belief_path  # the paper matrix's package: Python puts benchmarks/ on sys.path to run one
 from matrix.plan import (
     AGENTS,
@@ -123,7 +123,7 @@ def main() -> None:
     parser.add_argument("--results", type=Path, default=RESULTS)
     parser.add_argument("--agents", type=Path, default=AGENTS)
     args = parser.parse_args()
-    torch.set_num_threads(1)
+    th.set_num_threads(1)
     check_simulator()
     budget = Budget(steps=args.steps, results=args.results, agents=args.agents)
     runs = [r for r in phase_runs(1) if r.env_id == args.env]

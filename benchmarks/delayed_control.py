@@ -48,7 +48,7 @@ from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from pathlib import Path
 
 import numpy as np
-import torch
+import torch as th
 from belief_accuracy import ensure_dataset  # a sibling script: Python puts benchmarks/ on sys.path to run one
 from tqdm.auto import tqdm
 
@@ -134,7 +134,7 @@ def run_one(
     cache: Path,
 ):
     """Train one agent with a learning curve; save and return its final evaluation (runs in a worker)."""
-    torch.set_num_threads(1)
+    th.set_num_threads(1)
     started = time.time()
     result = train_and_evaluate(
         env_id, method, delay, seed, steps, beliefs=beliefs, arrival=arrival, eval_every=eval_every, episodes=episodes

@@ -15,7 +15,7 @@ import argparse
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
-import torch
+import torch as th
 from belief_accuracy import HORIZON, ensure_dataset  # a sibling script: Python puts benchmarks/ on sys.path to run one
 from tqdm.auto import tqdm
 
@@ -89,13 +89,13 @@ def run_variant(
     n_windows: int,
 ):
 
-    torch.set_num_threads(1)
+    th.set_num_threads(1)
 
     episodes, meta = load_episodes(dataset_id, root=root)
     train_eps, val_eps = split_episodes(episodes, 0.1, seed)
     stats = NormStats.from_episodes(train_eps)
     train, val = WindowDataset(train_eps, HORIZON), WindowDataset(val_eps, HORIZON)
-    torch.manual_seed(seed)
+    th.manual_seed(seed)
     model = make_belief(name, train.obs_dim, train.act_dim, HORIZON, stats, **config)
     result = train_belief(
         model, train, val, max_updates=None, time_budget_s=60 * minutes, seed=seed, progress=False, **options

@@ -21,7 +21,7 @@ from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 import gymnasium as gym
-import torch
+import torch as th
 from stable_baselines3 import SAC
 from stable_baselines3.common.callbacks import BaseCallback
 from tqdm.auto import tqdm
@@ -46,8 +46,8 @@ def time_one(
     env_id: str, method: str, delay: tuple[int, int], arrival: str, steps: int, learning_starts: int, seed: int
 ) -> dict:
     """Train one agent for ``steps`` env steps; return its seconds per step after ``learning_starts``."""
-    torch.set_num_threads(1)
-    torch.manual_seed(seed)
+    th.set_num_threads(1)
+    th.manual_seed(seed)
     base = gym.make(env_id)
     obs_dim, act_dim = base.observation_space.shape[0], base.action_space.shape[0]
     if method == "A-SAC":

@@ -33,7 +33,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import torch
+import torch as th
 from belief_accuracy import ensure_dataset  # a sibling script: Python puts benchmarks/ on sys.path to run one
 from delayed_control import belief_section, check_belief, pretrain
 
@@ -85,7 +85,7 @@ def run_path(runs: Path, setting: str, method: str, seed: int, steps: int) -> Pa
 def run_one(job: tuple[str, str, int, int, dict[str, str], str]) -> dict[str, Any]:
     """Train and score one (setting, method, seed); save it (runs in a worker process)."""
     setting, method, seed, steps, beliefs, out = job
-    torch.set_num_threads(1)
+    th.set_num_threads(1)
     spec = SETTINGS.get(setting, dict(delay=1))  # the delay-free reference ignores the delay
     result = train_and_evaluate(
         ENV,

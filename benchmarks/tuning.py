@@ -376,11 +376,11 @@ def n_steps_figure(rows: list[dict[str, Any]], title: str):
 
 def _check_run(args: tuple[str, str, int, dict[str, Any], str]) -> None:
     name, label, seed, kwargs, out = args
-    import torch
+    import torch as th
 
     from sb3_dfbt.evaluation.methods import train_and_evaluate
 
-    torch.set_num_threads(1)
+    th.set_num_threads(1)
     spec = STUDIES[name]
     method = label if label in (REFERENCE, BELIEF_SAC) else "DFBT-SAC"
     result = train_and_evaluate(

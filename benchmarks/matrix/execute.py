@@ -14,7 +14,7 @@ import threading
 import time
 from pathlib import Path
 
-import torch
+import torch as th
 from delayed_control import delay_label  # a sibling script: Python puts benchmarks/ on sys.path to run one
 from tqdm.auto import tqdm
 
@@ -32,7 +32,7 @@ def train_one(run: Run, budget: Budget, beliefs: dict[str, str]) -> str:
     is training raises ``SegmentBusyError`` (its segment folder is locked) before anything is written."""
     if run.result_path(budget).is_file():
         return run.name(budget)
-    torch.set_num_threads(1)
+    th.set_num_threads(1)
     started, cpu_started = time.time(), time.process_time()
     agent = budget.agents / slug(run.env_id) / f"{run.name(budget)}.zip"
     agent.parent.mkdir(parents=True, exist_ok=True)

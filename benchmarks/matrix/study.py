@@ -10,7 +10,7 @@ import time
 from collections.abc import Iterable
 
 import numpy as np
-import torch
+import torch as th
 
 from matrix.beliefs import beliefs_for
 from matrix.execute import train_one
@@ -75,7 +75,7 @@ def study_worker(
     """Work on the study's cells until none is left; returns how many runs this worker did."""
     import optuna  # Lazy on purpose: only --storage needs Optuna (and its RDB drivers)
 
-    torch.set_num_threads(1)
+    th.set_num_threads(1)
     cells = {r.name(budget): r for r in runs}
     study = open_study(url, name, sorted(cells), heartbeat)
     state = optuna.trial.TrialState
