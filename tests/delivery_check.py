@@ -18,7 +18,7 @@ from typing import Any
 
 import gymnasium as gym
 import numpy as np
-import torch
+import torch as th
 from helpers import CountingBelief
 from stable_baselines3.common.callbacks import BaseCallback
 
@@ -34,7 +34,7 @@ class ActionTaggedBelief(CountingBelief):
     instead of the applied actions (or cut at the wrong row) shows in the row's actor input."""
 
     def _forecast_normalized(self, s, a, r, mask):
-        return super()._forecast_normalized(s, a, r, mask) + TAG * torch.cumsum(a[:, :, :1], dim=1)
+        return super()._forecast_normalized(s, a, r, mask) + TAG * th.cumsum(a[:, :, :1], dim=1)
 
 
 def tagged_forecast(s_j: np.ndarray, m: int, applied: list[np.ndarray]) -> np.ndarray:

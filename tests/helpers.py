@@ -12,7 +12,7 @@ from types import ModuleType
 
 import gymnasium as gym
 import numpy as np
-import torch
+import torch as th
 from gymnasium import spaces
 
 from sb3_dfbt import BeliefObservation, DelayedObservation
@@ -62,7 +62,7 @@ class CountingBelief(BeliefModel):
     """Knows the counter env exactly: forecast i of a window starting at s_k is k + i + 1."""
 
     def _forecast_normalized(self, s, a, r, mask):
-        steps = torch.arange(1, a.shape[1] + 1, dtype=s.dtype)
+        steps = th.arange(1, a.shape[1] + 1, dtype=s.dtype)
         return s[:, None, :] + steps[None, :, None]
 
 

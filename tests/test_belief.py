@@ -7,7 +7,7 @@ import pickle
 
 import numpy as np
 import pytest
-import torch
+import torch as th
 
 from sb3_dfbt.belief import (
     DFBT,
@@ -34,25 +34,25 @@ MODELS = list(SMALL)
 
 
 def build(cls, **extra):
-    torch.manual_seed(0)
+    th.manual_seed(0)
     model = cls(OBS, ACT, H, **{**SMALL[cls], **extra}).eval()
     # Non-trivial weights everywhere (heads start at zero by design) and non-trivial statistics.
-    with torch.no_grad():
+    with th.no_grad():
         for p in model.parameters():
-            p.add_(0.1 * torch.randn_like(p))
-        model.obs_mean.copy_(torch.linspace(-1, 1, OBS))
-        model.obs_std.copy_(torch.linspace(0.5, 2, OBS))
+            p.add_(0.1 * th.randn_like(p))
+        model.obs_mean.copy_(th.linspace(-1, 1, OBS))
+        model.obs_std.copy_(th.linspace(0.5, 2, OBS))
         model.rew_std.fill_(3.0)
     return model
 
 
 def window(B=3, L=H, seed=0):
-    g = torch.Generator().manual_seed(seed)
+    g = th.Generator().manual_seed(seed)
     return (
-        torch.randn(B, OBS, generator=g),
-        torch.randn(B, L, ACT, generator=g),
-        torch.randn(B, L, generator=g),
-        torch.ones(B, L),
+        th.randn(B, OBS, generator=g),
+        th.randn(B, L, ACT, generator=g),
+        th.randn(B, L, generator=g),
+        th.ones(B, L),
     )
 
 
@@ -61,9 +61,9 @@ def test_forecast_shape_and_attributes(cls):
     model = build(cls)
     assert (model.obs_dim, model.act_dim, model.horizon) == (OBS, ACT, H)
     obs, actions, rewards, mask = window()
-    with torch.no_grad():
+    with th.no_grad():
         out = model.forecast(obs, actions, rewards, mask)
-    assert out.shape == (3, H, OBS) and torch.isfinite(out).all()
+    assert out.shape == (3, H, OBS) and th.isfinite(out).all()
     assert model.forecast(obs, actions[:, :0], rewards[:, :0], mask[:, :0]).shape == (3, 0, OBS)
 
 
@@ -76,30 +76,30 @@ def test_forecast_i_ignores_what_comes_after_i(cls):
     changed_a[:, i + 1 :] = 9.0
     changed_r[:, i + 1 :] = -9.0
     changed_m[:, i + 1 :] = 0.0
-    with torch.no_grad():
+    with th.no_grad():
         base = model.forecast(obs, actions, rewards, mask)
         other = model.forecast(obs, changed_a, changed_r, changed_m)
-    torch.testing.assert_close(base[:, : i + 1], other[:, : i + 1])
-    assert not torch.allclose(base[:, i + 1 :], other[:, i + 1 :]), "later actions should matter"
+    th.testing.assert_close(base[:, : i + 1], other[:, : i + 1])
+    assert not th.allclose(base[:, i + 1 :], other[:, i + 1 :]), "later actions should matter"
 
 
 @pytest.mark.parametrize("cls", MODELS)
 def test_shorter_window_gives_the_same_first_forecasts(cls):
     model = build(cls)
     obs, actions, rewards, mask = window()
-    with torch.no_grad():
+    with th.no_grad():
         full = model.forecast(obs, actions, rewards, mask)
         short = model.forecast(obs, actions[:, :5], rewards[:, :5], mask[:, :5])
-    torch.testing.assert_close(full[:, :5], short)
+    th.testing.assert_close(full[:, :5], short)
 
 
 @pytest.mark.parametrize("cls", MODELS)
 def test_bad_windows_and_config_are_refused(cls):
     model = build(cls)
     obs, actions, rewards, mask = window(L=H)
-    too_long = torch.zeros(3, H + 1, ACT)
+    too_long = th.zeros(3, H + 1, ACT)
     with pytest.raises(ValueError, match="horizon"):
-        model.forecast(obs, too_long, torch.zeros(3, H + 1), torch.ones(3, H + 1))
+        model.forecast(obs, too_long, th.zeros(3, H + 1), th.ones(3, H + 1))
     with pytest.raises(ValueError, match="expects observation"):
         model.forecast(obs[:, :2], actions, rewards, mask)
     with pytest.raises(TypeError, match="unknown config"):
@@ -110,14 +110,14 @@ def test_rewards_are_used_by_dfbt_only_when_asked():
     obs, actions, rewards, mask = window()
     for use_rewards in (True, False):
         model = build(DFBT, use_rewards=use_rewards)
-        with torch.no_grad():
+        with th.no_grad():
             moved = model.forecast(obs, actions, rewards + 1.0, mask) - model.forecast(obs, actions, rewards, mask)
         assert (moved.abs().max() > 1e-4) == use_rewards
     # The recursive baselines never read rewards.
     for cls in (RecursiveMLP, RecurrentBelief, AutoregressiveTransformer):
         model = build(cls)
-        with torch.no_grad():
-            torch.testing.assert_close(
+        with th.no_grad():
+            th.testing.assert_close(
                 model.forecast(obs, actions, rewards + 1, mask), model.forecast(obs, actions, rewards, mask)
             )
 
@@ -136,10 +136,10 @@ def test_save_load_round_trip(cls, tmp_path):
     loaded = load_belief(path, obs_dim=OBS, act_dim=ACT, min_horizon=H)
     assert type(loaded) is cls and loaded.config == model.config and not loaded.training
     assert loaded.checkpoint_metadata["note"] == "round trip"
-    torch.testing.assert_close(loaded.obs_std, model.obs_std)
+    th.testing.assert_close(loaded.obs_std, model.obs_std)
     obs, actions, rewards, mask = window()
-    with torch.no_grad():
-        torch.testing.assert_close(
+    with th.no_grad():
+        th.testing.assert_close(
             loaded.forecast(obs, actions, rewards, mask), model.forecast(obs, actions, rewards, mask)
         )
     assert [p.name for p in tmp_path.iterdir()] == ["belief.pt"], "temporary file left behind"
@@ -155,7 +155,7 @@ def test_checkpoint_that_would_run_code_is_refused(tmp_path):
     evil = _RunsCode()
     evil.marker = marker
     path = tmp_path / "evil.pt"
-    torch.save({"format": "sb3-dfbt-belief", "model": "DFBT", "payload": evil}, path)
+    th.save({"format": "sb3-dfbt-belief", "model": "DFBT", "payload": evil}, path)
     with pytest.raises(ValueError, match="refusing to load"):
         load_belief(path)
     assert not marker.exists(), "loading executed code from the file"
@@ -172,7 +172,7 @@ def test_junk_foreign_and_mismatched_checkpoints_are_refused(tmp_path):
     with pytest.raises(ValueError, match=r"junk\.pt.*not a sb3-dfbt belief"):
         load_belief(junk)
     foreign = tmp_path / "foreign.pt"
-    torch.save({"weights": torch.zeros(3)}, foreign)
+    th.save({"weights": th.zeros(3)}, foreign)
     with pytest.raises(ValueError, match="format marker"):
         load_belief(foreign)
     with pytest.raises(FileNotFoundError, match="sb3-dfbt pretrain"):
@@ -185,9 +185,9 @@ def test_junk_foreign_and_mismatched_checkpoints_are_refused(tmp_path):
         load_belief(path, act_dim=6)
     with pytest.raises(ValueError, match="--horizon 32"):
         load_belief(path, min_horizon=32)
-    tampered = torch.load(path, weights_only=True)
+    tampered = th.load(path, weights_only=True)
     tampered["config"]["d_model"] = 64
-    torch.save(tampered, tmp_path / "tampered.pt")
+    th.save(tampered, tmp_path / "tampered.pt")
     with pytest.raises(ValueError, match="do not match"):
         load_belief(tmp_path / "tampered.pt")
 
@@ -234,7 +234,7 @@ def test_training_is_reproducible(pendulum_windows):
     train, val, stats = pendulum_windows
     losses = []
     for _ in range(2):
-        torch.manual_seed(0)  # the initial weights; train_belief seeds the rest
+        th.manual_seed(0)  # the initial weights; train_belief seeds the rest
         model = make_belief("dfbt", 3, 1, 8, stats, **SMALL[DFBT])
         losses.append(
             train_belief(
@@ -253,7 +253,7 @@ def test_gaussian_head_trains(pendulum_windows):
     assert np.isfinite(result.best_val_mse) and result.best_val_mse < result.no_change_val_mse
 
 
-class _Integrator(torch.nn.Module):
+class _Integrator(th.nn.Module):
     """A belief for s_{k+1} = s_k + a_k: exact, or off by ``bias`` everywhere."""
 
     def __init__(self, horizon: int, bias: float = 0.0):
@@ -261,7 +261,7 @@ class _Integrator(torch.nn.Module):
         self.obs_dim, self.act_dim, self.horizon, self.bias = 2, 2, horizon, bias
 
     def forecast(self, observation, actions, rewards, mask):
-        return observation[:, None] + torch.cumsum(actions, 1) + self.bias
+        return observation[:, None] + th.cumsum(actions, 1) + self.bias
 
 
 def test_check_beats_no_change():

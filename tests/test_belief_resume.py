@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import pytest
-import torch
+import torch as th
 
 import sb3_dfbt.belief.train as train_module
 from sb3_dfbt.belief import load_belief, make_belief, train_belief
@@ -22,7 +22,7 @@ def windows():
 
 def pretrain(windows, path, **kwargs):
     train, val, stats = windows
-    torch.manual_seed(0)
+    th.manual_seed(0)
     model = make_belief("dfbt", 3, 1, 8, stats, **SMALL)
     settings = dict(max_updates=30, batch_size=8, val_windows=32, evaluations=3, progress=False, seed=1)
     result = train_belief(model, train, val, checkpoint_path=path, **{**settings, **kwargs})
@@ -61,7 +61,7 @@ def test_a_resumed_run_ends_with_the_uninterrupted_runs_weights(windows, tmp_pat
     resumed, result = pretrain(windows, path, resume_path=state)
 
     for key, value in straight.state_dict().items():
-        torch.testing.assert_close(resumed.state_dict()[key], value, rtol=0, atol=0, msg=key)
+        th.testing.assert_close(resumed.state_dict()[key], value, rtol=0, atol=0, msg=key)
     assert (result.updates, result.best_update, result.best_val_mse) == (
         straight_result.updates,
         straight_result.best_update,
@@ -91,10 +91,10 @@ def test_a_state_from_other_arguments_or_no_state_is_refused(windows, tmp_path):
     state.write_bytes(b"not a state")
     with pytest.raises(ValueError, match=r"not a belief training state \(unreadable"):
         pretrain(windows, path, resume_path=state)
-    torch.save({"format": FORMAT, "code": Stop()}, state)  # an object that unpickling would construct
+    th.save({"format": FORMAT, "code": Stop()}, state)  # an object that unpickling would construct
     with pytest.raises(ValueError, match="refusing to load, the file holds objects that would run code"):
         pretrain(windows, path, resume_path=state)
-    torch.save({"format": "something else"}, state)
+    th.save({"format": "something else"}, state)
     with pytest.raises(ValueError, match="not a belief training state"):
         pretrain(windows, path, resume_path=state)
     with pytest.raises(ValueError, match="resume_every_s"):
@@ -105,5 +105,5 @@ def test_the_state_is_written_between_validations_too(windows, tmp_path):
     path, state = tmp_path / "d.pt", tmp_path / "d.state"
     # Before the first validation (update 10).
     pretrain_stopped_at(5, windows, path, resume_path=state, resume_every_s=1e-9)
-    saved = torch.load(state, weights_only=True)
+    saved = th.load(state, weights_only=True)
     assert saved["updates"] == 4 and saved["best_state"] is None

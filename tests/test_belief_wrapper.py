@@ -5,7 +5,7 @@ from __future__ import annotations
 import gymnasium as gym
 import numpy as np
 import pytest
-import torch
+import torch as th
 from helpers import CounterEnv, CountingBelief, action_for
 
 from sb3_dfbt import BeliefObservation, DelayedObservation
@@ -29,9 +29,9 @@ def test_observation_is_forecast_number_d_t(delay, arrival):
 
 
 def test_dfbt_forecast_is_used_unchanged():
-    torch.manual_seed(0)
+    th.manual_seed(0)
     belief = DFBT(3, 1, horizon=8, d_model=16, n_layers=1, n_heads=2)
-    with torch.no_grad():
+    with th.no_grad():
         belief.head.weight.normal_()  # a belief that does not just repeat s_k
     env = BeliefObservation(DelayedObservation(gym.make("Pendulum-v1"), (1, 8)), belief)
     obs, info = env.reset(seed=1)
@@ -40,8 +40,8 @@ def test_dfbt_forecast_is_used_unchanged():
         obs, _, _, _, info = env.step(env.action_space.sample())
         x = info["delayed_observation"]
         d = int(x["delay"][0])
-        with torch.no_grad():
-            t = {k: torch.as_tensor(v[None]) for k, v in x.items()}
+        with th.no_grad():
+            t = {k: th.as_tensor(v[None]) for k, v in x.items()}
             expected = belief.forecast(t["observation"], t["actions"][:, :d], t["rewards"][:, :d], t["mask"][:, :d])[
                 0, -1
             ]
@@ -83,9 +83,9 @@ def test_vec_belief_matches_the_single_env_wrapper():
 
     from sb3_dfbt import DFBTSAC, VecBeliefObservation
 
-    torch.manual_seed(0)
+    th.manual_seed(0)
     belief = DFBT(3, 1, horizon=8, d_model=16, n_layers=1, n_heads=2)
-    with torch.no_grad():
+    with th.no_grad():
         belief.head.weight.normal_()
     make = lambda: DelayedObservation(gym.make("Pendulum-v1", max_episode_steps=20), (1, 8))  # noqa: E731
     singles = [BeliefObservation(make(), belief) for _ in range(3)]

@@ -86,9 +86,9 @@ def test_pretrain_minutes_alone_runs_for_the_minutes(tmp_path, monkeypatch):
         "train_belief",
         lambda model, *a, **kw: seen.update(kw) or sb3_dfbt.belief.TrainResult(0, 0.0, None, 0, None),
     )
-    import torch
+    import torch as th
 
-    monkeypatch.setattr(torch, "set_num_threads", threads.append)
+    monkeypatch.setattr(th, "set_num_threads", threads.append)
     args = PRE + [str(tmp_path / "out.pt"), "--root", str(tmp_path)]
     assert main(args + ["--minutes", "4"]) == 0
     assert seen["max_updates"] is None and seen["time_budget_s"] == 240.0  # not the 5000-update default
@@ -285,7 +285,7 @@ def test_a_disk_that_fills_during_collect_gives_one_line_and_leaves_nothing(tmp_
 
 
 def test_a_disk_that_fills_during_pretrain_gives_one_line_and_keeps_the_old_checkpoint(tmp_path, capsys, monkeypatch):
-    import torch
+    import torch as th
 
     write_minari_dataset("sb3-dfbt/pendulum-mixed-v0", _tiny(40) * 5, "Pendulum-v1", root=tmp_path / "data")
     out = tmp_path / "ckpt" / "out.pt"
@@ -295,7 +295,7 @@ def test_a_disk_that_fills_during_pretrain_gives_one_line_and_keeps_the_old_chec
     def full(*args, **kwargs):
         raise OSError(errno.ENOSPC, "No space left on device")
 
-    monkeypatch.setattr(torch, "save", full)
+    monkeypatch.setattr(th, "save", full)
     err = run_error(args, capsys)
     assert f"sb3-dfbt pretrain: error: no space left for the checkpoint {out}: the disk holding" in err
     assert "free; free some space" in err

@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import torch
+import torch as th
 from helpers import random_episodes as episodes
 
 from sb3_dfbt.belief import DFBT, RecurrentBelief, RecursiveMLP, load_belief, train_belief
@@ -69,7 +69,7 @@ def forge(path: Path, tmp_path: Path, **changes) -> Path:
         else:
             payload[key] = value
     out = tmp_path / "forged.pt"
-    torch.save(payload, out)
+    th.save(payload, out)
     return out
 
 
@@ -107,16 +107,16 @@ def test_forged_checkpoint_configs_are_refused_before_any_allocation(checkpoint,
 def test_non_finite_weights_and_zero_std_are_refused(checkpoint, tmp_path):
     payload = read_checkpoint(checkpoint)
     payload["state_dict"]["head.bias"][0] = float("nan")
-    torch.save(payload, tmp_path / "nan.pt")
+    th.save(payload, tmp_path / "nan.pt")
     with pytest.raises(ValueError, match="'head.bias' holds NaN or inf"):
         load_belief(tmp_path / "nan.pt")
     payload = read_checkpoint(checkpoint)
     payload["state_dict"]["obs_std"][1] = 0.0
-    torch.save(payload, tmp_path / "std.pt")
+    th.save(payload, tmp_path / "std.pt")
     with pytest.raises(ValueError, match="'obs_std' must be > 0"):
         load_belief(tmp_path / "std.pt")
     model = load_belief(checkpoint)
-    with torch.no_grad():
+    with th.no_grad():
         model.head.weight[0, 0] = float("inf")
     with pytest.raises(ValueError, match="holds NaN or inf"):
         model.save(tmp_path / "inf.pt")
@@ -151,9 +151,9 @@ def expanded_forgery(path: Path, tmp_path: Path, **config) -> Path:
     shapes = belief_skeleton(
         "test", payload["model"], **{k: payload[k] for k in ("obs_dim", "act_dim", "horizon", "config")}
     )
-    payload["state_dict"] = {k: torch.ones(()).expand(v.shape) for k, v in shapes.state_dict().items()}
+    payload["state_dict"] = {k: th.ones(()).expand(v.shape) for k, v in shapes.state_dict().items()}
     out = tmp_path / "expanded.pt"
-    torch.save(payload, out)
+    th.save(payload, out)
     return out
 
 
@@ -189,9 +189,9 @@ def test_one_size_limit_guards_every_path_that_builds_a_belief(checkpoint, monke
 @pytest.mark.parametrize(
     "make, match",
     [
-        (lambda t: torch.zeros(()).expand(t.shape), r"is expanded \(stride 0"),
-        (lambda t: torch.zeros(sum(t.shape)).as_strided(t.shape, (1, 1)), "overlaps itself or skips storage"),
-        (lambda t: torch.zeros(t.shape[0], 2 * t.shape[1])[:, ::2], "overlaps itself or skips storage"),
+        (lambda t: th.zeros(()).expand(t.shape), r"is expanded \(stride 0"),
+        (lambda t: th.zeros(sum(t.shape)).as_strided(t.shape, (1, 1)), "overlaps itself or skips storage"),
+        (lambda t: th.zeros(t.shape[0], 2 * t.shape[1])[:, ::2], "overlaps itself or skips storage"),
         (lambda t: t.to_sparse(), "not a dense tensor"),
     ],
     ids=["expanded", "overlapping", "gapped", "sparse"],
@@ -199,11 +199,11 @@ def test_one_size_limit_guards_every_path_that_builds_a_belief(checkpoint, monke
 def test_weights_not_stored_densely_are_refused_naming_the_file_and_tensor(checkpoint, tmp_path, make, match):
     payload = read_checkpoint(checkpoint)
     payload["state_dict"]["head.weight"] = make(payload["state_dict"]["head.weight"])
-    torch.save(payload, tmp_path / "bad.pt")
+    th.save(payload, tmp_path / "bad.pt")
     with pytest.raises(ValueError, match=f"{tmp_path / 'bad.pt'}: tensor 'head.weight' .*{match}"):
         load_belief(tmp_path / "bad.pt")
     payload["state_dict"]["head.weight"] = payload["state_dict"]["head.weight"].to_dense().t().contiguous().t()
-    torch.save(payload, tmp_path / "transposed.pt")
+    th.save(payload, tmp_path / "transposed.pt")
     load_belief(tmp_path / "transposed.pt")  # dense in another dimension order: every number stored once, fine
 
 
@@ -213,7 +213,7 @@ def test_finiteness_is_checked_a_chunk_at_a_time_to_the_last_element(checkpoint,
     monkeypatch.setattr(base, "FINITE_CHECK_CHUNK", 7)  # so the NaN sits in a later, partial chunk
     payload = read_checkpoint(checkpoint)
     payload["state_dict"]["head.weight"].view(-1)[-1] = float("inf")
-    torch.save(payload, tmp_path / "inf.pt")
+    th.save(payload, tmp_path / "inf.pt")
     with pytest.raises(ValueError, match="'head.weight' holds NaN or inf"):
         load_belief(tmp_path / "inf.pt")
 
@@ -237,9 +237,9 @@ def test_a_saved_agent_with_a_forged_belief_is_refused_naming_the_file(tmp_path)
                 z.writestr(entry, data)
         return tmp_path / name
 
-    state = torch.load(io.BytesIO(entries["belief.pth"]), weights_only=True)
+    state = th.load(io.BytesIO(entries["belief.pth"]), weights_only=True)
     buffer = io.BytesIO()
-    torch.save({k: torch.ones(()).expand(v.shape) if v.dim() else v for k, v in state.items()}, buffer)
+    th.save({k: th.ones(()).expand(v.shape) if v.dim() else v for k, v in state.items()}, buffer)
     with pytest.raises(ValueError, match=r"expanded.zip: the saved agent's belief.pth: tensor '.*' .* is expanded"):
         DFBTSAC.load(forged("expanded.zip", **{"belief.pth": buffer.getvalue()}))
     data = json.loads(entries["data"])
@@ -341,7 +341,7 @@ def test_a_killed_overwrite_never_loses_the_dataset(tmp_path, kill_at):
 
 # -- checkpoints and pretraining ----------------------------------------------------------------------
 PRETRAIN = """
-import torch
+import torch as th
 from helpers import random_episodes as episodes
 from sb3_dfbt.belief import DFBT, train_belief
 from sb3_dfbt.data import NormStats, WindowDataset

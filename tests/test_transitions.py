@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-import torch
+import torch as th
 from gymnasium.wrappers import TimeLimit
 from helpers import CounterEnv, CountingBelief, action_for, reward_for
 from hypothesis import given, settings
@@ -108,18 +108,18 @@ def test_forecast_requests_carry_each_states_own_window():
 @pytest.mark.parametrize("delay, arrival", [(5, "ordered"), ((1, 8), "ordered"), ((1, 8), "independent")])
 def test_forecast_input_is_forecast_n_of_the_states_own_window(delay, arrival):
     """With a belief that depends on its inputs, u_{j+n} equals forecast n computed from s_j's window by hand."""
-    torch.manual_seed(0)
+    th.manual_seed(0)
     belief = DFBT(1, 2, horizon=16, d_model=16, n_layers=1, n_heads=2)
-    with torch.no_grad():
+    with th.no_grad():
         belief.head.weight.normal_()
     emitted, T, _, _ = run(delay, arrival, n_steps=4, length=60, seed=4, belief=belief)
     assert len(emitted) == T
     for tr in emitted:
         k, n = tr.index, tr.n
-        acts = torch.as_tensor(np.stack([action_for(k + i) for i in range(n)]))[None]
-        rews = torch.tensor([[reward_for(k + i) for i in range(n)]], dtype=torch.float32)
-        with torch.no_grad():
-            expected = belief.forecast(torch.tensor([[float(k)]]), acts, rews, torch.ones(1, n))[0, n - 1]
+        acts = th.as_tensor(np.stack([action_for(k + i) for i in range(n)]))[None]
+        rews = th.tensor([[reward_for(k + i) for i in range(n)]], dtype=th.float32)
+        with th.no_grad():
+            expected = belief.forecast(th.tensor([[float(k)]]), acts, rews, th.ones(1, n))[0, n - 1]
         np.testing.assert_allclose(tr.next_actor_input, expected.numpy(), rtol=1e-4, atol=1e-4)
 
 
