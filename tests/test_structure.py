@@ -6,6 +6,7 @@ docs/architecture.md draws the layers; this test is what keeps the code and the 
 from __future__ import annotations
 
 import ast
+import re
 from pathlib import Path
 
 import pytest
@@ -205,6 +206,40 @@ def test_the_matrix_package_is_layered_and_never_imports_its_script():
     assert not wrong, "\n".join(wrong)
 
 
+#: Every Python file of the package, its tests and its benchmarks: one torch import style for all of them.
+TORCH_STYLE_FILES = {
+    str(p.relative_to(PACKAGE.parent)): p
+    for folder in ("sb3_dfbt", "tests", "benchmarks")
+    for p in sorted((PACKAGE.parent / folder).rglob("*.py"))
+}
+DOCTEST_TORCH_IMPORT = re.compile(r"^[ \t]*>>> import torch(?! as th$)(.*)$", re.M)
+
+
+def torch_imports_not_as_th(source: str) -> list[str]:
+    """The torch imports of ``source`` that are not SB3's ``import torch as th``, doctests included.
+
+    ``import torch`` and ``import torch.nn.functional as F`` are refused; a ``from torch... import`` is allowed, as
+    SB3 writes ``from torch import nn`` and ``from torch.nn import functional as F``.
+    """
+    wrong = [
+        f"{node.lineno}: import {a.name}" + (f" as {a.asname}" if a.asname else "")
+        for node in ast.walk(ast.parse(source))
+        if isinstance(node, ast.Import)
+        for a in node.names
+        if a.name.split(".")[0] == "torch" and (a.name, a.asname) != ("torch", "th")
+    ]
+    wrong += [
+        f"{source[: m.start()].count(chr(10)) + 1}: {m.group(0).strip()}" for m in DOCTEST_TORCH_IMPORT.finditer(source)
+    ]
+    return wrong
+
+
+@pytest.mark.parametrize("module", sorted(TORCH_STYLE_FILES))
+def test_torch_is_imported_as_th(module):
+    wrong = torch_imports_not_as_th(TORCH_STYLE_FILES[module].read_text())
+    assert not wrong, f"{module}: write `import torch as th` (SB3's style): " + ", ".join(wrong)
+
+
 def _body_lines(fn: ast.FunctionDef | ast.AsyncFunctionDef) -> int:
     body = fn.body
     has_doc = (
@@ -242,5 +277,11 @@ def test_the_checker_sees_a_violation():
     assert imported_modules("sb3_dfbt.belief.base", ast.parse("from sb3_dfbt.zoo import register").body[0]) == [
         "sb3_dfbt.zoo"
     ]
+    assert (
+        torch_imports_not_as_th("import torch as th\nfrom torch import nn\nfrom torch.nn import functional as F") == []
+    )
+    assert torch_imports_not_as_th("def f():\n    import torch\n") == ["2: import torch"]
+    assert torch_imports_not_as_th("import torch.nn.functional as F") == ["1: import torch.nn.functional as F"]
+    assert torch_imports_not_as_th('"""\n>>> import torch\n>>> import torch as th\n"""') == ["2: >>> import torch"]
     long_fn = ast.parse("def f():\n    '''doc'''\n" + "    x = 1\n" * (MAX_FUNCTION_LINES + 1)).body[0]
     assert _body_lines(long_fn) == MAX_FUNCTION_LINES + 1
