@@ -35,12 +35,15 @@ PHASE1_METHODS = (
     "A-SAC",
 )
 #: Issue #30's new DFBT-SAC variants (the corrected multi-step targets, the actor on what it acted on), on the
-#: paper's protocol settings, beside phase 1's cells. Chosen from the Pendulum comparison
-#: (benchmarks/dfbt_sac_variants.py); the DFBT checkpoints are the regenerated ones, labelled in the table.
-PHASE3_METHODS = ("DFBT-SAC(1) (acted)", "DFBT-SAC (retrace)", "DFBT-SAC (retrace, acted)")
+#: paper's protocol settings, beside phase 1's cells. Chosen from the Pendulum comparisons: the variants table
+#: (benchmarks/dfbt_sac_variants.py) and the Δ16 study, whose ten best trials all had the acted inputs and a mixture
+#: or retrace target. The DFBT checkpoints are the regenerated ones, labelled in the table.
+PHASE3_METHODS = ("DFBT-SAC(1) (acted)", "DFBT-SAC (mixture, acted)", "DFBT-SAC (retrace, acted)")
 REFERENCE = "SAC (no delay)"
 #: DFBT-SAC's 8-step target alone (SB3 SAC with n_steps=8, no delay, no belief): does it cost the controller?
 EIGHT_STEP_SAC = "SAC (no delay, 8-step)"
+#: The same with the mixture correction (n' ~ U{1..8} per sampled row): does the correction win the cost back?
+MIXTURE_SAC = "SAC (no delay, 8-step mixture)"
 
 
 @dataclass(frozen=True)
@@ -98,6 +101,7 @@ def phase_runs(phase: int) -> list[Run]:
         add("HalfCheetah-v5", [((1, 32), "ordered")], PHASE1_METHODS)
         add("Hopper-v5", [(32, "ordered"), ((1, 32), "independent")], PHASE1_METHODS)
     elif phase == 3:
+        runs.extend(Run("HalfCheetah-v5", MIXTURE_SAC, None, "ordered", seed) for seed in SEEDS)  # no belief: first
         add("HalfCheetah-v5", [(32, "ordered"), (128, "ordered"), ((1, 32), "independent")], PHASE3_METHODS)
     else:
         raise SystemExit(f"--phase {phase}: the phases are {', '.join(map(str, PHASES))}")

@@ -11,7 +11,7 @@ import numpy as np
 from delayed_control import belief_section, counted  # a sibling script: Python puts benchmarks/ on sys.path to run one
 
 from matrix.beliefs import belief_horizon, checkpoint_records, checkpoint_used
-from matrix.plan import EIGHT_STEP_SAC, HERE, REFERENCE, SAC_KWARGS, SEEDS, VERSIONS, Budget, Run
+from matrix.plan import EIGHT_STEP_SAC, HERE, MIXTURE_SAC, REFERENCE, SAC_KWARGS, SEEDS, VERSIONS, Budget, Run
 from sb3_dfbt.evaluation import normalized_return, random_returns
 from sb3_dfbt.report import (
     header,
@@ -84,6 +84,12 @@ AGENT_CLAIMS = (
         "with no delay, 1-step targets beat 8-step ones (SAC against SAC with SB3's 8-step target, which sums "
         "behaviour rewards as DFBT-SAC's does)",
         REFERENCE,
+        EIGHT_STEP_SAC,
+    ),
+    (
+        "with no delay, the mixture correction wins the 8-step target's cost back (SAC with the mixture of the "
+        "1..8-step targets against SAC with SB3's uncorrected 8-step target)",
+        MIXTURE_SAC,
         EIGHT_STEP_SAC,
     ),
 )
