@@ -7,7 +7,8 @@ Users ask what happens when the delay at deployment is not the one trained for (
 al. 2025 report it for random out-of-sequence delays). This costs evaluations only: every final
 agent of the matrix (``paper_matrix.py``, saved under ``runs/paper_matrix/``) is scored
 
-- trained at U(1,32) independent: at Δ0, Δ8, Δ32 and U(1,64) independent;
+- trained at U(1,32) independent: at Δ0, Δ8, Δ32 and U(1,64) independent, and on issue #31's realistic
+  links (``REALISTIC``): Gamma latencies, a bursty link with loss, and U(1,32) with 10% of the states lost;
 - trained at Δ32: at Δ0 and U(1,32) independent;
 - trained at Δ128: at Δ0 (what the forecast error costs at the longest delay);
 
@@ -32,6 +33,7 @@ from __future__ import annotations
 import argparse
 import json
 from pathlib import Path
+from typing import Any, NamedTuple
 
 import gymnasium as gym
 import numpy as np
@@ -50,38 +52,70 @@ from matrix.plan import (
 )
 from tqdm.auto import tqdm
 
+from sb3_dfbt.delays import as_process
 from sb3_dfbt.evaluation import EVAL_SEED_OFFSET, evaluate_returns, normalized_return, random_returns
 from sb3_dfbt.evaluation.methods import NEEDS_BELIEF, load_agent, method_env
 from sb3_dfbt.files import write_text_atomic
 from sb3_dfbt.report import header, machine_description, markdown_table, script_command, slug, write_markdown
 
-#: (trained at, [(scored at, arrival)]): delays as paper_matrix writes them.
+
+class Target(NamedTuple):
+    """A delay an agent is scored at: ``delay`` as ``DelayedObservation`` takes it (a process in its JSON form
+    too), its arrival mode, an i.i.d. ``loss``, and a ``name`` for a process (ints and ranges name themselves)."""
+
+    delay: Any
+    arrival: str = "ordered"
+    loss: float = 0.0
+    name: str | None = None
+
+    @property
+    def high(self) -> int:
+        """The largest latency (0: the env with no delay, which no wrapper holds)."""
+        return 0 if self.delay == 0 else as_process(self.delay).max
+
+    @property
+    def label(self) -> str:
+        if self.high == 0:
+            return "0 (true state)"
+        if self.name is not None:
+            text = self.name
+        elif isinstance(self.delay, int):
+            text = f"{self.delay}"
+        else:
+            text = f"U({self.delay[0]},{self.delay[1]}) {self.arrival}"
+        return text + (f", {self.loss:.0%} loss" if self.loss else "")
+
+
+#: Issue #31's realistic links, each within the trained 32-row window: Gamma latencies, a bursty
+#: Gilbert–Elliott link with loss in its bad state, and the training delay with 10% of the states lost.
+REALISTIC = [
+    Target({"gamma": {"mean": 8, "shape": 2, "max": 32}}, "independent", name="Gamma(8, 2, max 32) independent"),
+    Target(
+        {"bursty": {"good": [1, 4], "bad": [8, 32], "p_good_to_bad": 0.05, "p_bad_to_good": 0.2, "loss_bad": 0.2}},
+        name="Bursty (U(1,4) / U(8,32), 20% loss when bad) ordered",
+    ),
+    Target((1, 32), "independent", loss=0.1),
+]
+#: trained at -> the delays it is scored at (trained settings as paper_matrix writes them).
 SHIFTS = {
-    "U(1,32) independent": [(0, "ordered"), (8, "ordered"), (32, "ordered"), ((1, 64), "independent")],
-    "32": [(0, "ordered"), ((1, 32), "independent")],
-    "128": [(0, "ordered")],  # Δ0 has no window, so the 128-row one of these agents needs no room here
+    "U(1,32) independent": [Target(0), Target(8), Target(32), Target((1, 64), "independent"), *REALISTIC],
+    "32": [Target(0), Target((1, 32), "independent")],
+    "128": [Target(0)],  # Δ0 has no window, so the 128-row one of these agents needs no room here
 }
 WINDOW = 32  # the trained window length of every agent scored at a delay above
 READS_THE_WINDOW = ("A-SAC", "BPQL", "ADRL")
 
 
-def fits(method: str, delay) -> bool:
-    """Whether an agent of ``method`` can be scored at ``delay``: one that reads the 32-row window itself cannot
+def fits(method: str, target: Target) -> bool:
+    """Whether an agent of ``method`` can be scored at ``target``: one that reads the 32-row window itself cannot
     see a longer delay, nor the true state at Δ0."""
-    high = delay if isinstance(delay, int) else delay[1]
-    return method not in READS_THE_WINDOW or 0 < high <= WINDOW
+    return method not in READS_THE_WINDOW or 0 < target.high <= WINDOW
 
 
-def shift_label(delay, arrival: str) -> str:
-    if delay == 0:
-        return "0 (true state)"
-    return f"{delay}" if isinstance(delay, int) else f"U({delay[0]},{delay[1]}) {arrival}"
-
-
-def shift_env(run, delay, arrival: str, budget: Budget):
-    """The env an agent of ``run`` is scored in at ``delay``: its trained window length where that holds the delay."""
-    high = delay if isinstance(delay, int) else delay[1]
-    if not fits(run.method, delay):
+def shift_env(run, target: Target, budget: Budget):
+    """The env an agent of ``run`` is scored in at ``target``: its trained window length where that holds it."""
+    high = target.high
+    if not fits(run.method, target):
         return None
     if high == 0:  # the true current state, in the observation space of the belief's forecasts
         return gym.make(run.env_id)
@@ -92,17 +126,26 @@ def shift_env(run, delay, arrival: str, budget: Budget):
         if not checkpoint.is_file():  # the matrix has not pretrained this horizon yet: the cell waits for it
             return None
         beliefs = {kind: str(checkpoint)}
-    return method_env(run.env_id, run.method, delay, beliefs=beliefs, arrival=arrival, horizon=max(WINDOW, high))
+    return method_env(
+        run.env_id,
+        run.method,
+        target.delay,
+        beliefs=beliefs,
+        arrival=target.arrival,
+        horizon=max(WINDOW, high),
+        loss=target.loss,
+    )
 
 
-def shift_returns(run: Run, result: dict, delay, arrival: str, label: str, budget: Budget, episodes: int):
-    """The agent's returns at ``delay`` (saved, or measured now and saved); ``None`` where it cannot be scored."""
+def shift_returns(run: Run, result: dict, target: Target, budget: Budget, episodes: int):
+    """The agent's returns at ``target`` (saved, or measured now and saved); ``None`` where it cannot be scored."""
+    label = target.label
     cache = budget.results / slug(run.env_id) / "delay_shift" / f"{run.name(budget)}@{slug(label)}_{episodes}ep.json"
     if cache.is_file():
         saved = json.loads(cache.read_text())
         if saved["agent_finished_at"] == result["finished_at"]:
             return saved["returns"]
-    env = shift_env(run, delay, arrival, budget)
+    env = shift_env(run, target, budget)
     if env is None:
         return None
     # Loaded without the env: a belief agent keeps the env's belief (h128 at U(1,64)), not its own.
@@ -141,19 +184,19 @@ def main() -> None:
 def shift_rows(runs: list, results: dict, budget: Budget, episodes: int, r_random: float, r_sac: float) -> list[dict]:
     """One row per (trained setting, method, shifted delay): each run's normalised score there, and at home."""
     cells = [
-        (trained, method, delay, arrival)
+        (trained, method, target)
         for trained, targets in SHIFTS.items()
         for method in PHASE1_METHODS
-        for delay, arrival in targets
+        for target in targets
     ]
     rows = []
-    for trained, method, delay, arrival in tqdm(cells, desc="delay-shift cells"):
+    for trained, method, target in tqdm(cells, desc="delay-shift cells"):
         mine = [r for r in runs if r.method == method and r.setting == trained and r in results]
         home = [normalized_return(float(np.mean(results[r]["returns"])), r_random, r_sac) for r in mine]
-        label = shift_label(delay, arrival)
+        label = target.label
         scores = []
         for r in mine:
-            ret = shift_returns(r, results[r], delay, arrival, label, budget, episodes)
+            ret = shift_returns(r, results[r], target, budget, episodes)
             if ret is None:
                 break
             scores.append(normalized_return(float(np.mean(ret)), r_random, r_sac))
@@ -165,7 +208,7 @@ def shift_rows(runs: list, results: dict, budget: Budget, episodes: int, r_rando
                 runs=len(scores),
                 home=home,
                 scores=scores,
-                fits=fits(method, delay),
+                fits=fits(method, target),
             )
         )
     return rows

@@ -173,7 +173,7 @@ def test_delay_shift_scores_are_saved_and_reused_until_the_agent_changes(tmp_pat
     result = {"agent": "agent.zip", "finished_at": 1.0}
 
     def score():
-        return delay_shift.shift_returns(run, result, 8, "ordered", "8", budget, episodes=2)
+        return delay_shift.shift_returns(run, result, delay_shift.Target(8), budget, episodes=2)
 
     first = score()
     cache = budget.results / slug("Pendulum-v1") / "delay_shift" / f"{run.name(budget)}@8_2ep.json"
@@ -188,9 +188,32 @@ def test_delay_shift_scores_are_saved_and_reused_until_the_agent_changes(tmp_pat
     with pytest.raises(AssertionError, match="scored again"):
         score()
     # An agent that reads its 32-row window cannot be scored at U(1,64): no score, nothing saved.
-    assert delay_shift.shift_returns(run, result, (1, 64), "independent", "U(1,64) independent", budget, 2) is None
+    assert delay_shift.shift_returns(run, result, delay_shift.Target((1, 64), "independent"), budget, 2) is None
     # Nor at Δ0, where there is no window to read.
-    assert delay_shift.shift_returns(run, result, 0, "ordered", "0 (true state)", budget, 2) is None
+    assert delay_shift.shift_returns(run, result, delay_shift.Target(0), budget, 2) is None
+
+
+def test_delay_shift_scores_the_u32_agents_on_realistic_links_in_their_own_window(tmp_path):
+    from sb3_dfbt.delays import Bursty, Gamma
+    from sb3_dfbt.wrappers.delay import find_delayed_observation
+
+    delay_shift = load_benchmark("delay_shift")
+    budget = plan.Budget(steps=100, results=tmp_path / "results", agents=tmp_path / "agents")
+    targets = {t.label: t for t in delay_shift.SHIFTS["U(1,32) independent"]}
+    assert {"8", "U(1,64) independent", "U(1,32) independent, 10% loss"} <= set(targets)
+    assert {"Gamma(8, 2, max 32) independent", "Bursty (U(1,4) / U(8,32), 20% loss when bad) ordered"} <= set(targets)
+    run = plan.Run("Pendulum-v1", "BPQL", (1, 32), "independent", 0)  # reads the window: each link must fit it
+    built = {}
+    for label in ("Gamma(8, 2, max 32) independent", "Bursty (U(1,4) / U(8,32), 20% loss when bad) ordered",
+                  "U(1,32) independent, 10% loss"):  # fmt: skip
+        assert delay_shift.fits("BPQL", targets[label]), label
+        built[label] = find_delayed_observation(delay_shift.shift_env(run, targets[label], budget))
+    assert all(env.horizon == delay_shift.WINDOW for env in built.values())
+    gamma = built["Gamma(8, 2, max 32) independent"]
+    assert gamma.delay_process == Gamma(mean=8, shape=2, max=32) and gamma.arrival == "independent"
+    assert isinstance(built["Bursty (U(1,4) / U(8,32), 20% loss when bad) ordered"].delay_process, Bursty)
+    lossy = built["U(1,32) independent, 10% loss"]
+    assert lossy.loss == 0.1 and (lossy.delay_low, lossy.delay_high) == (1, 32)
 
 
 def test_delay_shift_at_delay_zero_gives_a_belief_agent_the_true_state(tmp_path):
@@ -198,7 +221,7 @@ def test_delay_shift_at_delay_zero_gives_a_belief_agent_the_true_state(tmp_path)
 
     delay_shift = load_benchmark("delay_shift")
     budget = plan.Budget(steps=100, results=tmp_path / "results", agents=tmp_path / "agents")
-    env = delay_shift.shift_env(plan.Run("Pendulum-v1", "DFBT-SAC(1)", 32, "ordered", 0), 0, "ordered", budget)
+    env = delay_shift.shift_env(plan.Run("Pendulum-v1", "DFBT-SAC(1)", 32, "ordered", 0), delay_shift.Target(0), budget)
     assert env is not None and env.spec.id == "Pendulum-v1" and find_delayed_observation(env) is None
     obs, _ = env.reset(seed=0)
     assert obs.shape == (3,) and np.isclose(np.hypot(obs[0], obs[1]), 1.0)  # (cos θ, sin θ, θ̇) of now
