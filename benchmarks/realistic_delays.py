@@ -1,6 +1,7 @@
-"""Realistic delays on Pendulum-v1 (issue #31): latency processes, lost states, an action delay, a recorded trace.
+"""Realistic delays (issue #31): latency processes, lost states, an action delay, a recorded trace.
 
-    OMP_NUM_THREADS=1 python benchmarks/realistic_delays.py --jobs 2          # train what is missing, then table
+    OMP_NUM_THREADS=1 python benchmarks/realistic_delays.py --jobs 2          # Pendulum-v1: train what is missing
+    OMP_NUM_THREADS=1 python benchmarks/realistic_delays.py --env HalfCheetah-v5 --jobs 2   # HalfCheetah, 50k
     python benchmarks/realistic_delays.py --table-only                        # rebuild the table from saved runs
 
 Every method trains with the same SB3 SAC settings, budget and seeds in each setting, and is scored in the
@@ -19,9 +20,15 @@ stands in for a recorded one and is labelled so. All arrive in order (``arrival=
 
 The one DFBT belief (horizon 32, which covers every setting's window H + κ) is pretrained for
 ``--pretrain-updates`` on Pendulum's mixed dataset (collected by ``belief_accuracy.py`` when missing) and
-committed beside the runs, with a JSON of how it was made. Each finished run is a JSON under
-``results/realistic_delays/runs``, written atomically; the same command skips it, so the table can be built
-over several sessions. Writes ``results/realistic_delays/pendulum-v1.{md,csv,png}``.
+committed beside the runs, with a JSON of how it was made.
+
+HalfCheetah-v5 (``--env HalfCheetah-v5``) has one setting at the paper matrix's protocol (50k steps, 5000 random
+steps first, 3 seeds): Gamma(8, 2, max 32) latencies with 10% of the states lost, for DFBT-SAC, DFBT-SAC(1),
+ADRL, BPQL and SAC on the DFBT belief. Its belief is the matrix's regenerated h32 checkpoint, committed with the
+matrix.
+
+Each finished run is a JSON under ``results/realistic_delays/runs/<env>``, written atomically; the same command
+skips it, so the table can be built over several sessions. Writes ``results/realistic_delays/<env>.{md,csv,png}``.
 """
 
 from __future__ import annotations
@@ -29,6 +36,7 @@ from __future__ import annotations
 import argparse
 import json
 from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -54,7 +62,6 @@ from sb3_dfbt.report import (
 
 HERE = Path(__file__).resolve().parent
 FOLDER = HERE / "results" / "realistic_delays"
-ENV = "Pendulum-v1"
 HORIZON = 32
 REFERENCE = "SAC (no delay)"
 METHODS = ("DFBT-SAC", "DFBT-SAC(1)", "DFBT-SAC(1) (acted)", "SAC on DFBT belief", "BPQL", "ADRL", "A-SAC")
@@ -78,22 +85,53 @@ SETTINGS: dict[str, dict[str, Any]] = {
 }
 
 
+@dataclass(frozen=True)
+class Task:
+    """One env's part of the table: its settings, methods, budget, SAC settings and DFBT belief."""
+
+    env: str
+    settings: dict[str, dict[str, Any]]
+    methods: tuple[str, ...]
+    steps: int
+    #: The committed DFBT checkpoint, relative to this folder; ``None``: pretrained here for ``--pretrain-updates``.
+    belief: str | None = None
+    sac_kwargs: dict[str, Any] = field(default_factory=dict)
+
+
+#: The paper matrix's regenerated h32 checkpoint, committed with the matrix (``paper_matrix.py --pretrain-only``).
+HALFCHEETAH_BELIEF = "../paper_matrix/halfcheetah-v5/dfbt-h32-u20000.pt"
+TASKS = {
+    "Pendulum-v1": Task("Pendulum-v1", SETTINGS, METHODS, 10_000),
+    # One setting at the paper matrix's protocol (50k steps, 5000 random steps first, 3 seeds).
+    "HalfCheetah-v5": Task(
+        "HalfCheetah-v5",
+        {"Gamma(8, 2, max 32), 10% loss": dict(delay={"gamma": {"mean": 8, "shape": 2, "max": 32}}, loss=0.1)},
+        ("DFBT-SAC", "DFBT-SAC(1)", "ADRL", "BPQL", "SAC on DFBT belief"),
+        50_000,
+        belief=HALFCHEETAH_BELIEF,
+        sac_kwargs=dict(learning_starts=5_000),
+    ),
+}
+
+
 def run_path(runs: Path, setting: str, method: str, seed: int, steps: int) -> Path:
     return runs / f"{slug(setting)}--{slug(method)}--seed{seed}--{steps}.json"
 
 
-def run_one(job: tuple[str, str, int, int, dict[str, str], str]) -> dict[str, Any]:
-    """Train and score one (setting, method, seed); save it (runs in a worker process)."""
-    setting, method, seed, steps, beliefs, out = job
+def run_one(job: tuple[str, str, str, int, int, dict[str, str], str]) -> dict[str, Any]:
+    """Train and score one (env, setting, method, seed); save it (runs in a worker process)."""
+    env, setting, method, seed, steps, beliefs, out = job
     th.set_num_threads(1)
-    spec = SETTINGS.get(setting, dict(delay=1))  # the delay-free reference ignores the delay
+    task = TASKS[env]
+    spec = task.settings.get(setting, dict(delay=1))  # the delay-free reference ignores the delay
     result = train_and_evaluate(
-        ENV,
+        env,
         method,
         spec["delay"],
         seed,
         steps,
         beliefs=beliefs if method in NEEDS_BELIEF else None,
+        sac_kwargs=task.sac_kwargs or None,
         loss=spec.get("loss", 0.0),
         action_delay=spec.get("action_delay", 0),
     )
@@ -105,36 +143,45 @@ def run_one(job: tuple[str, str, int, int, dict[str, str], str]) -> dict[str, An
     return result
 
 
+def runs_folder(args: argparse.Namespace) -> Path:
+    return args.folder / "runs" / slug(args.env)
+
+
 def jobs_to_run(args: argparse.Namespace, beliefs: dict[str, str]) -> list[tuple]:
-    runs = args.folder / "runs"
     todo = [(REFERENCE, REFERENCE, seed) for seed in args.seeds]
     todo += [(setting, method, seed) for setting in args.settings for method in args.methods for seed in args.seeds]
     jobs = []
     for setting, method, seed in todo:
-        out = run_path(runs, setting, method, seed, args.steps)
+        out = run_path(runs_folder(args), setting, method, seed, args.steps)
         if not out.exists():
-            jobs.append((setting, method, seed, args.steps, beliefs, str(out)))
+            jobs.append((args.env, setting, method, seed, args.steps, beliefs, str(out)))
     return jobs
 
 
 def the_belief(args: argparse.Namespace) -> tuple[dict[str, str], dict[str, Any]]:
-    """The committed DFBT checkpoint (pretrained here first when missing), checked against the no-change guess."""
+    """The committed DFBT checkpoint (for Pendulum pretrained here first when missing), checked against the
+    no-change guess."""
     out = Path(the_belief_path(args))
     if not out.exists():
-        dataset_id = ensure_dataset(ENV, args.data_root, 0)
+        if TASKS[args.env].belief is not None:
+            raise SystemExit(
+                f"{out.name} is missing: make it with `OMP_NUM_THREADS=1 python benchmarks/paper_matrix.py "
+                "--phase 3 --pretrain-only --settings 32`, then run again"
+            )
+        dataset_id = ensure_dataset(args.env, args.data_root, 0)
         pretrain(dataset_id, args.data_root, "dfbt", HORIZON, args.pretrain_updates, 1, out, 0)
     return {"dfbt": str(out)}, check_belief(str(out), HORIZON, args.data_root)
 
 
 def saved_runs(folder: Path, steps: int) -> list[dict[str, Any]]:
-    runs = [json.loads(p.read_text()) for p in sorted((folder / "runs").glob(f"*--{steps}.json"))]
+    runs = [json.loads(p.read_text()) for p in sorted(folder.glob(f"*--{steps}.json"))]
     return [r for r in runs if r.get("steps") == steps]
 
 
-def table_rows(runs: list[dict[str, Any]], r_random: float, r_sac: float) -> list[dict[str, Any]]:
+def table_rows(task: Task, runs: list[dict[str, Any]], r_random: float, r_sac: float) -> list[dict[str, Any]]:
     rows = []
-    for setting in SETTINGS:
-        for method in METHODS:
+    for setting in task.settings:
+        for method in task.methods:
             mine = sorted(
                 (r for r in runs if r["setting"] == setting and r["method"] == method), key=lambda r: r["seed"]
             )
@@ -160,48 +207,51 @@ def table_rows(runs: list[dict[str, Any]], r_random: float, r_sac: float) -> lis
     return rows
 
 
-def figure(rows: list[dict[str, Any]]):
+def figure(task: Task, rows: list[dict[str, Any]]):
     """One group of bars per setting, one bar per method, each seed's score a dot."""
-    fig = new_figure((11.0, 4.8))
+    fig = new_figure((11.0 if len(task.settings) > 1 else 6.0, 4.8))
     ax = fig.add_subplot(1, 1, 1)
-    width = 0.8 / len(METHODS)
+    width = 0.8 / len(task.methods)
     labelled: set[str] = set()
-    for s, setting in enumerate(SETTINGS):
-        for m, method in enumerate(METHODS):
+    for s, setting in enumerate(task.settings):
+        for m, method in enumerate(task.methods):
             row = next((r for r in rows if r["setting"] == setting and r["method"] == method), None)
             if row is None:
                 continue
-            x = s + (m - (len(METHODS) - 1) / 2) * width
+            x = s + (m - (len(task.methods) - 1) / 2) * width
             ax.bar(x, row["_mean"], width, color=f"C{m}", label=None if method in labelled else method)
             labelled.add(method)
             ax.scatter([x] * len(row["_scores"]), row["_scores"], color="black", s=6, zorder=3)
     ax.axhline(1.0, color="grey", linestyle="--", linewidth=1)
-    ax.set_xticks(range(len(SETTINGS)), list(SETTINGS), fontsize=8)
+    ax.set_xticks(range(len(task.settings)), list(task.settings), fontsize=8)
     ax.set_ylabel("normalised return (delay-free SAC = 1)")
-    ax.set_title(f"{ENV}: realistic delays")
+    ax.set_title(f"{task.env}: realistic delays")
     ax.legend(fontsize=7, ncol=4, loc="lower left")
     fig.tight_layout()
     return fig
 
 
 def write_table(args: argparse.Namespace, belief_check: dict[str, Any] | None) -> None:
-    runs = saved_runs(args.folder, args.steps)
+    task = TASKS[args.env]
+    runs = saved_runs(runs_folder(args), args.steps)
     reference = [r for r in runs if r["method"] == REFERENCE]
     if not reference:
-        raise SystemExit(f"{args.folder}: no {REFERENCE!r} runs at {args.steps} steps yet; train them first")
+        raise SystemExit(f"{runs_folder(args)}: no {REFERENCE!r} runs at {args.steps} steps yet; train them first")
     r_sac = float(np.mean([np.mean(r["returns"]) for r in reference]))
-    r_random = float(np.mean(random_returns(ENV, 10)))
-    rows = table_rows(runs, r_random, r_sac)
+    r_random = float(np.mean(random_returns(task.env, 10)))
+    rows = table_rows(task, runs, r_random, r_sac)
     shown = [{k: v for k, v in r.items() if not k.startswith("_")} for r in rows]
-    stem = args.folder / slug(ENV)
+    stem = args.folder / slug(task.env)
     write_csv(stem.with_suffix(".csv"), shown)
-    inputs = [f"- {m}: actor on {method_inputs(m)[0]}; critic on {method_inputs(m)[1]}" for m in METHODS]
+    inputs = [f"- {m}: actor on {method_inputs(m)[0]}; critic on {method_inputs(m)[1]}" for m in task.methods]
+    sac = ", ".join(f"{k} {v}" for k, v in task.sac_kwargs.items())
     lines = header(
-        f"Realistic delays on {ENV}",
-        f"{args.steps} env steps per run, SB3 SAC defaults, final score over 10 deterministic episodes on seeds "
+        f"Realistic delays on {task.env}",
+        f"{args.steps} env steps per run, SB3 SAC defaults{f' ({sac})' if sac else ''}, final score over 10 "
+        "deterministic episodes on seeds "
         f"10000+; R_random = {r_random:.1f} (uniform actions), R_sac = {r_sac:.1f} (delay-free SAC, same budget, "
         f"{len(reference)} seeds)",
-        f"DFBT belief: {Path(the_belief_path(args)).name} (committed here)",
+        f"DFBT belief: {Path(the_belief_path(args)).name} (committed with the results)",
         "the synthetic trace is a seeded Pareto sample (see the script), not a recorded network trace",
         command=script_command(__file__),
         machine=machine_description(versions=["torch"]),
@@ -211,26 +261,37 @@ def write_table(args: argparse.Namespace, belief_check: dict[str, Any] | None) -
     if belief_check is not None:
         lines += ["", *belief_section({"dfbt": belief_check}, HORIZON)]
     write_markdown(stem.with_suffix(".md"), lines)
-    save_figure(figure(rows), stem.with_suffix(".png"))
+    save_figure(figure(task, rows), stem.with_suffix(".png"))
     print("\n".join(lines))
 
 
 def the_belief_path(args: argparse.Namespace) -> str:
+    if (committed := TASKS[args.env].belief) is not None:
+        return str((args.folder / committed).resolve())
     return str(args.folder / f"dfbt-h{HORIZON}-u{args.pretrain_updates}.pt")
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--settings", nargs="+", default=list(SETTINGS), choices=list(SETTINGS))
-    parser.add_argument("--methods", nargs="+", default=list(METHODS), choices=list(METHODS))
+    parser.add_argument("--env", default="Pendulum-v1", choices=list(TASKS))
+    parser.add_argument("--settings", nargs="+", help="default: every setting of --env's task")
+    parser.add_argument("--methods", nargs="+", help="default: every method of --env's task")
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
-    parser.add_argument("--steps", type=int, default=10_000, help="env steps per run")
+    parser.add_argument("--steps", type=int, help="env steps per run (default: the task's, 10k or 50k)")
     parser.add_argument("--jobs", type=int, default=2, help="runs trained at once (one torch thread each)")
     parser.add_argument("--pretrain-updates", type=int, default=3000, help="the DFBT belief's pretraining updates")
     parser.add_argument("--data-root", type=Path, default=HERE / "data" / "minari")
     parser.add_argument("--folder", type=Path, default=FOLDER)
     parser.add_argument("--table-only", action="store_true", help="rebuild the table from the saved runs")
-    return parser.parse_args(argv)
+    args = parser.parse_args(argv)
+    task = TASKS[args.env]
+    for name, known in (("settings", task.settings), ("methods", task.methods)):
+        given = getattr(args, name) or list(known)
+        if unknown := [x for x in given if x not in known]:
+            parser.error(f"--{name} {unknown} not in {args.env}'s task: choose from {list(known)}")
+        setattr(args, name, given)
+    args.steps = args.steps or task.steps
+    return args
 
 
 def main(argv: list[str] | None = None) -> None:

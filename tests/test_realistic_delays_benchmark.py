@@ -2,6 +2,7 @@
 
 import json
 
+import pytest
 from helpers import load_benchmark
 
 
@@ -26,13 +27,28 @@ def test_tiny_runs_are_saved_skipped_when_done_and_tabled(tmp_path, capsys):
          "--folder", str(tmp_path)]
     )  # fmt: skip
     jobs = bench.jobs_to_run(args, beliefs={})
-    assert [(j[0], j[1]) for j in jobs] == [("SAC (no delay)", "SAC (no delay)"), ("U(1,16), 10% loss", "BPQL")]
+    assert [(j[1], j[2]) for j in jobs] == [("SAC (no delay)", "SAC (no delay)"), ("U(1,16), 10% loss", "BPQL")]
     for job in jobs:
         bench.run_one(job)
     assert bench.jobs_to_run(args, beliefs={}) == []  # a finished run is not trained again
-    saved = json.loads(next((tmp_path / "runs").glob("u-1-16--10-loss--bpql--*")).read_text())
+    saved = json.loads(next((tmp_path / "runs" / "pendulum-v1").glob("u-1-16--10-loss--bpql--*")).read_text())
     assert saved["loss"] == 0.1 and saved["dropped_transitions"] >= 0
     bench.write_table(args, None)
     table = (tmp_path / "pendulum-v1.md").read_text()
     assert "| U(1,16), 10% loss | BPQL |" in table and "dropped" in table and "stale" in table
     assert (tmp_path / "pendulum-v1.png").stat().st_size > 0
+
+
+def test_the_halfcheetah_task_is_one_lossy_gamma_setting_on_the_matrixs_committed_belief(tmp_path):
+    bench = load_benchmark("realistic_delays")
+    args = bench.parse_args(["--env", "HalfCheetah-v5", "--folder", str(tmp_path / "realistic_delays")])
+    assert args.steps == 50_000 and args.settings == ["Gamma(8, 2, max 32), 10% loss"]
+    assert args.methods == ["DFBT-SAC", "DFBT-SAC(1)", "ADRL", "BPQL", "SAC on DFBT belief"]
+    assert bench.the_belief_path(args) == str(tmp_path / "paper_matrix" / "halfcheetah-v5" / "dfbt-h32-u20000.pt")
+    with pytest.raises(SystemExit, match="paper_matrix.py --phase 3 --pretrain-only --settings 32"):
+        bench.the_belief(args)  # no checkpoint there: the command that makes it, before any run
+    jobs = bench.jobs_to_run(args, beliefs={"dfbt": "belief.pt"})
+    assert len(jobs) == 3 + 5 * 3 and {j[0] for j in jobs} == {"HalfCheetah-v5"}
+    assert all("/halfcheetah-v5/" in j[-1] and j[-1].endswith("--50000.json") for j in jobs)
+    with pytest.raises(SystemExit):
+        bench.parse_args(["--env", "HalfCheetah-v5", "--settings", "U(1,16), 10% loss"])  # Pendulum's, not its own
