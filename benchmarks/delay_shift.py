@@ -1,6 +1,6 @@
 """Robustness to a delay shift: the paper matrix's final agents, scored at delays they did not train on.
 
-    python benchmarks/delay_shift.py                  # HalfCheetah-v5, every finished phase-1 agent
+    python benchmarks/delay_shift.py                  # HalfCheetah-v5, every finished phase-1 and phase-3 agent
     python benchmarks/delay_shift.py --episodes 3     # a quicker look
 
 Users ask what happens when the delay at deployment is not the one trained for (Karamzade et
@@ -42,12 +42,13 @@ from matrix.beliefs import belief_path  # the paper matrix's package: Python put
 from matrix.plan import (
     AGENTS,
     PHASE1_METHODS,
+    PHASE3_METHODS,
     REFERENCE,
     RESULTS,
     Budget,
     Run,
     check_simulator,
-    phase_runs,
+    planned_runs,
     saved_results,
 )
 from tqdm.auto import tqdm
@@ -169,7 +170,7 @@ def main() -> None:
     th.set_num_threads(1)
     check_simulator()
     budget = Budget(steps=args.steps, results=args.results, agents=args.agents)
-    runs = [r for r in phase_runs(1) if r.env_id == args.env]
+    runs = [r for r in planned_runs((1, 3)) if r.env_id == args.env]  # phase 3: #30's variants
     results = saved_results(runs, budget)
     sac = [np.mean(results[r]["returns"]) for r in runs if r.method == REFERENCE and r in results]
     if not sac:
@@ -186,7 +187,7 @@ def shift_rows(runs: list, results: dict, budget: Budget, episodes: int, r_rando
     cells = [
         (trained, method, target)
         for trained, targets in SHIFTS.items()
-        for method in PHASE1_METHODS
+        for method in (*PHASE1_METHODS, *PHASE3_METHODS)
         for target in targets
     ]
     rows = []
