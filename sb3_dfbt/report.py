@@ -177,10 +177,12 @@ def header(title: str, *notes: str, command: str, machine: str, date: str | None
 
 
 def slug(text: str) -> str:
-    """``text`` as a file name: lower case, every run of other characters than letters and digits one ``-``.
+    """``text`` as a file name: lower case, each character other than a letter or digit a ``-``, the ends
+    stripped, then each ``--`` made one ``-`` (once: three in a row stay two). Committed run files are named by
+    it, so it stays as it is.
 
-    >>> slug("HalfCheetah-v5"), slug("DFBT-SAC (forecast)"), slug("U(1,32)")
-    ('halfcheetah-v5', 'dfbt-sac-forecast', 'u-1-32')
+    >>> slug("HalfCheetah-v5"), slug("DFBT-SAC (forecast)"), slug("U(1,32)"), slug("DFBT-SAC(1) (acted)")
+    ('halfcheetah-v5', 'dfbt-sac-forecast', 'u-1-32', 'dfbt-sac-1--acted')
     """
     return "".join(c if c.isalnum() else "-" for c in text.lower()).strip("-").replace("--", "-")
 
