@@ -180,6 +180,7 @@ def main() -> None:
     if train:
         pretrain_beliefs(pending, budget, args.data_root, args.pretrain_threads)
     if args.pretrain_only:
+        check_beliefs(pending, budget, args.data_root)  # the record a fresh clone's tables and runs stand on
         print(
             "\n".join(
                 f"belief: {path} ({'made' if path.is_file() else 'missing'})"
