@@ -558,13 +558,14 @@ def budget(name: str) -> None:
         raise SystemExit(f"{MATRIX_AGENTS.relative_to(ROOT)} has {len(cells)} finished cell(s): too few to rank")
     steps = sorted(set.intersection(*(set(c["curve"]) for c in cells.values())))
     dfbt = [k for k in cells if k.startswith("DFBT-SAC")]
+    final_order = sorted(cells, key=lambda k: -cells[k]["final"])
     rows = []
     for step in steps:
         row = {"env steps": step, "ρ, all cells": rank_correlation(*_at(cells, list(cells), step))}
         row["ρ, DFBT-SAC cells"] = rank_correlation(*_at(cells, dfbt, step))
         best_early = max(cells, key=lambda k: cells[k]["curve"][step])
         row["best cell at this budget"] = best_early
-        row["its rank at 50k"] = 1 + sorted(cells, key=lambda k: -cells[k]["final"]).index(best_early)
+        row["its rank at 50k"] = 1 + final_order.index(best_early)
         rows.append(row)
     folder = FOLDER / name
     folder.mkdir(parents=True, exist_ok=True)
