@@ -38,6 +38,7 @@ from typing import Any, NamedTuple
 import gymnasium as gym
 import numpy as np
 import torch as th
+from delayed_control import setting_label
 from matrix.beliefs import belief_path  # the paper matrix's package: Python puts benchmarks/ on sys.path to run one
 from matrix.plan import (
     AGENTS,
@@ -78,12 +79,7 @@ class Target(NamedTuple):
     def label(self) -> str:
         if self.high == 0:
             return "0 (true state)"
-        if self.name is not None:
-            text = self.name
-        elif isinstance(self.delay, int):
-            text = f"{self.delay}"
-        else:
-            text = f"U({self.delay[0]},{self.delay[1]}) {self.arrival}"
+        text = self.name if self.name is not None else setting_label(self.delay, self.arrival)  # as the matrix's rows
         return text + (f", {self.loss:.0%} loss" if self.loss else "")
 
 
