@@ -334,3 +334,27 @@ def test_every_config_key_is_documented_in_the_class_docstring(cls):
         line = next((ln for ln in doc.splitlines() if ln.strip().startswith(f"- ``{name}``")), None)
         assert line is not None, f"{cls.__name__}: {name} is not documented"
         assert f"default {key.default!r}" in line and key.doc in line
+
+
+def test_a_checkpoint_records_its_dataset_root_relative_to_the_working_folder(tmp_path, monkeypatch):
+    """A committed checkpoint must not carry the training machine's folders; a reader finds the data again."""
+    from helpers import random_episodes
+
+    from sb3_dfbt.belief.pretrain import pretrain_on_dataset
+    from sb3_dfbt.data import write_minari_dataset
+
+    monkeypatch.chdir(tmp_path)
+    root = tmp_path / "data" / "minari"  # absolute, as scripts build it from their own location
+    write_minari_dataset("tt/rel-v0", random_episodes(n=4, length=20), "Pendulum-v1", root=root)
+    path = tmp_path / "b.pt"
+    pretrain_on_dataset(
+        "tt/rel-v0", "mlp", 4, root=root, config=dict(hidden=8), max_updates=2, checkpoint_path=path, val_fraction=0.25
+    )
+    meta = load_belief(path).checkpoint_metadata
+    assert meta["dataset_root"] == os.path.join("data", "minari") and meta["dataset"] == "tt/rel-v0"
+    assert str(tmp_path) not in open(path, "rb").read().decode("latin-1")
+    # Outside the working folder, the root is kept as given (it cannot be made relative without '..').
+    monkeypatch.chdir(root)
+    from sb3_dfbt.belief.pretrain import recorded_path
+
+    assert recorded_path(tmp_path / "elsewhere") == str(tmp_path / "elsewhere")

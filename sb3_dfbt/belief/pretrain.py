@@ -31,6 +31,27 @@ class Pretraining:
     metadata: dict[str, Any]
 
 
+def recorded_path(path: str | os.PathLike) -> str:
+    """``path`` as a checkpoint records it: relative to the working folder when it lies below it.
+
+    A checkpoint is shared (committed, sent to another machine), so it should not carry the
+    absolute folders of the machine that trained it. Readers resolve a relative root against their
+    own working folder, as they would the same argument on the command line. A path outside the
+    working folder, or a dataset id, is kept as given.
+
+    >>> import os
+    >>> recorded_path(os.path.join(os.getcwd(), "data", "minari"))
+    'data/minari'
+    >>> recorded_path("sb3-dfbt/pendulum-mixed-v0")
+    'sb3-dfbt/pendulum-mixed-v0'
+    """
+    text = os.fspath(path)
+    if not os.path.isabs(text):
+        return text
+    relative = os.path.relpath(text, os.getcwd())
+    return text if relative == os.pardir or relative.startswith(os.pardir + os.sep) else relative
+
+
 def prepare_pretraining(
     dataset: str | os.PathLike,
     model: str,
@@ -60,8 +81,8 @@ def prepare_pretraining(
         WindowDataset(val_eps, horizon) if val_eps else None,
         seed,
         dict(
-            dataset=str(dataset),
-            dataset_root=None if root is None else str(root),
+            dataset=recorded_path(dataset),
+            dataset_root=None if root is None else recorded_path(root),
             dataset_sha256=episodes_sha256(episodes),  # the same id collected again is other data
             env_id=meta["env_id"],
             val_fraction=val_fraction,
@@ -99,7 +120,7 @@ def pretrain_on_dataset(
     the training episodes' statistics, and its initial weights and training are seeded by
     ``seed``. ``train_kwargs`` go to :func:`~sb3_dfbt.belief.train_belief` (budget,
     ``checkpoint_path``, ``resume_path``, ...); the checkpoint's metadata holds the dataset, its
-    root and content fingerprint (:func:`~sb3_dfbt.data.episodes_sha256`), the env id and the split,
+    root (relative to the working folder where it lies below it: :func:`recorded_path`) and content fingerprint (:func:`~sb3_dfbt.data.episodes_sha256`), the env id and the split,
     then ``metadata``. With ``checkpoint_path``, the checkpoint is locked from the start (see
     :func:`~sb3_dfbt.files.exclusive_lock`): a second run on the same file refuses, naming the first.
     """
