@@ -46,6 +46,7 @@ from typing import Any
 
 import numpy as np
 import yaml
+from matrix.plan import PHASES, Budget, planned_runs, saved_results  # benchmarks/ is on sys.path to run a script
 
 from sb3_dfbt.evaluation import normalized_return, random_returns
 from sb3_dfbt.files import exclusive_lock, write_text_atomic
@@ -123,7 +124,7 @@ HALFCHEETAH_SHIPPED = dict(
 #: 50k (0.69 at 20k). Among the 9 DFBT-SAC cells alone, whose scores lie within each other's spread, ρ is 0.32 and
 #: reaches 0.8 only at 35k, so the winner is checked at the full 50k (the matrix's phase 3), never trusted on its own.
 HALFCHEETAH_STEPS = 25_000
-MATRIX_AGENTS = HERE / "results" / "paper_matrix" / "halfcheetah-v5" / "agents"
+MATRIX_RESULTS = HERE / "results" / "paper_matrix"
 STUDIES = {
     # The demo's setting: Δ16, 6000 steps, the variants' 3000-update DFBT belief.
     "pendulum-d16": Study(
@@ -529,13 +530,16 @@ def rank_correlation(a: Sequence[float], b: Sequence[float]) -> float:
     return round(float(np.corrcoef(ranks(a), ranks(b))[0, 1]), 12)
 
 
-def matrix_cells(folder: Path = MATRIX_AGENTS, steps: int = 50_000, seeds: int = 3) -> dict[str, dict[str, Any]]:
-    """The matrix's finished cells (method, setting) with all ``seeds``: the mean curve per evaluation step, and
-    the final score (the mean over seeds of each run's final evaluation)."""
+def matrix_cells(results: Path = MATRIX_RESULTS, env_id: str = "HalfCheetah-v5", seeds: int = 3) -> dict[str, dict]:
+    """The paper matrix's finished cells of ``env_id`` (method @ setting) with all ``seeds``: the mean curve per
+    evaluation step, and the final score (the mean over seeds of each run's final evaluation).
+
+    The runs are the matrix's planned ones, read where the matrix saves them (:func:`matrix.plan.saved_results`).
+    """
+    planned = [r for r in planned_runs(PHASES) if r.env_id == env_id]
     runs: dict[str, list[dict[str, Any]]] = {}
-    for path in sorted(folder.glob(f"*_{steps}steps.json")):
-        run = json.loads(path.read_text())
-        runs.setdefault(f"{run['method']} @ {run['setting']}", []).append(run)
+    for run, result in saved_results(planned, Budget(results=results)).items():
+        runs.setdefault(f"{run.method} @ {run.setting}", []).append(result)
     cells = {}
     for cell, cell_runs in runs.items():
         if len(cell_runs) < seeds:
@@ -553,9 +557,10 @@ def budget(name: str) -> None:
     """Why a study's reduced budget ranks like the matrix's 50k: Spearman's ρ, over the matrix's finished cells,
     between the mean score at each earlier evaluation and the final score at 50k (``budget.{md,csv,png}``)."""
     spec = STUDIES[name]
-    cells = matrix_cells(MATRIX_AGENTS)
+    cells = matrix_cells(MATRIX_RESULTS)
     if len(cells) < 4:
-        raise SystemExit(f"{MATRIX_AGENTS.relative_to(ROOT)} has {len(cells)} finished cell(s): too few to rank")
+        folder = MATRIX_RESULTS.relative_to(ROOT)
+        raise SystemExit(f"{folder} has {len(cells)} finished HalfCheetah-v5 cell(s): too few to rank")
     steps = sorted(set.intersection(*(set(c["curve"]) for c in cells.values())))
     dfbt = [k for k in cells if k.startswith("DFBT-SAC")]
     final_order = sorted(cells, key=lambda k: -cells[k]["final"])

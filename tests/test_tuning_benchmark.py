@@ -77,24 +77,31 @@ def test_rank_correlation_is_spearmans_rho():
     assert bench.rank_correlation([1, 2, 3, 4], [1, 5, 5, 9]) == pytest.approx(0.9486832980505138)
 
 
-def _matrix_run(folder, method, setting, seed, curve, final):
-    run = dict(method=method, setting=setting, seed=seed, curve=curve, returns=[final, final])
-    (folder / f"{method}_{setting}_s{seed}_50000steps.json").write_text(json.dumps(run))
+def _matrix_run(results, method, delay, seed, curve, final):
+    """A finished matrix run, saved where the matrix saves it (``Run.result_path``)."""
+    from matrix.plan import Budget, Run
+
+    run = Run("HalfCheetah-v5", method, delay, "ordered", seed)
+    path = run.result_path(Budget(results=results))
+    path.parent.mkdir(parents=True, exist_ok=True)
+    result = dict(method=method, setting=run.setting, seed=seed, curve=curve, returns=[final, final])
+    path.write_text(json.dumps(result))
 
 
 def test_budget_ranks_the_matrix_cells_at_each_evaluation_against_their_final_score(tuning, tmp_path, monkeypatch):
-    agents = tmp_path / "agents"
-    agents.mkdir()
+    results = tmp_path / "paper_matrix"
     # Four cells of three seeds: at 25k they are in their final order, at 10k in the reverse order.
-    for i, (method, setting) in enumerate([("A-SAC", "32"), ("BPQL", "32"), ("DFBT-SAC", "32"), ("DFBT-SAC", "128")]):
+    cells = [("A-SAC", 32), ("BPQL", 32), ("DFBT-SAC (forecast)", 32), ("DFBT-SAC (forecast)", 128)]
+    for i, (method, delay) in enumerate(cells):
         for seed in range(3):
-            _matrix_run(agents, method, setting, seed, [[10_000, 10.0 - i], [25_000, float(i)]], 100.0 * i + seed)
-    _matrix_run(agents, "ADRL", "32", 0, [[10_000, 0.0], [25_000, 0.0]], 0.0)  # one seed: not a finished cell
-    monkeypatch.setattr(tuning, "MATRIX_AGENTS", agents)
-    cells = tuning.matrix_cells(agents)
-    assert set(cells) == {"A-SAC @ 32", "BPQL @ 32", "DFBT-SAC @ 32", "DFBT-SAC @ 128"}
+            _matrix_run(results, method, delay, seed, [[10_000, 10.0 - i], [25_000, float(i)]], 100.0 * i + seed)
+    _matrix_run(results, "ADRL", 32, 0, [[10_000, 0.0], [25_000, 0.0]], 0.0)  # one seed: not a finished cell
+    monkeypatch.setattr(tuning, "MATRIX_RESULTS", results)
+    cells = tuning.matrix_cells(results)
+    assert set(cells) == {"A-SAC @ 32", "BPQL @ 32", "DFBT-SAC (forecast) @ 32", "DFBT-SAC (forecast) @ 128"}
     assert cells["BPQL @ 32"] == {"curve": {10_000: 9.0, 25_000: 1.0}, "final": 101.0}
     tuning.budget("halfcheetah-d32")
     rows = (tuning.FOLDER / "halfcheetah-d32" / "budget.csv").read_text().splitlines()
-    assert rows[1].startswith("10000,-1.0,-1.0,A-SAC @ 32,4") and rows[2].startswith("25000,1.0,1.0,DFBT-SAC @ 128,1")
+    assert rows[1].startswith("10000,-1.0,-1.0,A-SAC @ 32,4")
+    assert rows[2].startswith("25000,1.0,1.0,DFBT-SAC (forecast) @ 128,1")
     assert (tuning.FOLDER / "halfcheetah-d32" / "budget.png").stat().st_size > 0
