@@ -93,8 +93,9 @@ Pendulum-Delay16-v1:
     - sb3_dfbt.BeliefObservation:
         belief: beliefs/Pendulum-v1-dfbt-h16.pt
 
-# U(1, 16): the demo's Δ16 as a range (study benchmarks/results/tuning/pendulum-u1to16-independent, with
-# arrival "independent"; until it has a winner, the config the Δ16 study started from).
+# U(1, 16): the demo's Δ16 as a range, arrival "independent". Its study (benchmarks/results/tuning/
+# pendulum-u1to16-independent) ranked N = 2 with the `cut` target and batch 1024 first, but on 5 unseen
+# seeds it tied this config (-114.2 against -115.7; both at delay-free SAC's level), so the cheaper one stays.
 Pendulum-DelayU1to16-v1:
   <<: *pendulum
   n_steps: 1

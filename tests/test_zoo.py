@@ -149,7 +149,7 @@ def test_configs_cover_the_papers_settings(algo):
             assert params["n_steps"] == 3
         if algo == "dfbt_sac":
             # the paper's N, except the demo's setting, which ships its study's winner, and its range, which
-            # ships the config that study started from until its own study has a winner
+            # keeps the config that study started from: its own study's best tied it on unseen seeds
             measured = {
                 "Pendulum-Delay16-v1": dict(n_steps=12, actor_input="acted", n_step_correction="mixture"),
                 "Pendulum-DelayU1to16-v1": dict(n_steps=1, actor_input="acted"),
