@@ -349,6 +349,34 @@ def test_belief_accuracy_reuses_a_finished_belief_only_while_its_budget_is_the_s
     assert longer.record == job.record and belief_accuracy.finished(longer) is None  # another budget: train again
 
 
+def test_targets_section_takes_the_best_dfbt_sac_variant_per_setting_against_its_target_and_the_best_rival():
+    norms = {
+        ("none", plan.MIXTURE_SAC): [1.0, 0.98, 0.96],
+        ("32", "DFBT-SAC (forecast)"): [0.5, 0.6, 0.55],
+        ("32", "DFBT-SAC (mixture, acted)"): [0.8, 0.7, 0.75],  # the best variant: 0.75 ≥ 0.70
+        ("32", "ADRL"): [0.3, 0.2, 0.25],
+        ("128", "DFBT-SAC(1) (acted)"): [0.5],  # one seed: no verdict yet
+        ("128", "BPQL"): [0.1, 0.1, 0.1],
+        ("U(1,32) independent", "DFBT-SAC(1)"): [0.7, 0.6],
+        ("U(1,32) independent", "SAC on DFBT belief"): [0.6, 0.7],  # within the spread
+    }
+    text = "\n".join(tables.targets_section(norms))
+    assert "- no delay, SAC (no delay, 8-step mixture) ≥ 0.90 of 1-step SAC: **met**, 0.98 ± 0.02 (3 of 3" in text
+    assert (
+        "- delay 32: DFBT-SAC (mixture, acted) 0.75 ± 0.04 (3 of 3 seeds) against the target 0.70: **met**; ahead "
+        "of every other method (the best is ADRL, 0.25 ± 0.04 (3 of 3 seeds)): **holds**." in text
+    )
+    assert "- delay 128: DFBT-SAC(1) (acted) 0.50 ± 0.00 (1 of 3 seeds) against the target 0.55: **no verdict" in text
+    assert (
+        "- delay U(1,32) independent: DFBT-SAC(1) 0.65 ± 0.05 (2 of 3 seeds) against the target 0.80: **missed so "
+        "far**; ahead of every other method (the best is SAC on DFBT belief, 0.65 ± 0.05 (2 of 3 seeds)): **within "
+        "the seeds' spread**." in text
+    )
+    assert "no DFBT-SAC run yet" not in text
+    del norms[("128", "DFBT-SAC(1) (acted)")]
+    assert "- delay 128: no DFBT-SAC run yet (target 0.55)." in tables.targets_section(norms)
+
+
 def test_belief_accuracy_claim_names_which_recursive_beliefs_compound():
     belief_accuracy = load_benchmark("belief_accuracy")
     row = lambda name, l8, l128: {"belief": name, "L1@8": l8, "L1@128": l128}  # noqa: E731

@@ -166,6 +166,62 @@ def claims_section(norms: dict[tuple[str, str], list[float]], checks: dict[Path,
     return lines + [""]
 
 
+#: Issue #30's targets for the best DFBT-SAC variant, per setting (HalfCheetah-v5, 50k steps), and for the
+#: corrected 8-step target with no delay (against 1-step SAC, the normalisation's reference).
+TARGETS = {"32": 0.70, "128": 0.55, "U(1,32) independent": 0.80}
+NO_DELAY_TARGET = 0.90
+
+
+def is_dfbt_sac(method: str) -> bool:
+    """DFBT-SAC and its variants (the N, the target's correction, the actor's input, fine-tuning)."""
+    return method.startswith("DFBT-SAC")
+
+
+def targets_section(norms: dict[tuple[str, str], list[float]]) -> list[str]:
+    """Issue #30's targets: the best DFBT-SAC variant of each setting against its target and against the best
+    method that is not DFBT-SAC (ahead by more than one std of each), and the corrected 8-step target with no
+    delay against ``NO_DELAY_TARGET``. A mean from fewer than all seeds says so; one seed gives no verdict."""
+
+    def cell(xs: list[float]) -> str:
+        return f"{np.mean(xs):.2f} ± {np.std(xs):.2f} ({len(xs)} of {len(SEEDS)} seeds)"
+
+    def against(mean: float, target: float, seeds: int) -> str:
+        if seeds < 2:
+            return "no verdict with one seed"
+        return ("met" if mean >= target else "missed") + ("" if seeds == len(SEEDS) else " so far")
+
+    lines = [
+        "## Issue #30's targets",
+        "",
+        "The best DFBT-SAC variant of each setting (by mean), against its target and against the best method that "
+        "is not a DFBT-SAC variant ('ahead' needs more than one std of each cell, as for the claims).",
+        "",
+    ]
+    mixture = norms.get(("none", MIXTURE_SAC), [])
+    if mixture:
+        verdict_ = against(float(np.mean(mixture)), NO_DELAY_TARGET, len(mixture))
+        lines.append(
+            f"- no delay, {MIXTURE_SAC} ≥ {NO_DELAY_TARGET:.2f} of 1-step SAC: **{verdict_}**, {cell(mixture)}."
+        )
+    for setting, target in TARGETS.items():
+        ours = {m: xs for (s, m), xs in norms.items() if s == setting and is_dfbt_sac(m) and xs}
+        if not ours:
+            lines.append(f"- delay {setting}: no DFBT-SAC run yet (target {target:.2f}).")
+            continue
+        best = max(ours, key=lambda m: np.mean(ours[m]))
+        rivals = {m: xs for (s, m), xs in norms.items() if s == setting and not is_dfbt_sac(m) and xs}
+        line = (
+            f"- delay {setting}: {best} {cell(ours[best])} against the target {target:.2f}: "
+            f"**{against(float(np.mean(ours[best])), target, len(ours[best]))}**"
+        )
+        if rivals:
+            rival = max(rivals, key=lambda m: np.mean(rivals[m]))
+            ahead = verdict(ours[best], rivals[rival])
+            line += f"; ahead of every other method (the best is {rival}, {cell(rivals[rival])}): **{ahead}**"
+        lines.append(line + ".")
+    return lines + [""]
+
+
 def checkpoint_label(c: dict, runs: int) -> str:
     sha = f"SHA-256 {c['sha256'][:12]}" if c.get("sha256") else "SHA-256 not recorded"
     return f"`{Path(c['path']).name}` ({sha}; {counted(runs, 'run')})"
@@ -287,6 +343,8 @@ def env_table(
         )
     lines += markdown_table(rows, list(TABLE_COLUMNS), align="llrlrll") + [""]
     lines += claims_section(norms, env_checks)
+    if env_id == "HalfCheetah-v5":
+        lines += targets_section(norms)
     stem = budget.results / f"{slug(env_id)}"
     write_markdown(stem.with_suffix(".md"), lines)
     if settings:  # one panel per delay; the delay-free reference is drawn in each
