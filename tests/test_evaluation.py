@@ -301,7 +301,13 @@ def test_the_method_registry_is_frozen_and_the_old_names_are_its_views():
         True,
     )
     assert (method_spec("BPQL").cls, method_spec("ADRL").cls) == (BPQL, ADRL)
-    assert NO_DELAY == ("SAC (no delay)", "SAC (no delay, 8-step)", "SAC (no delay, 8-step mixture)")
+    no_delay = (
+        "SAC (no delay)",
+        "SAC (no delay, 8-step)",
+        "SAC (no delay, 8-step mixture)",
+        "SAC (no delay, 8-step cut)",
+    )
+    assert NO_DELAY == no_delay
     assert SAC_METHOD_KWARGS["SAC (no delay, 8-step)"] == {"n_steps": 8}
     assert set(DFBT_SAC_KWARGS) == {m for m in METHODS if m.startswith("DFBT-SAC")} >= set(TARGET_VARIANTS)
     assert NEEDS_BELIEF == {m: s.belief for m, s in METHOD_SPECS.items() if s.observation == "belief"}

@@ -550,13 +550,15 @@ def test_a_run_another_process_is_training_is_skipped_with_the_holder_named(tmp_
 
 def test_phase_3_plans_the_new_variants_on_the_papers_settings_with_their_references():
     runs = plan.phase_runs(3)
-    settings = {r.setting for r in runs if r.method not in (plan.REFERENCE, plan.MIXTURE_SAC)}
+    no_delay = (plan.MIXTURE_SAC, plan.CUT_SAC)
+    settings = {r.setting for r in runs if r.method not in (plan.REFERENCE, *no_delay)}
     assert settings == {"32", "128", "U(1,32) independent"}
-    assert {r.method for r in runs} == {*plan.PHASE3_METHODS, plan.REFERENCE, plan.MIXTURE_SAC}
-    # per seed: the no-delay mixture row and R_sac, then the variants in 3 settings
-    assert len(runs) == 3 * (2 + 3 * len(plan.PHASE3_METHODS))
-    assert [r.method for r in runs[:3]] == [plan.MIXTURE_SAC] * 3 and {r.setting for r in runs[:3]} == {"none"}
-    assert all(m in NEEDS_BELIEF for m in plan.PHASE3_METHODS) and plan.MIXTURE_SAC not in NEEDS_BELIEF
+    assert {r.method for r in runs} == {*plan.PHASE3_METHODS, plan.REFERENCE, *no_delay}
+    # per seed: the two corrected no-delay rows and R_sac, then the variants in 3 settings
+    assert len(runs) == 3 * (3 + 3 * len(plan.PHASE3_METHODS))
+    assert [r.method for r in runs[:6]] == [plan.MIXTURE_SAC] * 3 + [plan.CUT_SAC] * 3
+    assert {r.setting for r in runs[:6]} == {"none"}
+    assert all(m in NEEDS_BELIEF for m in plan.PHASE3_METHODS) and not set(no_delay) & set(NEEDS_BELIEF)
 
 
 def test_pretrain_only_makes_the_selections_beliefs_and_trains_no_run(tmp_path, monkeypatch, capsys):

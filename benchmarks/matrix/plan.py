@@ -44,6 +44,8 @@ REFERENCE = "SAC (no delay)"
 EIGHT_STEP_SAC = "SAC (no delay, 8-step)"
 #: The same with the mixture correction (n' ~ U{1..8} per sampled row): does the correction win the cost back?
 MIXTURE_SAC = "SAC (no delay, 8-step mixture)"
+#: ... and each row cut before the first intermediate action the current policy finds unlikely (π/μ < 0.1).
+CUT_SAC = "SAC (no delay, 8-step cut)"
 
 
 @dataclass(frozen=True)
@@ -101,7 +103,8 @@ def phase_runs(phase: int) -> list[Run]:
         add("HalfCheetah-v5", [((1, 32), "ordered")], PHASE1_METHODS)
         add("Hopper-v5", [(32, "ordered"), ((1, 32), "independent")], PHASE1_METHODS)
     elif phase == 3:
-        runs.extend(Run("HalfCheetah-v5", MIXTURE_SAC, None, "ordered", seed) for seed in SEEDS)  # no belief: first
+        for method in (MIXTURE_SAC, CUT_SAC):  # no belief: first
+            runs.extend(Run("HalfCheetah-v5", method, None, "ordered", seed) for seed in SEEDS)
         add("HalfCheetah-v5", [(32, "ordered"), (128, "ordered"), ((1, 32), "independent")], PHASE3_METHODS)
     else:
         raise SystemExit(f"--phase {phase}: the phases are {', '.join(map(str, PHASES))}")

@@ -11,7 +11,7 @@ import numpy as np
 from delayed_control import belief_section, counted  # a sibling script: Python puts benchmarks/ on sys.path to run one
 
 from matrix.beliefs import belief_horizon, checkpoint_records, checkpoint_used
-from matrix.plan import EIGHT_STEP_SAC, HERE, MIXTURE_SAC, REFERENCE, SAC_KWARGS, SEEDS, VERSIONS, Budget, Run
+from matrix.plan import CUT_SAC, EIGHT_STEP_SAC, HERE, MIXTURE_SAC, REFERENCE, SAC_KWARGS, SEEDS, VERSIONS, Budget, Run
 from sb3_dfbt.evaluation import normalized_return, random_returns
 from sb3_dfbt.report import (
     header,
@@ -90,6 +90,12 @@ AGENT_CLAIMS = (
         "with no delay, the mixture correction wins the 8-step target's cost back (SAC with the mixture of the "
         "1..8-step targets against SAC with SB3's uncorrected 8-step target)",
         MIXTURE_SAC,
+        EIGHT_STEP_SAC,
+    ),
+    (
+        "with no delay, cutting each row at the first unlikely behaviour action wins the 8-step target's cost back "
+        "(SAC with the cut 1..8-step targets against SAC with SB3's uncorrected 8-step target)",
+        CUT_SAC,
         EIGHT_STEP_SAC,
     ),
 )
@@ -197,12 +203,11 @@ def targets_section(norms: dict[tuple[str, str], list[float]]) -> list[str]:
         "is not a DFBT-SAC variant ('ahead' needs more than one std of each cell, as for the claims).",
         "",
     ]
-    mixture = norms.get(("none", MIXTURE_SAC), [])
-    if mixture:
-        verdict_ = against(float(np.mean(mixture)), NO_DELAY_TARGET, len(mixture))
-        lines.append(
-            f"- no delay, {MIXTURE_SAC} ≥ {NO_DELAY_TARGET:.2f} of 1-step SAC: **{verdict_}**, {cell(mixture)}."
-        )
+    for corrected in (MIXTURE_SAC, CUT_SAC):
+        xs = norms.get(("none", corrected), [])
+        if xs:
+            verdict_ = against(float(np.mean(xs)), NO_DELAY_TARGET, len(xs))
+            lines.append(f"- no delay, {corrected} ≥ {NO_DELAY_TARGET:.2f} of 1-step SAC: **{verdict_}**, {cell(xs)}.")
     for setting, target in TARGETS.items():
         ours = {m: xs for (s, m), xs in norms.items() if s == setting and is_dfbt_sac(m) and xs}
         if not ours:

@@ -120,8 +120,9 @@ def pretrain_on_dataset(
     the training episodes' statistics, and its initial weights and training are seeded by
     ``seed``. ``train_kwargs`` go to :func:`~sb3_dfbt.belief.train_belief` (budget,
     ``checkpoint_path``, ``resume_path``, ...); the checkpoint's metadata holds the dataset, its
-    root (relative to the working folder where it lies below it: :func:`recorded_path`) and content fingerprint (:func:`~sb3_dfbt.data.episodes_sha256`), the env id and the split,
-    then ``metadata``. With ``checkpoint_path``, the checkpoint is locked from the start (see
+    root (relative to the working folder where it lies below it: :func:`recorded_path`) and content
+    fingerprint (:func:`~sb3_dfbt.data.episodes_sha256`), the env id and the split, then ``metadata``.
+    With ``checkpoint_path``, the checkpoint is locked from the start (see
     :func:`~sb3_dfbt.files.exclusive_lock`): a second run on the same file refuses, naming the first.
     """
     checkpoint = train_kwargs.get("checkpoint_path")

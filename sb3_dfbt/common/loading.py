@@ -37,7 +37,7 @@ from stable_baselines3.common.utils import ConstantSchedule, FloatSchedule, Line
 from stable_baselines3.common.vec_env import VecEnv
 
 from sb3_dfbt.common.inert_pickle import Call, InertPickleError, Ref, read_inert
-from sb3_dfbt.common.nstep_mixture import MixtureNStepReplayBuffer
+from sb3_dfbt.common.nstep_mixture import CutNStepReplayBuffer, MixtureNStepReplayBuffer
 from sb3_dfbt.files import InputError
 
 Algorithm = TypeVar("Algorithm", bound=BaseAlgorithm)
@@ -48,12 +48,13 @@ AgentPath = str | pathlib.Path | io.BufferedIOBase
 # saved replay_buffer_kwargs carry n_steps.
 SPURIOUS_N_STEP_WARNING = r"`n_steps=\d+` is ignored because a custom `replay_buffer_class` \(`NStepReplayBuffer`\)"
 #: The replay buffers a loaded SB3 agent may name (ours add theirs through ``buffer_classes``): SB3's own, and
-#: the mixture n-step buffer of the delay-free diagnostic (plain arrays, like SB3's).
+#: the mixture and cut n-step buffers of the delay-free diagnostic (plain arrays, like SB3's).
 SB3_BUFFERS: tuple[type[ReplayBuffer], ...] = (
     ReplayBuffer,
     DictReplayBuffer,
     NStepReplayBuffer,
     MixtureNStepReplayBuffer,
+    CutNStepReplayBuffer,
 )
 #: What a loaded agent was in the middle of: dropped, so that its next ``learn()`` starts a new episode (SB3
 #: resets the env when ``_last_obs`` is None) and a new episode-statistics window.

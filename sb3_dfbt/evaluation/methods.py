@@ -49,6 +49,8 @@ method                                              agent and the env it learns 
 ``SAC (no delay, 8-step mixture)``                  the same with the mixture correction (``MixtureNStepReplayBuffer``:
                                                     n' ~ U{1..8} per sampled row), DFBT-SAC's
                                                     ``n_step_correction="mixture"`` with no delay
+``SAC (no delay, 8-step cut)``                      the mixture rows, each cut before the first intermediate action with
+                                                    π/μ < 0.1 (``CutNStepSAC``): the ``"cut"`` correction with no delay
 ==================================================  ====================================================================
 
 :func:`train_and_evaluate` also reports ``transitions_per_step`` (with ``dropped_transitions`` and the final
@@ -85,7 +87,7 @@ from sb3_dfbt.adrl import ADRL
 from sb3_dfbt.bpql import BPQL
 from sb3_dfbt.common.delay_free import DelayFreeCriticSAC
 from sb3_dfbt.common.loading import load_agent_file
-from sb3_dfbt.common.nstep_mixture import MixtureNStepReplayBuffer
+from sb3_dfbt.common.nstep_mixture import CutNStepSAC, MixtureNStepReplayBuffer
 from sb3_dfbt.dfbt_sac import DFBTSAC
 from sb3_dfbt.evaluation import EVAL_SEED_OFFSET, evaluate_episodes, evaluate_returns
 from sb3_dfbt.files import LockHeldError, atomic_write, exclusive_lock, write_bytes_atomic, write_text_atomic
@@ -234,6 +236,14 @@ METHOD_SPECS: Mapping[str, MethodSpec] = MappingProxyType(
                 {"replay_buffer_class": MixtureNStepReplayBuffer, "replay_buffer_kwargs": {"n_steps": 8}},
                 inputs=(_TRUE_STATE, "the true state, mixture of the 1..8-step targets"),
             ),
+            # ... and each row cut where the current policy has become unlikely to take a behaviour action.
+            MethodSpec(
+                "SAC (no delay, 8-step cut)",
+                CutNStepSAC,
+                "base",
+                {"n_steps": 8, "cut_ratio": 0.1},
+                inputs=(_TRUE_STATE, "the true state, 1..8-step targets cut where π/μ < 0.1"),
+            ),
         )
     }
 )
@@ -337,7 +347,8 @@ def _save_buffer(model: OffPolicyAlgorithm, path: Path) -> None:
     if buf.optimize_memory_usage or buf.n_envs != 1:
         raise ValueError("segments support SB3 replay buffers with one env and optimize_memory_usage=False")
     out = io.BytesIO()
-    np.savez(out, pos=np.array([buf.pos, int(buf.full)]), **{k: getattr(buf, k)[:size] for k in SB3_BUFFER_ARRAYS})
+    arrays = SB3_BUFFER_ARRAYS + getattr(buf, "extra_arrays", ())  # e.g. the cut buffer's behaviour log μ
+    np.savez(out, pos=np.array([buf.pos, int(buf.full)]), **{k: getattr(buf, k)[:size] for k in arrays})
     write_bytes_atomic(path, out.getvalue())
 
 
@@ -348,7 +359,7 @@ def _load_buffer(model: OffPolicyAlgorithm, path: Path) -> None:
     buf = model.replay_buffer
     assert buf is not None, "the agent has no replay buffer yet"
     with np.load(path, allow_pickle=False) as data:
-        for key in SB3_BUFFER_ARRAYS:
+        for key in SB3_BUFFER_ARRAYS + getattr(buf, "extra_arrays", ()):
             rows = data[key]
             getattr(buf, key)[: len(rows)] = rows
         buf.pos, buf.full = int(data["pos"][0]), bool(data["pos"][1])
