@@ -19,7 +19,6 @@ from typing import Any, cast
 
 import numpy as np
 import torch as th
-from gymnasium import spaces
 from stable_baselines3 import SAC
 from stable_baselines3.common.buffers import NStepReplayBuffer, ReplayBuffer
 from stable_baselines3.common.type_aliases import ReplayBufferSamples
@@ -101,25 +100,11 @@ class CutNStepReplayBuffer(MixtureNStepReplayBuffer):
     #: Arrays beyond SB3's that a saved buffer must keep (``sb3_dfbt.evaluation.methods`` segments).
     extra_arrays = ("behaviour_log_probs",)
 
-    def __init__(
-        self,
-        buffer_size: int,
-        observation_space: spaces.Space,
-        action_space: spaces.Space,
-        device: th.device | str = "auto",
-        n_envs: int = 1,
-        optimize_memory_usage: bool = False,
-        handle_timeout_termination: bool = True,
-        n_steps: int = 1,
-        gamma: float = 0.99,
-        cut_ratio: float = 0.1,
-    ) -> None:
+    def __init__(self, *args: Any, cut_ratio: float = 0.1, **kwargs: Any) -> None:
+        """SB3's n-step buffer arguments (``n_steps``, ``gamma`` among them), and ``cut_ratio``."""
         if not (isinstance(cut_ratio, int | float) and 0.0 < cut_ratio < 1.0):
             raise ValueError(f"cut_ratio={cut_ratio!r} must be a number in (0, 1) (the smallest π/μ a row sums past)")
-        super().__init__(
-            buffer_size, observation_space, action_space, device, n_envs, optimize_memory_usage,
-            handle_timeout_termination, n_steps=n_steps, gamma=gamma,
-        )  # fmt: skip
+        super().__init__(*args, **kwargs)
         self.cut_ratio = float(cut_ratio)
         self.behaviour_log_probs = np.zeros((self.buffer_size, self.n_envs), dtype=np.float32)
         self.log_prob: LogProb | None = None  # the current actor's, set by CutNStepSAC
