@@ -227,6 +227,43 @@ def test_delay_shift_at_delay_zero_gives_a_belief_agent_the_true_state(tmp_path)
     assert obs.shape == (3,) and np.isclose(np.hypot(obs[0], obs[1]), 1.0)  # (cos θ, sin θ, θ̇) of now
 
 
+def test_delay_shift_main_scores_a_saved_matrix_agent_at_each_shift_and_writes_its_table(tmp_path, monkeypatch, capsys):
+    """End to end, on HalfCheetah as the matrix runs it: an A-SAC agent trained at U(1,32) (untrained here) and the
+    delay-free SAC reference, saved as the matrix saves them; every other cell has no run yet."""
+    from sb3_dfbt.evaluation.methods import method_env, method_model
+    from sb3_dfbt.report import slug
+
+    delay_shift = load_benchmark("delay_shift")
+    budget = plan.Budget(steps=100, results=tmp_path / "results", agents=tmp_path / "agents")
+    run = plan.Run("HalfCheetah-v5", "A-SAC", (1, 32), "independent", 0)
+    env = method_env(run.env_id, run.method, run.delay, arrival=run.arrival)
+    folder = budget.agents / slug(run.env_id)
+    folder.mkdir(parents=True)
+    method_model(run.method, env, seed=0).save(folder / f"{run.name(budget)}.zip")
+    for r, returns in ((run, [-300.0]), (plan.Run(run.env_id, plan.REFERENCE, None, "ordered", 0), [700.0])):
+        r.result_path(budget).parent.mkdir(parents=True, exist_ok=True)
+        saved = dict(returns=returns, agent=f"{r.name(budget)}.zip", finished_at=1.0)
+        r.result_path(budget).write_text(json.dumps(saved))
+    argv = ["delay_shift.py", "--episodes", "1", "--steps", "100", "--results", str(budget.results)]
+    monkeypatch.setattr(sys, "argv", argv + ["--agents", str(budget.agents)])
+    delay_shift.main()
+    table = (budget.results / "delay_shift_halfcheetah-v5.md").read_text()
+    assert "| A-SAC | U(1,32) independent |" in table and "| n/a |" in table
+    assert "| A-SAC | U(1,32) independent |" in capsys.readouterr().out  # printed too
+    saved = json.loads((budget.results / "delay_shift_halfcheetah-v5.json").read_text())
+    mine = {r["scored"]: r for r in saved["rows"] if r["method"] == "A-SAC" and r["trained"] == "U(1,32) independent"}
+    assert set(mine) == {t.label for t in delay_shift.SHIFTS["U(1,32) independent"]}
+    # A-SAC reads its 32-row window: scored on every link that fits it, never at Δ0 or U(1,64)
+    assert not mine["0 (true state)"]["fits"] and not mine["U(1,64) independent"]["fits"]
+    assert {label for label, r in mine.items() if r["runs"] == 1} == {label for label, r in mine.items() if r["fits"]}
+    assert sum(r["fits"] for r in mine.values()) == 5
+    home = (-300.0 - saved["r_random"]) / (700.0 - saved["r_random"])  # its saved score, on the matrix's normalisation
+    assert saved["r_sac"] == 700.0 and all(r["home"] == [pytest.approx(home)] for r in mine.values())
+    assert all(r["runs"] == 0 for r in saved["rows"] if r["method"] != "A-SAC")  # no run of theirs saved
+    cached = list((budget.results / "halfcheetah-v5" / "delay_shift").glob("*.json"))
+    assert len(cached) == 5  # each score saved as it was made: a rerun scores nothing again
+
+
 def test_loan_collect_adds_the_runs_the_matrix_lacks_and_keeps_its_own(tmp_path):
     import shutil
     import subprocess
