@@ -37,8 +37,10 @@ PHASE1_METHODS = (
 #: Issue #30's new DFBT-SAC variants (the corrected multi-step targets, the actor on what it acted on), on the
 #: paper's protocol settings, beside phase 1's cells. Chosen from the Pendulum comparisons: the variants table
 #: (benchmarks/dfbt_sac_variants.py) and the Δ16 study, whose ten best trials all had the acted inputs and a mixture
-#: or retrace target. The DFBT checkpoints are the regenerated ones, labelled in the table.
-PHASE3_METHODS = ("DFBT-SAC(1) (acted)", "DFBT-SAC (mixture, acted)", "DFBT-SAC (retrace, acted)")
+#: or retrace target. "DFBT-SAC (cut)" (the paper's actor inputs) came after the no-delay rows: there SAC with the
+#: cut 8-step target came close to 1-step SAC on its first seed, the mixture did not. The DFBT checkpoints are
+#: the regenerated ones, labelled in the table.
+PHASE3_METHODS = ("DFBT-SAC(1) (acted)", "DFBT-SAC (mixture, acted)", "DFBT-SAC (retrace, acted)", "DFBT-SAC (cut)")
 REFERENCE = "SAC (no delay)"
 #: DFBT-SAC's 8-step target alone (SB3 SAC with n_steps=8, no delay, no belief): does it cost the controller?
 EIGHT_STEP_SAC = "SAC (no delay, 8-step)"
