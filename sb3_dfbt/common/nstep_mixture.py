@@ -180,8 +180,8 @@ class CutNStepSAC(SAC):
             log_mu = np.full(len(buffer_action), -buffer_action.shape[1] * np.log(2.0))
         else:
             obs = th.as_tensor(self._last_obs, dtype=th.float32, device=self.device)  # what the actor acted on
-            log_mu = self.policy_log_prob(obs, th.as_tensor(buffer_action, dtype=th.float32, device=self.device))
-            log_mu = log_mu.cpu().numpy()
+            actions = th.as_tensor(buffer_action, dtype=th.float32, device=self.device)
+            log_mu = self.policy_log_prob(obs, actions).cpu().numpy()
         assert isinstance(replay_buffer, CutNStepReplayBuffer)
         replay_buffer.set_behaviour_log_prob(log_mu)
         super()._store_transition(replay_buffer, buffer_action, *args)
