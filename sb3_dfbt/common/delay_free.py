@@ -48,6 +48,7 @@ from stable_baselines3.sac.policies import SACPolicy
 from torch.nn import functional as F
 
 # The buffer and its file format live in buffers.py; they are named here too, where they were first.
+from sb3_dfbt.common.behaviour import actor_log_prob, behaviour_log_probs
 from sb3_dfbt.common.buffers import BUFFER_FORMAT, DelayFreeReplayBuffer, DelayFreeSamples  # noqa: F401
 from sb3_dfbt.common.callbacks import StoreBeforeCallbacks
 from sb3_dfbt.common.loading import safe_custom_objects
@@ -453,32 +454,18 @@ class DelayFreeCriticSAC(SAC):
     def _behaviour_log_probs(self, buffer_action: np.ndarray) -> np.ndarray | None:
         """log μ(a_t|v_t) of the actions just taken, per env ("retrace"/"cut" only; else None).
 
-        Called right after the env step, before any training on it, so the actor is the one that
-        acted; v_t is the input the builder holds for time t (what the agent acted on).
-
-            warm-up (SB3 samples a uniformly in the action box, i.e. on [-1, 1]^d scaled):  log μ = −d log 2
-            after it (SAC's squashed Gaussian):  log μ = log π_acting(a_t|v_t)
+        v_t is the input the builder holds for time t (what the agent acted on); see
+        :func:`~sb3_dfbt.common.behaviour.behaviour_log_probs`.
         """
         if self.n_step_correction not in BEHAVIOUR_CORRECTIONS:
             return None
         assert self._builders is not None
-        # SB3 counted this step before storing it: the action was drawn while num_timesteps − n_envs < learning_starts.
-        if self.num_timesteps - self.n_envs < self.learning_starts:
-            return np.full(len(buffer_action), -buffer_action.shape[1] * np.log(2.0))  # d = the action size
-        inputs = np.stack([b.inputs[b.t] for b in self._builders])
-        return self.policy_log_prob(inputs, buffer_action).cpu().numpy()
+        return behaviour_log_probs(self, np.stack([b.inputs[b.t] for b in self._builders]), buffer_action)
 
-    @th.no_grad()
     def policy_log_prob(self, inputs: np.ndarray | th.Tensor, actions: np.ndarray | th.Tensor) -> th.Tensor:
-        """log π(a|v) of the current actor for scaled actions a ∈ [-1, 1]^d, shape (B,).
-
-        SAC's squashed Gaussian, with SB3's own formula: a clipped inside (−1 + ε, 1 − ε) for atanh,
-        log π(a|v) = log N(atanh a; m(v), σ(v)) − Σ_k log(1 − a_k² + 1e−6).
-        """
-        inputs = th.as_tensor(inputs, dtype=th.float32, device=self.device)
-        actions = th.as_tensor(actions, dtype=th.float32, device=self.device)
-        mean, log_std, kwargs = self.actor.get_action_dist_params(inputs)
-        return self.actor.action_dist.proba_distribution(mean, log_std, **kwargs).log_prob(actions)
+        """log π(a|v) of the current actor for scaled actions a ∈ [-1, 1]^d, shape (B,)
+        (:func:`~sb3_dfbt.common.behaviour.actor_log_prob`)."""
+        return actor_log_prob(self.actor, inputs, actions, self.device)
 
     # -- the update (SB3's SAC.train with the tensors of the module docstring) ----------------------
     @th.no_grad()

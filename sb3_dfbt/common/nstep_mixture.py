@@ -14,6 +14,7 @@ rewards the policy would no longer earn: the delay-free form of ``n_step_correct
 
 from __future__ import annotations
 
+import inspect
 from collections.abc import Callable
 from typing import Any, cast
 
@@ -23,6 +24,8 @@ from stable_baselines3 import SAC
 from stable_baselines3.common.buffers import NStepReplayBuffer, ReplayBuffer
 from stable_baselines3.common.type_aliases import ReplayBufferSamples
 from stable_baselines3.common.vec_env import VecNormalize
+
+from sb3_dfbt.common.behaviour import actor_log_prob, behaviour_log_probs
 
 #: log π(a|s) of the current actor, for observations and scaled actions in [-1, 1]^d: shape (B,).
 LogProb = Callable[[th.Tensor, th.Tensor], th.Tensor]
@@ -82,8 +85,8 @@ class CutNStepReplayBuffer(MixtureNStepReplayBuffer):
     """The mixture buffer, each row cut at the first intermediate action the current policy has become unlikely to take.
 
     Each step stores log μ(a_t|s_t), the behaviour policy's log-probability of the action when it was taken
-    (``add(..., behaviour_log_prob=)``). At sampling, with π the current actor and ρ_i = π(a_{j+i}|s_{j+i}) /
-    μ(a_{j+i}|s_{j+i}) for the intermediate actions i = 1..m−1 of a mixture row of m steps::
+    (given by ``set_behaviour_log_prob`` before each ``add``). At sampling, with π the current actor and
+    ρ_i = π(a_{j+i}|s_{j+i}) / μ(a_{j+i}|s_{j+i}) for the intermediate actions i = 1..m−1 of a mixture row of m steps::
 
         c = min{i ≥ 1 : ρ_i < cut_ratio}  (∞ when there is none),   m' = min(m, c)
         y_j = Σ_{i=0}^{m'-1} γ^i r_{j+i} + γ^{m'} (1 − d_{j+m'−1}) Q̄(s_{j+m'}, ·)
@@ -159,7 +162,9 @@ class CutNStepSAC(SAC):
         if kwargs.get("replay_buffer_class") not in (None, CutNStepReplayBuffer):
             raise ValueError("CutNStepSAC brings its own buffer (CutNStepReplayBuffer); drop replay_buffer_class")
         buffer_kwargs = dict(kwargs.pop("replay_buffer_kwargs", None) or {})
-        buffer_kwargs.update(n_steps=n_steps, gamma=kwargs.get("gamma", 0.99), cut_ratio=cut_ratio)
+        # SB3 hands γ only to its own n-step buffer; this one gets the agent's (SAC's default where none is given).
+        gamma = kwargs.get("gamma", inspect.signature(SAC).parameters["gamma"].default)
+        buffer_kwargs.update(n_steps=n_steps, gamma=gamma, cut_ratio=cut_ratio)
         kwargs.update(replay_buffer_class=CutNStepReplayBuffer, replay_buffer_kwargs=buffer_kwargs)
         super().__init__(policy, env, **kwargs)
 
@@ -168,20 +173,12 @@ class CutNStepSAC(SAC):
         assert isinstance(self.replay_buffer, CutNStepReplayBuffer)
         self.replay_buffer.log_prob = self.policy_log_prob
 
-    @th.no_grad()
     def policy_log_prob(self, obs: th.Tensor, actions: th.Tensor) -> th.Tensor:
-        """log π(a|s) of the current actor for scaled actions a in [-1, 1]^d (SB3's squashed Gaussian)."""
-        mean, log_std, kwargs = self.actor.get_action_dist_params(obs)
-        return self.actor.action_dist.proba_distribution(mean, log_std, **kwargs).log_prob(actions)
+        """log π(a|s) of the current actor (:func:`~sb3_dfbt.common.behaviour.actor_log_prob`)."""
+        return actor_log_prob(self.actor, obs, actions, self.device)
 
     def _store_transition(self, replay_buffer: ReplayBuffer, buffer_action: np.ndarray, *args: Any) -> None:
-        # SB3 counted this step before storing it: the action was drawn while num_timesteps − n_envs < learning_starts.
-        if self.num_timesteps - self.n_envs < self.learning_starts:
-            log_mu = np.full(len(buffer_action), -buffer_action.shape[1] * np.log(2.0))
-        else:
-            obs = th.as_tensor(self._last_obs, dtype=th.float32, device=self.device)  # what the actor acted on
-            actions = th.as_tensor(buffer_action, dtype=th.float32, device=self.device)
-            log_mu = self.policy_log_prob(obs, actions).cpu().numpy()
         assert isinstance(replay_buffer, CutNStepReplayBuffer)
-        replay_buffer.set_behaviour_log_prob(log_mu)
+        assert isinstance(self._last_obs, np.ndarray)  # a Box env (what the actor acted on)
+        replay_buffer.set_behaviour_log_prob(behaviour_log_probs(self, self._last_obs, buffer_action))
         super()._store_transition(replay_buffer, buffer_action, *args)
