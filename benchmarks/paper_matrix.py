@@ -48,6 +48,8 @@ checks again: a run that another call on the same results folder finished meanwh
 again. A run in training holds its segment folder's lock (host and PID): a second call on the same
 agents folder skips it with a ``SKIPPED`` line naming the holder and leaves it pending (two calls at once
 should still take different rows, ``--settings`` or ``--methods``: each skips the runs the other has started).
+``--seeds`` narrows a selection too, for example to screen every variant on seed 0 before its other seeds; a
+method, setting or seed that matches no planned run is refused before anything starts.
 The workers die with this script, also when it is killed with ``kill -9``, so a rerun never trains beside
 an orphan; the lock a killed run leaves is taken over by the next call on the same host.
 
@@ -116,6 +118,9 @@ def make_parser() -> argparse.ArgumentParser:
     parser.add_argument(
         "--settings", nargs="+", help="only these rows' runs, as the tables write them: 32, 'U(1,32) independent', ..."
     )
+    parser.add_argument(
+        "--seeds", type=int, nargs="+", help="only these seeds' runs (for example seed 0 of every variant first)"
+    )
     parser.add_argument("--list", action="store_true", help="print what is done and pending, run nothing")
     parser.add_argument(
         "--tables", action="store_true", help="only rebuild the tables and plots from saved runs (of every phase)"
@@ -157,11 +162,20 @@ def main() -> None:
         parser.error("--workers, --steps, --eval-every and --episodes must be >= 1, and --stop-after > 0")
     budget = Budget(args.steps, args.eval_every, args.episodes, args.results, args.agents)
     planned = planned_runs(args.phase)
+    for flag, asked, known in (
+        ("--methods", args.methods, {r.method for r in planned}),
+        ("--settings", args.settings, {r.setting for r in planned}),
+        ("--seeds", args.seeds, {r.seed for r in planned}),
+    ):
+        unknown = [v for v in asked or () if v not in known]
+        if unknown:
+            parser.error(f"{flag} {unknown} match no run of phase(s) {args.phase}; they plan {sorted(map(str, known))}")
     selected = [
         r
         for r in planned
         if (args.methods is None or r.method in args.methods)
         and (args.settings is None or r.setting in args.settings or r.method == REFERENCE)
+        and (args.seeds is None or r.seed in args.seeds)
     ]
     pending = [r for r in selected if not r.result_path(budget).is_file()]
     every_run = planned_runs(PHASES)

@@ -360,6 +360,20 @@ def test_list_times_a_later_phase_by_the_finished_runs_of_an_earlier_one(tmp_pat
     assert capsys.readouterr().out.startswith("144 runs planned, 1 done, 143 pending")
 
 
+def test_seeds_select_runs_and_a_value_that_matches_no_run_is_refused(tmp_path, monkeypatch, capsys):
+    argv = ["paper_matrix.py", "--phase", "3", "--list", "--results", str(tmp_path), "--agents", str(tmp_path)]
+    monkeypatch.setattr("sys.argv", [*argv, "--seeds", "0", "--methods", "DFBT-SAC (cut)"])
+    paper_matrix.main()
+    pending = [line for line in capsys.readouterr().out.splitlines() if line.startswith("  pending:")]
+    # DFBT-SAC (cut) at Δ32, Δ128 and U(1,32) independent, seed 0 only.
+    assert len(pending) == 3 and all(line.endswith("DFBT-SAC (cut) seed 0") for line in pending)
+    for wrong in (["--seeds", "3"], ["--methods", "DFBT-SAC (typo)"], ["--settings", "U(1,33) independent"]):
+        monkeypatch.setattr("sys.argv", [*argv, *wrong])
+        with pytest.raises(SystemExit):  # before any work, with the values the phases do plan
+            paper_matrix.main()
+        assert "match no run of phase(s) [3]" in capsys.readouterr().err
+
+
 def test_a_call_that_trains_one_phase_still_tables_every_phase(tmp_path, monkeypatch):
     # A lane training phase 2's Hopper runs once rewrote HalfCheetah's table with only its phase-2 cells.
     tabled = {}
