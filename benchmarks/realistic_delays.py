@@ -44,10 +44,11 @@ import numpy as np
 import torch as th
 from belief_accuracy import ensure_dataset  # a sibling script: Python puts benchmarks/ on sys.path to run one
 from delayed_control import belief_section, check_belief, pretrain
+from matrix.beliefs import check_record, load_check
 
 from sb3_dfbt.evaluation import normalized_return, random_returns
 from sb3_dfbt.evaluation.methods import NEEDS_BELIEF, method_inputs, result_counts, train_and_evaluate
-from sb3_dfbt.files import write_text_atomic
+from sb3_dfbt.files import file_sha256, write_text_atomic
 from sb3_dfbt.report import (
     header,
     machine_description,
@@ -160,8 +161,14 @@ def jobs_to_run(args: argparse.Namespace, beliefs: dict[str, str]) -> list[tuple
 
 def the_belief(args: argparse.Namespace) -> tuple[dict[str, str], dict[str, Any]]:
     """The committed DFBT checkpoint (for Pendulum pretrained here first when missing), checked against the
-    no-change guess."""
+    no-change guess, or for HalfCheetah the matrix's committed check of that same file."""
     out = Path(the_belief_path(args))
+    if TASKS[args.env].belief is not None and check_record(out).is_file():
+        # The matrix's committed record of the same checkpoint (its SHA-256 says so): a fresh clone has the
+        # checkpoint but not the dataset it was checked on.
+        record = load_check(out)
+        if out.is_file() and record["sha256"] == file_sha256(out):
+            return {"dfbt": str(out)}, record
     if not out.exists():
         if TASKS[args.env].belief is not None:
             raise SystemExit(

@@ -52,3 +52,24 @@ def test_the_halfcheetah_task_is_one_lossy_gamma_setting_on_the_matrixs_committe
     assert all("/halfcheetah-v5/" in j[-1] and j[-1].endswith("--50000.json") for j in jobs)
     with pytest.raises(SystemExit):
         bench.parse_args(["--env", "HalfCheetah-v5", "--settings", "U(1,16), 10% loss"])  # Pendulum's, not its own
+
+
+def test_halfcheetah_takes_the_matrixs_committed_check_of_the_same_checkpoint_without_its_dataset(tmp_path):
+    import shutil
+
+    bench = load_benchmark("realistic_delays")
+    args = bench.parse_args(["--env", "HalfCheetah-v5", "--folder", str(tmp_path / "realistic_delays")])
+    args.data_root = tmp_path / "no-datasets-here"
+    committed = bench.FOLDER.parent / "paper_matrix" / "halfcheetah-v5"
+    mine = tmp_path / "paper_matrix" / "halfcheetah-v5"
+    mine.mkdir(parents=True)
+    for name in ("dfbt-h32-u20000.pt", "dfbt-h32-u20000.check.json"):
+        shutil.copy(committed / name, mine / name)
+    beliefs, check = bench.the_belief(args)
+    assert beliefs == {"dfbt": bench.the_belief_path(args)}
+    assert set(check["errors"]) == set(range(1, 33)) and check["path"] == bench.the_belief_path(args)
+    assert "| DFBT | `dfbt-h32-u20000.pt` |" in "\n".join(bench.belief_section({"dfbt": check}, bench.HORIZON))
+    with open(mine / "dfbt-h32-u20000.pt", "ab") as f:
+        f.write(b"\0")  # other bytes under the same name: the record is not theirs, so it is checked afresh
+    with pytest.raises(FileNotFoundError, match="no Minari dataset"):
+        bench.the_belief(args)  # ... on a dataset this machine does not have
