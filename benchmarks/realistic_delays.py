@@ -28,7 +28,9 @@ ADRL, BPQL and SAC on the DFBT belief. Its belief is the matrix's regenerated h3
 matrix.
 
 Each finished run is a JSON under ``results/realistic_delays/runs/<env>``, written atomically; the same command
-skips it, so the table can be built over several sessions. Writes ``results/realistic_delays/<env>.{md,csv,png}``.
+skips it, so the table can be built over several sessions. A run in progress is saved every curve point
+(``runs/realistic_delays/<env>/<run>/``, git-ignored), so a killed one goes on from there. Writes
+``results/realistic_delays/<env>.{md,csv,png}``.
 """
 
 from __future__ import annotations
@@ -63,6 +65,7 @@ from sb3_dfbt.report import (
 
 HERE = Path(__file__).resolve().parent
 FOLDER = HERE / "results" / "realistic_delays"
+SEGMENTS = HERE / "runs" / "realistic_delays"
 HORIZON = 32
 REFERENCE = "SAC (no delay)"
 METHODS = ("DFBT-SAC", "DFBT-SAC(1)", "DFBT-SAC(1) (acted)", "SAC on DFBT belief", "BPQL", "ADRL", "A-SAC")
@@ -97,6 +100,8 @@ class Task:
     #: The committed DFBT checkpoint, relative to this folder; ``None``: pretrained here for ``--pretrain-updates``.
     belief: str | None = None
     sac_kwargs: dict[str, Any] = field(default_factory=dict)
+    #: Env steps between learning-curve points, and between the saved segments a killed run resumes from.
+    eval_every: int = 2_000
 
 
 #: The paper matrix's regenerated h32 checkpoint, committed with the matrix (``paper_matrix.py --pretrain-only``).
@@ -111,6 +116,7 @@ TASKS = {
         50_000,
         belief=HALFCHEETAH_BELIEF,
         sac_kwargs=dict(learning_starts=5_000),
+        eval_every=5_000,  # the matrix's: a 1000-step episode's curve point costs more than 2000 steps of training
     ),
 }
 
@@ -119,9 +125,13 @@ def run_path(runs: Path, setting: str, method: str, seed: int, steps: int) -> Pa
     return runs / f"{slug(setting)}--{slug(method)}--seed{seed}--{steps}.json"
 
 
-def run_one(job: tuple[str, str, str, int, int, dict[str, str], str]) -> dict[str, Any]:
-    """Train and score one (env, setting, method, seed); save it (runs in a worker process)."""
-    env, setting, method, seed, steps, beliefs, out = job
+def run_one(job: tuple[str, str, str, int, int, dict[str, str], str, str]) -> dict[str, Any]:
+    """Train and score one (env, setting, method, seed); save it (runs in a worker process).
+
+    The run is saved every ``eval_every`` steps in ``segments`` (git-ignored): a run killed with its session
+    goes on from there next time. The folder is removed once the result is saved.
+    """
+    env, setting, method, seed, steps, beliefs, segments, out = job
     th.set_num_threads(1)
     task = TASKS[env]
     spec = task.settings.get(setting, dict(delay=1))  # the delay-free reference ignores the delay
@@ -135,6 +145,9 @@ def run_one(job: tuple[str, str, str, int, int, dict[str, str], str]) -> dict[st
         sac_kwargs=task.sac_kwargs or None,
         loss=spec.get("loss", 0.0),
         action_delay=spec.get("action_delay", 0),
+        eval_every=task.eval_every,
+        resume_dir=segments,
+        segment=task.eval_every,
     )
     result.update(
         setting=setting, beliefs={k: Path(v).name for k, v in beliefs.items()} if method in NEEDS_BELIEF else {}
@@ -155,7 +168,8 @@ def jobs_to_run(args: argparse.Namespace, beliefs: dict[str, str]) -> list[tuple
     for setting, method, seed in todo:
         out = run_path(runs_folder(args), setting, method, seed, args.steps)
         if not out.exists():
-            jobs.append((args.env, setting, method, seed, args.steps, beliefs, str(out)))
+            segments = args.segments / slug(args.env) / out.stem
+            jobs.append((args.env, setting, method, seed, args.steps, beliefs, str(segments), str(out)))
     return jobs
 
 
@@ -289,6 +303,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--pretrain-updates", type=int, default=3000, help="the DFBT belief's pretraining updates")
     parser.add_argument("--data-root", type=Path, default=HERE / "data" / "minari")
     parser.add_argument("--folder", type=Path, default=FOLDER)
+    parser.add_argument(
+        "--segments", type=Path, default=SEGMENTS, help="where unfinished runs are saved to resume from (not committed)"
+    )
     parser.add_argument("--table-only", action="store_true", help="rebuild the table from the saved runs")
     args = parser.parse_args(argv)
     task = TASKS[args.env]

@@ -1,6 +1,7 @@
 """benchmarks/realistic_delays.py on a tiny budget: its settings build, runs resume from files, the table counts."""
 
 import json
+from pathlib import Path
 
 import pytest
 from helpers import load_benchmark
@@ -24,12 +25,14 @@ def test_tiny_runs_are_saved_skipped_when_done_and_tabled(tmp_path, capsys):
     bench = load_benchmark("realistic_delays")
     args = bench.parse_args(
         ["--settings", "U(1,16), 10% loss", "--methods", "BPQL", "--seeds", "0", "--steps", "200",
-         "--folder", str(tmp_path)]
+         "--folder", str(tmp_path), "--segments", str(tmp_path / "segments")]
     )  # fmt: skip
     jobs = bench.jobs_to_run(args, beliefs={})
     assert [(j[1], j[2]) for j in jobs] == [("SAC (no delay)", "SAC (no delay)"), ("U(1,16), 10% loss", "BPQL")]
+    assert all(Path(j[-2]).parent == tmp_path / "segments" / "pendulum-v1" for j in jobs)  # a folder per run
     for job in jobs:
         bench.run_one(job)
+        assert not Path(job[-2]).exists()  # finished: its segments are removed, its result saved
     assert bench.jobs_to_run(args, beliefs={}) == []  # a finished run is not trained again
     saved = json.loads(next((tmp_path / "runs" / "pendulum-v1").glob("u-1-16--10-loss--bpql--*")).read_text())
     assert saved["loss"] == 0.1 and saved["dropped_transitions"] >= 0
@@ -49,6 +52,7 @@ def test_the_halfcheetah_task_is_one_lossy_gamma_setting_on_the_matrixs_committe
         bench.the_belief(args)  # no checkpoint there: the command that makes it, before any run
     jobs = bench.jobs_to_run(args, beliefs={"dfbt": "belief.pt"})
     assert len(jobs) == 3 + 5 * 3 and {j[0] for j in jobs} == {"HalfCheetah-v5"}
+    assert bench.TASKS["HalfCheetah-v5"].eval_every == 5_000  # the matrix's curve interval, and segment
     assert all("/halfcheetah-v5/" in j[-1] and j[-1].endswith("--50000.json") for j in jobs)
     with pytest.raises(SystemExit):
         bench.parse_args(["--env", "HalfCheetah-v5", "--settings", "U(1,16), 10% loss"])  # Pendulum's, not its own
