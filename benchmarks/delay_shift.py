@@ -134,19 +134,34 @@ def shift_env(run, target: Target, budget: Budget):
     )
 
 
-def shift_returns(run: Run, result: dict, target: Target, budget: Budget, episodes: int):
-    """The agent's returns at ``target`` (saved, or measured now and saved); ``None`` where it cannot be scored."""
+def cached_returns(run: Run, result: dict, target: Target, budget: Budget, episodes: int) -> tuple[Path, list | None]:
+    """Where the agent's score at ``target`` is saved, and the saved returns (``None``: not scored yet, or the
+    agent was trained again since)."""
     label = target.label
     cache = budget.results / slug(run.env_id) / "delay_shift" / f"{run.name(budget)}@{slug(label)}_{episodes}ep.json"
     if cache.is_file():
         saved = json.loads(cache.read_text())
         if saved["agent_finished_at"] == result["finished_at"]:
-            return saved["returns"]
+            return cache, saved["returns"]
+    return cache, None
+
+
+def agent_file(run: Run, result: dict, budget: Budget) -> Path:
+    """The trained agent (not committed: a fresh clone has only the scores saved while it existed)."""
+    return budget.agents / slug(run.env_id) / result["agent"]
+
+
+def shift_returns(run: Run, result: dict, target: Target, budget: Budget, episodes: int):
+    """The agent's returns at ``target`` (saved, or measured now and saved); ``None`` where it cannot be scored."""
+    label = target.label
+    cache, saved = cached_returns(run, result, target, budget, episodes)
+    if saved is not None:
+        return saved
     env = shift_env(run, target, budget)
     if env is None:
         return None
     # Loaded without the env: a belief agent keeps the env's belief (h128 at U(1,64)), not its own.
-    agent = load_agent(run.method, budget.agents / slug(run.env_id) / result["agent"])
+    agent = load_agent(run.method, agent_file(run, result, budget))
     returns = [float(x) for x in evaluate_returns(agent, env, episodes, EVAL_SEED_OFFSET)]
     record = dict(
         agent=result["agent"], agent_finished_at=result["finished_at"], scored=label, episodes=episodes, returns=returns
@@ -189,9 +204,17 @@ def shift_rows(runs: list, results: dict, budget: Budget, episodes: int, r_rando
     rows = []
     for trained, method, target in tqdm(cells, desc="delay-shift cells"):
         mine = [r for r in runs if r.method == method and r.setting == trained and r in results]
+        # A run whose agent is gone (another machine's, or lost with one) and that was never scored here is left
+        # out of the cell, at home too, so both columns are over the same runs; the table counts it.
+        absent = [
+            r
+            for r in mine
+            if cached_returns(r, results[r], target, budget, episodes)[1] is None
+            and not agent_file(r, results[r], budget).is_file()
+        ]
+        mine = [r for r in mine if r not in absent]
         home = [normalized_return(float(np.mean(results[r]["returns"])), r_random, r_sac) for r in mine]
-        label = target.label
-        scores = []
+        label, scores = target.label, []
         for r in mine:
             ret = shift_returns(r, results[r], target, budget, episodes)
             if ret is None:
@@ -203,6 +226,7 @@ def shift_rows(runs: list, results: dict, budget: Budget, episodes: int, r_rando
                 trained=trained,
                 scored=label,
                 runs=len(scores),
+                absent=len(absent) if fits(method, target) else 0,
                 home=home,
                 scores=scores,
                 fits=fits(method, target),
@@ -225,7 +249,9 @@ def report(args: argparse.Namespace, budget: Budget, rows: list[dict], r_sac: fl
         "windows keep the trained length (32); n/a: the agent reads the window itself, and 64 steps do not fit in it "
         "(U(1,64)) or there is no window (0: the env with no delay, where an agent on a belief sees the true state, "
         "and its score is the controller's quality without forecast error); "
-        "– with runs 0 where the agent exists: the belief of that horizon (h128) is not pretrained yet",
+        "– with runs 0 where the agent exists: the belief of that horizon (h128) is not pretrained yet; "
+        "its score there: the same runs at the delay they trained on; agents absent: finished runs never scored at "
+        "that delay whose agent is not on this machine (agents are not committed), left out of both columns",
         command=script_command(__file__),
         machine=machine_description(versions=["torch"]),
     )
@@ -237,11 +263,12 @@ def report(args: argparse.Namespace, budget: Budget, rows: list[dict], r_sac: fl
                 "its score there": fmt(r["home"]),
                 "scored at": r["scored"],
                 "runs": r["runs"],
+                "agents absent": r.get("absent", 0),
                 "normalised": fmt(r["scores"]) if r["fits"] else "n/a",
             }
             for r in rows
         ],
-        align="llllrl",
+        align="llllrrl",
     )
     out = budget.results / f"delay_shift_{slug(args.env)}"
     write_markdown(out.with_suffix(".md"), lines)

@@ -262,6 +262,19 @@ def test_delay_shift_main_scores_a_saved_matrix_agent_at_each_shift_and_writes_i
     assert all(r["runs"] == 0 for r in saved["rows"] if r["method"] != "A-SAC")  # no run of theirs saved
     cached = list((budget.results / "halfcheetah-v5" / "delay_shift").glob("*.json"))
     assert len(cached) == 5  # each score saved as it was made: a rerun scores nothing again
+    assert all(r["absent"] == 0 for r in saved["rows"])
+    # On a fresh clone the agent is gone: its saved scores stay, and a link it was never scored on (here one
+    # whose score is removed) leaves it out of that row, at home too, and counts it instead of failing.
+    (folder / f"{run.name(budget)}.zip").unlink()
+    gamma = next(p for p in cached if "gamma" in p.name)
+    gamma.unlink()
+    delay_shift.main()
+    again = json.loads((budget.results / "delay_shift_halfcheetah-v5.json").read_text())
+    mine = {r["scored"]: r for r in again["rows"] if r["method"] == "A-SAC" and r["trained"] == "U(1,32) independent"}
+    lost = mine["Gamma(8, 2, max 32) independent"]
+    assert (lost["runs"], lost["absent"], lost["home"], lost["scores"]) == (0, 1, [], [])
+    assert mine["8"]["runs"] == 1 and mine["8"]["absent"] == 0  # still read from its saved score
+    assert "| agents absent |" in (budget.results / "delay_shift_halfcheetah-v5.md").read_text()
 
 
 def test_loan_collect_adds_the_runs_the_matrix_lacks_and_keeps_its_own(tmp_path):
