@@ -54,6 +54,7 @@ from tqdm.auto import tqdm
 
 from sb3_dfbt.belief import load_belief
 from sb3_dfbt.belief.evaluate import check_beats_no_change, held_out_split
+from sb3_dfbt.belief.pretrain import recorded_path
 from sb3_dfbt.cli import main as cli
 from sb3_dfbt.cli import parse_delay_arg
 from sb3_dfbt.data import WindowDataset, load_episodes
@@ -200,7 +201,8 @@ def pretrain(
                     val_fraction=VAL_FRACTION,
                     test_fraction=TEST_FRACTION,
                     wall_seconds=round(seconds, 1),
-                    command="sb3-dfbt " + " ".join(argv),
+                    # as run from the working folder: no absolute folder of this machine in a committed file
+                    command="sb3-dfbt " + " ".join(map(recorded_path, argv)),
                     machine=machine_description(versions=["torch"]),
                     date=utc_date(),
                 ),

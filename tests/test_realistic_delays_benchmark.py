@@ -77,3 +77,17 @@ def test_halfcheetah_takes_the_matrixs_committed_check_of_the_same_checkpoint_wi
         f.write(b"\0")  # other bytes under the same name: the record is not theirs, so it is checked afresh
     with pytest.raises(FileNotFoundError, match="no Minari dataset"):
         bench.the_belief(args)  # ... on a dataset this machine does not have
+
+
+def test_a_pretrained_beliefs_record_names_no_folder_of_the_machine_that_made_it(tmp_path, monkeypatch):
+    delayed_control = load_benchmark("delayed_control")
+    seen = []
+    monkeypatch.setattr(delayed_control, "cli", lambda argv: seen.append(argv) or Path(argv[-2]).write_bytes(b"ckpt"))
+    monkeypatch.chdir(tmp_path)
+    out = tmp_path / "results" / "dfbt-h32-u3000.pt"
+    out.parent.mkdir()
+    delayed_control.pretrain("sb3-dfbt/pendulum-mixed-v0", Path("data/minari"), "dfbt", 32, 3000, 1, out, 0)
+    assert str(tmp_path / "data" / "minari") in seen[0]  # the call itself gets the absolute root...
+    command = json.loads(out.with_suffix(".json").read_text())["command"]
+    assert str(tmp_path) not in command  # ...the committed record, the paths as run from the working folder
+    assert "--root data/minari" in command and "--out results/dfbt-h32-u3000.pt" in command
