@@ -91,3 +91,22 @@ def test_a_pretrained_beliefs_record_names_no_folder_of_the_machine_that_made_it
     command = json.loads(out.with_suffix(".json").read_text())["command"]
     assert str(tmp_path) not in command  # ...the committed record, the paths as run from the working folder
     assert "--root data/minari" in command and "--out results/dfbt-h32-u3000.pt" in command
+
+
+def test_git_keeps_the_tables_inputs_the_runs_and_the_belief(tmp_path):
+    """Git ignores ``runs/`` (trained agents) and ``*.pt``: this table's run JSONs and belief must still be
+    committed, or a fresh clone trains them again (the HalfCheetah checkpoints were once lost that way)."""
+    import shutil
+    import subprocess
+
+    git = shutil.which("git")
+    repo = Path(__file__).resolve().parents[1]
+    if git is None or not (repo / ".git").exists():
+        pytest.skip("needs git and this checkout's .git")  # an installed package: no .gitignore to check
+    bench = load_benchmark("realistic_delays")
+    folder = bench.FOLDER.relative_to(repo)
+    kept = [folder / "runs" / "pendulum-v1" / "x--seed0--10000.json", folder / f"dfbt-h{bench.HORIZON}-u3000.pt"]
+    ignored = [bench.SEGMENTS.relative_to(repo) / "pendulum-v1" / "x--seed0--10000" / "state.json"]
+    paths = [str(p) for p in (*kept, *ignored)]
+    out = subprocess.run([git, "check-ignore", "--no-index", *paths], cwd=repo, capture_output=True, text=True)
+    assert out.stdout.split() == [str(p) for p in ignored]
