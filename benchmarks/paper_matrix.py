@@ -151,6 +151,18 @@ def make_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def refuse_unmatched(parser: argparse.ArgumentParser, args: argparse.Namespace, planned: list) -> None:
+    """Stop before any work where a ``--methods``, ``--settings`` or ``--seeds`` value matches no planned run."""
+    for flag, asked, known in (
+        ("--methods", args.methods, {r.method for r in planned}),
+        ("--settings", args.settings, {r.setting for r in planned}),
+        ("--seeds", args.seeds, {r.seed for r in planned}),
+    ):
+        unknown = [v for v in asked or () if v not in known]
+        if unknown:
+            parser.error(f"{flag} {unknown} match no run of phase(s) {args.phase}; they plan {sorted(map(str, known))}")
+
+
 def main() -> None:
     parser = make_parser()
     args = parser.parse_args()
@@ -162,14 +174,7 @@ def main() -> None:
         parser.error("--workers, --steps, --eval-every and --episodes must be >= 1, and --stop-after > 0")
     budget = Budget(args.steps, args.eval_every, args.episodes, args.results, args.agents)
     planned = planned_runs(args.phase)
-    for flag, asked, known in (
-        ("--methods", args.methods, {r.method for r in planned}),
-        ("--settings", args.settings, {r.setting for r in planned}),
-        ("--seeds", args.seeds, {r.seed for r in planned}),
-    ):
-        unknown = [v for v in asked or () if v not in known]
-        if unknown:
-            parser.error(f"{flag} {unknown} match no run of phase(s) {args.phase}; they plan {sorted(map(str, known))}")
+    refuse_unmatched(parser, args, planned)
     selected = [
         r
         for r in planned
