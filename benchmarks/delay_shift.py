@@ -151,10 +151,18 @@ def agent_file(run: Run, result: dict, budget: Budget) -> Path:
     return budget.agents / slug(run.env_id) / result["agent"]
 
 
-def shift_returns(run: Run, result: dict, target: Target, budget: Budget, episodes: int):
-    """The agent's returns at ``target`` (saved, or measured now and saved); ``None`` where it cannot be scored."""
+def shift_returns(
+    run: Run,
+    result: dict,
+    target: Target,
+    budget: Budget,
+    episodes: int,
+    cached: tuple[Path, list | None] | None = None,
+):
+    """The agent's returns at ``target`` (saved, or measured now and saved); ``None`` where it cannot be scored.
+    ``cached``: what ``cached_returns`` gave for it, where the caller has read it already."""
     label = target.label
-    cache, saved = cached_returns(run, result, target, budget, episodes)
+    cache, saved = cached if cached is not None else cached_returns(run, result, target, budget, episodes)
     if saved is not None:
         return saved
     env = shift_env(run, target, budget)
@@ -206,17 +214,13 @@ def shift_rows(runs: list, results: dict, budget: Budget, episodes: int, r_rando
         mine = [r for r in runs if r.method == method and r.setting == trained and r in results]
         # A run whose agent is gone (another machine's, or lost with one) and that was never scored here is left
         # out of the cell, at home too, so both columns are over the same runs; the table counts it.
-        absent = [
-            r
-            for r in mine
-            if cached_returns(r, results[r], target, budget, episodes)[1] is None
-            and not agent_file(r, results[r], budget).is_file()
-        ]
+        cached = {r: cached_returns(r, results[r], target, budget, episodes) for r in mine}  # each file read once
+        absent = [r for r in mine if cached[r][1] is None and not agent_file(r, results[r], budget).is_file()]
         mine = [r for r in mine if r not in absent]
         home = [normalized_return(float(np.mean(results[r]["returns"])), r_random, r_sac) for r in mine]
         label, scores = target.label, []
         for r in mine:
-            ret = shift_returns(r, results[r], target, budget, episodes)
+            ret = shift_returns(r, results[r], target, budget, episodes, cached[r])
             if ret is None:
                 break
             scores.append(normalized_return(float(np.mean(ret)), r_random, r_sac))

@@ -20,7 +20,8 @@ stands in for a recorded one and is labelled so. All arrive in order (``arrival=
 
 The one DFBT belief (horizon 32, which covers every setting's window H + κ) is pretrained for
 ``--pretrain-updates`` on Pendulum's mixed dataset (collected by ``belief_accuracy.py`` when missing) and
-committed beside the runs, with a JSON of how it was made.
+committed beside the runs, with a JSON of how it was made and its check against the no-change guess
+(``.check.json``, with its SHA-256): a fresh clone has the checkpoint but not the dataset to check it on.
 
 HalfCheetah-v5 (``--env HalfCheetah-v5``) has one setting at the paper matrix's protocol (50k steps, 5000 random
 steps first, 3 seeds): Gamma(8, 2, max 32) latencies with 10% of the states lost, for DFBT-SAC, DFBT-SAC(1),
@@ -45,12 +46,12 @@ from typing import Any
 import numpy as np
 import torch as th
 from belief_accuracy import ensure_dataset  # a sibling script: Python puts benchmarks/ on sys.path to run one
-from delayed_control import belief_section, check_belief, pretrain
-from matrix.beliefs import check_record, load_check
+from delayed_control import belief_section, pretrain
+from matrix.beliefs import recorded_check
 
 from sb3_dfbt.evaluation import normalized_return, random_returns
 from sb3_dfbt.evaluation.methods import NEEDS_BELIEF, method_inputs, result_counts, train_and_evaluate
-from sb3_dfbt.files import file_sha256, write_text_atomic
+from sb3_dfbt.files import write_text_atomic
 from sb3_dfbt.report import (
     header,
     machine_description,
@@ -174,15 +175,10 @@ def jobs_to_run(args: argparse.Namespace, beliefs: dict[str, str]) -> list[tuple
 
 
 def the_belief(args: argparse.Namespace) -> tuple[dict[str, str], dict[str, Any]]:
-    """The committed DFBT checkpoint (for Pendulum pretrained here first when missing), checked against the
-    no-change guess, or for HalfCheetah the matrix's committed check of that same file."""
+    """The committed DFBT checkpoint (for Pendulum pretrained here first when missing) and its check against the
+    no-change guess: the check committed beside it while it is the same file, so a fresh clone, which has no
+    dataset, needs none (for HalfCheetah the matrix's record of that same checkpoint)."""
     out = Path(the_belief_path(args))
-    if TASKS[args.env].belief is not None and check_record(out).is_file():
-        # The matrix's committed record of the same checkpoint (its SHA-256 says so): a fresh clone has the
-        # checkpoint but not the dataset it was checked on.
-        record = load_check(out)
-        if out.is_file() and record["sha256"] == file_sha256(out):
-            return {"dfbt": str(out)}, record
     if not out.exists():
         if TASKS[args.env].belief is not None:
             raise SystemExit(
@@ -191,7 +187,9 @@ def the_belief(args: argparse.Namespace) -> tuple[dict[str, str], dict[str, Any]
             )
         dataset_id = ensure_dataset(args.env, args.data_root, 0)
         pretrain(dataset_id, args.data_root, "dfbt", HORIZON, args.pretrain_updates, 1, out, 0)
-    return {"dfbt": str(out)}, check_belief(str(out), HORIZON, args.data_root)
+    check = recorded_check(out, HORIZON, args.data_root)
+    assert check is not None  # the checkpoint exists, so it was checked if its record was not of it
+    return {"dfbt": str(out)}, check
 
 
 def saved_runs(folder: Path, steps: int) -> list[dict[str, Any]]:

@@ -79,6 +79,32 @@ def test_halfcheetah_takes_the_matrixs_committed_check_of_the_same_checkpoint_wi
         bench.the_belief(args)  # ... on a dataset this machine does not have
 
 
+def test_pendulum_takes_its_committed_check_of_the_committed_belief_without_the_dataset(tmp_path, monkeypatch):
+    import shutil
+    import sys
+
+    from sb3_dfbt.files import file_sha256
+
+    bench = load_benchmark("realistic_delays")
+    args = bench.parse_args(["--folder", str(tmp_path)])
+    args.data_root = tmp_path / "no-datasets-here"  # a fresh clone: the checkpoint and its record, no dataset
+    name = Path(bench.the_belief_path(args)).name
+    for suffix in (".pt", ".json", ".check.json"):
+        shutil.copy(bench.FOLDER / name.replace(".pt", suffix), tmp_path / name.replace(".pt", suffix))
+    beliefs, check = bench.the_belief(args)
+    assert beliefs == {"dfbt": str(tmp_path / name)} and set(check["errors"]) == set(range(1, 33))
+    assert check["sha256"] == file_sha256(tmp_path / name)  # the record is of these very bytes
+    with open(tmp_path / name, "ab") as f:
+        f.write(b"\0")
+
+    def check_belief(path, horizon, data_root):
+        raise RuntimeError(f"checked afresh: {Path(path).name}, h{horizon}")
+
+    monkeypatch.setattr(sys.modules["matrix.beliefs"], "check_belief", check_belief)
+    with pytest.raises(RuntimeError, match=f"checked afresh: {name}, h32"):
+        bench.the_belief(args)  # other bytes under the same name: the record is not theirs
+
+
 def test_a_pretrained_beliefs_record_names_no_folder_of_the_machine_that_made_it(tmp_path, monkeypatch):
     delayed_control = load_benchmark("delayed_control")
     seen = []
@@ -105,7 +131,8 @@ def test_git_keeps_the_tables_inputs_the_runs_and_the_belief(tmp_path):
         pytest.skip("needs git and this checkout's .git")  # an installed package: no .gitignore to check
     bench = load_benchmark("realistic_delays")
     folder = bench.FOLDER.relative_to(repo)
-    kept = [folder / "runs" / "pendulum-v1" / "x--seed0--10000.json", folder / f"dfbt-h{bench.HORIZON}-u3000.pt"]
+    belief = folder / f"dfbt-h{bench.HORIZON}-u3000.pt"
+    kept = [folder / "runs" / "pendulum-v1" / "x--seed0--10000.json", belief, belief.with_suffix(".check.json")]
     ignored = [bench.SEGMENTS.relative_to(repo) / "pendulum-v1" / "x--seed0--10000" / "state.json"]
     paths = [str(p) for p in (*kept, *ignored)]
     out = subprocess.run([git, "check-ignore", "--no-index", *paths], cwd=repo, capture_output=True, text=True)

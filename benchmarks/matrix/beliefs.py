@@ -106,13 +106,20 @@ def check_beliefs(runs: list[Run], budget: Budget, data_root: Path | None = None
     """
     checks = {}
     for _, kind, path in needed_beliefs(runs, budget):
-        record = load_check(path) if check_record(path).is_file() else None
-        if path.is_file() and (record is None or record["sha256"] != file_sha256(path)):
-            save_check(path, check_belief(str(path), belief_horizon(path), data_root))
-            record = load_check(path)  # the saved form, so a fresh check and a reused one read the same
-        if record is not None:
+        if (record := recorded_check(path, belief_horizon(path), data_root)) is not None:
             checks[path] = {**record, "kind": kind}
     return checks
+
+
+def recorded_check(path: Path, horizon: int, data_root: Path | None = None) -> dict | None:
+    """The check of the checkpoint at ``path``: its committed record while the checkpoint is the same file (by
+    SHA-256), else checked now on its dataset and recorded. The record stands in where the checkpoint is absent;
+    None where there is neither."""
+    record = load_check(path) if check_record(path).is_file() else None
+    if path.is_file() and (record is None or record["sha256"] != file_sha256(path)):
+        save_check(path, check_belief(str(path), horizon, data_root))
+        record = load_check(path)  # the saved form, so a fresh check and a reused one read the same
+    return record
 
 
 def checkpoint_records(check: dict) -> list[dict]:
