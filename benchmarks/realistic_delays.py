@@ -26,7 +26,8 @@ committed beside the runs, with a JSON of how it was made and its check against 
 HalfCheetah-v5 (``--env HalfCheetah-v5``) has one setting at the paper matrix's protocol (50k steps, 5000 random
 steps first, 3 seeds): Gamma(8, 2, max 32) latencies with 10% of the states lost, for DFBT-SAC, DFBT-SAC(1),
 ADRL, BPQL and SAC on the DFBT belief. Its belief is the matrix's regenerated h32 checkpoint, committed with the
-matrix.
+matrix, and its delay-free references (R_sac) are the matrix's committed SAC (no delay) runs, which follow the same
+protocol: they are not trained again.
 
 Each finished run is a JSON under ``results/realistic_delays/runs/<env>``, written atomically; the same command
 skips it, so the table can be built over several sessions. A run in progress is saved every curve point
@@ -103,6 +104,9 @@ class Task:
     sac_kwargs: dict[str, Any] = field(default_factory=dict)
     #: Env steps between learning-curve points, and between the saved segments a killed run resumes from.
     eval_every: int = 2_000
+    #: The committed delay-free SAC runs of the same protocol that stand in for this table's references, relative
+    #: to this folder with ``{seed}`` (``None``: trained here).
+    reference: str | None = None
 
 
 #: The paper matrix's regenerated h32 checkpoint, committed with the matrix (``paper_matrix.py --pretrain-only``).
@@ -118,6 +122,9 @@ TASKS = {
         belief=HALFCHEETAH_BELIEF,
         sac_kwargs=dict(learning_starts=5_000),
         eval_every=5_000,  # the matrix's: a 1000-step episode's curve point costs more than 2000 steps of training
+        # The matrix's SAC (no delay) runs: the same protocol (SAC settings, budget, seeds, curve and final
+        # episodes), so training them again would cost 3 runs and give the same returns; and one R_sac for both.
+        reference="../paper_matrix/halfcheetah-v5/agents/sac-no-delay_none_ordered_s{seed}_50000steps.json",
     ),
 }
 
@@ -162,8 +169,25 @@ def runs_folder(args: argparse.Namespace) -> Path:
     return args.folder / "runs" / slug(args.env)
 
 
+def committed_reference(args: argparse.Namespace, seed: int) -> Path | None:
+    """The task's committed delay-free SAC run of ``seed`` (the matrix's), where it has one at this budget."""
+    task = TASKS[args.env]
+    if task.reference is None or args.steps != task.steps:
+        return None
+    path = (args.folder / task.reference.format(seed=seed)).resolve()  # the folder itself may not exist yet
+    return path if path.is_file() else None
+
+
+def reference_runs(args: argparse.Namespace, runs: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """The delay-free SAC runs behind R_sac: this table's own, and the committed ones of the seeds it has not."""
+    own = {r["seed"]: r for r in runs if r["method"] == REFERENCE}
+    paths = {s: committed_reference(args, s) for s in args.seeds if s not in own}
+    committed = {s: json.loads(p.read_text()) for s, p in paths.items() if p is not None}
+    return [{**r, "committed": s in committed} for s, r in sorted({**own, **committed}.items())]
+
+
 def jobs_to_run(args: argparse.Namespace, beliefs: dict[str, str]) -> list[tuple]:
-    todo = [(REFERENCE, REFERENCE, seed) for seed in args.seeds]
+    todo = [(REFERENCE, REFERENCE, seed) for seed in args.seeds if committed_reference(args, seed) is None]
     todo += [(setting, method, seed) for setting in args.settings for method in args.methods for seed in args.seeds]
     jobs = []
     for setting, method, seed in todo:
@@ -253,11 +277,12 @@ def figure(task: Task, rows: list[dict[str, Any]]):
 def write_table(args: argparse.Namespace, belief_check: dict[str, Any] | None) -> None:
     task = TASKS[args.env]
     runs = saved_runs(runs_folder(args), args.steps)
-    reference = [r for r in runs if r["method"] == REFERENCE]
+    reference = reference_runs(args, runs)
     if not reference:
         raise SystemExit(f"{runs_folder(args)}: no {REFERENCE!r} runs at {args.steps} steps yet; train them first")
     r_sac = float(np.mean([np.mean(r["returns"]) for r in reference]))
     r_random = float(np.mean(random_returns(task.env, 10)))
+    matrix_runs = ", the paper matrix's runs of the same protocol" if any(r["committed"] for r in reference) else ""
     rows = table_rows(task, runs, r_random, r_sac)
     shown = [{k: v for k, v in r.items() if not k.startswith("_")} for r in rows]
     stem = args.folder / slug(task.env)
@@ -269,7 +294,7 @@ def write_table(args: argparse.Namespace, belief_check: dict[str, Any] | None) -
         f"{args.steps} env steps per run, SB3 SAC defaults{f' ({sac})' if sac else ''}, final score over 10 "
         "deterministic episodes on seeds "
         f"10000+; R_random = {r_random:.1f} (uniform actions), R_sac = {r_sac:.1f} (delay-free SAC, same budget, "
-        f"{len(reference)} seeds)",
+        f"{len(reference)} seeds{matrix_runs})",
         f"DFBT belief: {Path(the_belief_path(args)).name} (committed with the results)",
         "the synthetic trace is a seeded Pareto sample (see the script), not a recorded network trace",
         command=script_command(__file__),

@@ -58,6 +58,34 @@ def test_the_halfcheetah_task_is_one_lossy_gamma_setting_on_the_matrixs_committe
         bench.parse_args(["--env", "HalfCheetah-v5", "--settings", "U(1,16), 10% loss"])  # Pendulum's, not its own
 
 
+def test_halfcheetah_takes_its_references_from_the_matrixs_committed_runs_of_the_same_protocol(tmp_path):
+    import shutil
+
+    bench = load_benchmark("realistic_delays")
+    args = bench.parse_args(["--env", "HalfCheetah-v5", "--folder", str(tmp_path / "realistic_delays")])
+    committed = bench.FOLDER.parent / "paper_matrix" / "halfcheetah-v5" / "agents"
+    mine = tmp_path / "paper_matrix" / "halfcheetah-v5" / "agents"
+    mine.mkdir(parents=True)
+    for seed in (0, 2):  # seed 1's is missing here: that one is trained
+        name = f"sac-no-delay_none_ordered_s{seed}_50000steps.json"
+        shutil.copy(committed / name, mine / name)
+    jobs = bench.jobs_to_run(args, beliefs={"dfbt": "belief.pt"})
+    assert [(j[1], j[3]) for j in jobs if j[2] == bench.REFERENCE] == [(bench.REFERENCE, 1)]
+    matrix_run = json.loads((mine / "sac-no-delay_none_ordered_s0_50000steps.json").read_text())
+    assert (matrix_run["steps"], matrix_run["sac_kwargs"], matrix_run["episodes"]) == (
+        50_000,
+        {"learning_starts": 5_000},
+        10,
+    )
+    assert bench.TASKS["HalfCheetah-v5"].sac_kwargs == matrix_run["sac_kwargs"]  # the same protocol, so R_sac is one
+    own = {"method": bench.REFERENCE, "seed": 1, "returns": [1.0]}
+    refs = bench.reference_runs(args, [own])
+    assert [(r["seed"], r["committed"]) for r in refs] == [(0, True), (1, False), (2, True)]
+    assert refs[0]["returns"] == matrix_run["returns"]
+    args.steps = 20_000  # another budget: the matrix's runs are not of it
+    assert bench.committed_reference(args, 0) is None
+
+
 def test_halfcheetah_takes_the_matrixs_committed_check_of_the_same_checkpoint_without_its_dataset(tmp_path):
     import shutil
 
