@@ -350,6 +350,8 @@ def main(argv: list[str] | None = None) -> None:
         print(f"{len(jobs)} run(s) to train, {args.jobs} at a time", flush=True)
         with ProcessPoolExecutor(args.jobs) as pool:
             list(pool.map(run_one, jobs))
+    elif (belief := Path(the_belief_path(args))).is_file():
+        check = recorded_check(belief, HORIZON, args.data_root)  # the committed record: no dataset needed
     write_table(args, check)
 
 
