@@ -637,3 +637,43 @@ def test_pretrain_only_makes_the_selections_beliefs_and_trains_no_run(tmp_path, 
     assert {r.method for r in made} >= set(plan.PHASE3_METHODS)
     out = capsys.readouterr().out
     assert "dfbt-h32-u20000.pt (missing)" in out and "dfbt-h128-u20000.pt (missing)" in out
+
+
+def test_rewriting_a_checkpoints_absolute_dataset_root_keeps_the_belief_and_the_runs_that_cite_it(
+    tmp_path, monkeypatch
+):
+    """Old checkpoints carry the training machine's folder; rewritten, they are the same belief to every reader."""
+    import torch as th
+    from helpers import random_episodes
+
+    from sb3_dfbt.belief import load_belief
+    from sb3_dfbt.belief.checkpoint import read_checkpoint
+    from sb3_dfbt.belief.pretrain import pretrain_on_dataset
+    from sb3_dfbt.data import write_minari_dataset
+
+    root = tmp_path / "data" / "minari"
+    write_minari_dataset("tt/abs-v0", random_episodes(n=4, length=20), "Pendulum-v1", root=root)
+    (tmp_path / "elsewhere").mkdir()
+    monkeypatch.chdir(tmp_path / "elsewhere")  # the root lies outside the working folder: recorded absolute
+    ckpt = tmp_path / "mlp-h4-u2.pt"
+    pretrain_on_dataset("tt/abs-v0", "mlp", 4, root=root, config=dict(hidden=8), max_updates=2, checkpoint_path=ckpt)
+    assert read_checkpoint(ckpt)["metadata"]["dataset_root"] == str(root)
+    before, weights = file_sha256(ckpt), read_checkpoint(ckpt)["state_dict"]
+    beliefs.check_record(ckpt).write_text(json.dumps(belief_check(before, "2026-12-17 08:02 UTC")))
+    with pytest.raises(ValueError, match="must be relative"):
+        beliefs.rewrite_dataset_root(ckpt, str(root))
+    assert beliefs.rewrite_dataset_root(ckpt, "data/minari")
+    assert not beliefs.rewrite_dataset_root(ckpt, "data/minari")  # already relative: left as it is
+    payload = read_checkpoint(ckpt)
+    assert payload["metadata"]["dataset_root"] == "data/minari"
+    assert str(tmp_path) not in ckpt.read_bytes().decode("latin-1")
+    assert payload["metadata"]["dataset"] == "tt/abs-v0" and payload["state_dict"].keys() == weights.keys()
+    assert all(th.equal(payload["state_dict"][k], w) for k, w in weights.items())
+    monkeypatch.chdir(tmp_path)  # a reader in the folder the root is relative to finds the data again
+    assert load_belief(ckpt).checkpoint_metadata["dataset_root"] == "data/minari"
+    record = beliefs.load_check(ckpt)
+    assert record["sha256"] == file_sha256(ckpt) != before and record["same_belief_sha256"] == [before]
+    assert beliefs.recorded_check(ckpt, 4) is not None  # the record follows the new bytes: no check needed
+    assert beliefs.checkpoint_used({"belief_sha256": {"mlp": before}}, "mlp", record) is record
+    assert beliefs.checkpoint_used({"belief_sha256": {"mlp": record["sha256"]}}, "mlp", record) is record
+    assert f"; the same belief as {before[:12]}, whose metadata" in tables.checkpoint_label(record, 3)

@@ -4,14 +4,17 @@ no-change guess, recorded beside it (``<name>.check.json``), and which recorded 
 from __future__ import annotations
 
 import json
+import os
 from pathlib import Path
 
+import torch as th
 from belief_accuracy import ensure_dataset  # a sibling script: Python puts benchmarks/ on sys.path to run one
 from delayed_control import BELIEF_MODELS, check_belief, pretrain  # a sibling script, as belief_accuracy
 
 from matrix.plan import VERSIONS, Budget, Run
+from sb3_dfbt.belief.checkpoint import read_checkpoint
 from sb3_dfbt.evaluation.methods import NEEDS_BELIEF
-from sb3_dfbt.files import file_sha256, write_text_atomic
+from sb3_dfbt.files import atomic_write, file_sha256, write_text_atomic
 from sb3_dfbt.report import machine_description, parse_utc_date, slug, utc_date
 
 PRETRAIN_UPDATES = 20_000
@@ -137,10 +140,38 @@ def checkpoint_used(result: dict, kind: str, check: dict) -> dict | None:
     candidates = checkpoint_records(check)
     sha256 = result.get("belief_sha256", {}).get(kind)
     if sha256 is not None:
-        return next((c for c in candidates if c["sha256"] == sha256), None)
+        return next((c for c in candidates if sha256 in (c["sha256"], *c.get("same_belief_sha256", []))), None)
 
     def made_at(c: dict) -> float:
         date = (c.get("info") or {}).get("date")
         return parse_utc_date(date) if date else float("-inf")
 
     return max((c for c in candidates if made_at(c) <= result["started_at"]), key=made_at, default=None)
+
+
+def rewrite_dataset_root(path: Path, root: str) -> bool:
+    """Record ``root`` as the dataset folder of the checkpoint at ``path``, where it records an absolute one.
+
+    Checkpoints pretrained before roots were recorded relative to the working folder carry the absolute folder
+    of the machine that trained them. Only that metadata entry changes: the weights, config, normalisation and
+    versions are written back as read. The file's SHA-256 changes with it, so its check record (if any) follows
+    the new bytes and keeps the old hash in ``same_belief_sha256``: runs that cite it still find their
+    checkpoint (:func:`checkpoint_used`). Returns whether the file was rewritten.
+    """
+    if os.path.isabs(root):
+        raise ValueError(f"root={root!r} must be relative (to the folder the benchmarks run from), not absolute")
+    payload = read_checkpoint(path)
+    recorded = payload.get("metadata", {}).get("dataset_root")
+    if recorded is None or not os.path.isabs(recorded):
+        return False
+    before = file_sha256(path)
+    payload["metadata"] = {**payload["metadata"], "dataset_root": root}
+    with atomic_write(path) as tmp, open(tmp, "wb") as f:
+        th.save(payload, f)
+    if check_record(path).is_file():
+        record = json.loads(check_record(path).read_text())
+        if record["sha256"] == before:  # a record of other bytes is not this checkpoint's: it is checked again
+            record["same_belief_sha256"] = [*record.get("same_belief_sha256", []), before]
+            record["sha256"] = file_sha256(path)
+            write_text_atomic(check_record(path), json.dumps(record, indent=1) + "\n")
+    return True

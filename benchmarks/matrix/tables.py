@@ -229,6 +229,9 @@ def targets_section(norms: dict[tuple[str, str], list[float]]) -> list[str]:
 
 def checkpoint_label(c: dict, runs: int) -> str:
     sha = f"SHA-256 {c['sha256'][:12]}" if c.get("sha256") else "SHA-256 not recorded"
+    if c.get("same_belief_sha256"):  # runs may cite the bytes from before a metadata-only rewrite
+        former = ", ".join(s[:12] for s in c["same_belief_sha256"])
+        sha += f"; the same belief as {former}, whose metadata held an absolute dataset folder"
     return f"`{Path(c['path']).name}` ({sha}; {counted(runs, 'run')})"
 
 
