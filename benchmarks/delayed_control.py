@@ -46,6 +46,7 @@ import time
 from collections import deque
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch as th
@@ -154,9 +155,19 @@ def run_one(
 
 
 def pretrain(
-    dataset_id: str, root: Path, kind: str, horizon: int, updates: int, threads: int, out: Path, seed: int
+    dataset_id: str,
+    root: Path,
+    kind: str,
+    horizon: int,
+    updates: int,
+    threads: int,
+    out: Path,
+    seed: int,
+    config: dict[str, Any] | None = None,
 ) -> str:
-    """A belief checkpoint pretrained for ``updates`` updates (reused when present), with a JSON of how it was made."""
+    """A belief checkpoint pretrained for ``updates`` updates (reused when present), with a JSON of how it was made.
+
+    ``config`` is the model's config beyond its defaults (``sb3-dfbt pretrain --config``)."""
     info = out.with_suffix(".json")
     if not out.is_file():
         model = BELIEF_MODELS[kind][0]
@@ -184,6 +195,8 @@ def pretrain(
             str(out),
             "--resume",  # a long pretraining (the AR belief: hours) that is stopped goes on when run again
         ]
+        if config:
+            argv += ["--config", *(f"{k}={str(v).lower() if isinstance(v, bool) else v}" for k, v in config.items())]
         start = time.perf_counter()
         cli(argv)  # no --minutes: the update count alone ends training
         seconds = time.perf_counter() - start

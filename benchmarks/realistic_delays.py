@@ -18,10 +18,12 @@ delay of 2 steps with U(1,16) observation delays; and a synthetic heavy-tailed t
 1 + ⌊2·Pareto(1.5)⌋ steps, seeded, with latencies above 32 replayed as 32, as ``Trace(max=32)`` does), which
 stands in for a recorded one and is labelled so. All arrive in order (``arrival="ordered"``).
 
-The one DFBT belief (horizon 32, which covers every setting's window H + κ) is pretrained for
+The DFBT belief (horizon 32, which covers every setting's window H + κ) is pretrained for
 ``--pretrain-updates`` on Pendulum's mixed dataset (collected by ``belief_accuracy.py`` when missing) and
 committed beside the runs, with a JSON of how it was made and its check against the no-change guess
-(``.check.json``, with its SHA-256): a fresh clone has the checkpoint but not the dataset to check it on.
+(``.check.json``, with its SHA-256): a fresh clone has the checkpoint but not the dataset to check it on. The
+action delay has a belief of its own, without reward tokens (``belief_config``): the window's last κ rows are
+actions whose rewards have not happened yet, and ``BeliefObservation`` refuses a belief that reads them.
 
 HalfCheetah-v5 (``--env HalfCheetah-v5``) has one setting at the paper matrix's protocol (50k steps, 5000 random
 steps first, 3 seeds): Gamma(8, 2, max 32) latencies with 10% of the states lost, for DFBT-SAC, DFBT-SAC(1),
@@ -86,7 +88,8 @@ SETTINGS: dict[str, dict[str, Any]] = {
     "Bursty, 20% loss when bad": dict(
         delay={"bursty": {"good": [1, 4], "bad": [8, 32], "p_good_to_bad": 0.05, "p_bad_to_good": 0.2, "loss_bad": 0.2}}
     ),
-    "U(1,16), action delay 2": dict(delay=[1, 16], action_delay=2),
+    # Its belief reads no rewards: the last κ rows' rewards are unknown (BeliefObservation refuses one that does).
+    "U(1,16), action delay 2": dict(delay=[1, 16], action_delay=2, belief_config={"use_rewards": False}),
     "synthetic heavy-tailed trace": dict(delay={"trace": {"latencies": synthetic_trace(), "max": HORIZON}}),
 }
 
@@ -186,7 +189,8 @@ def reference_runs(args: argparse.Namespace, runs: list[dict[str, Any]]) -> list
     return [{**r, "committed": s in committed} for s, r in sorted({**own, **committed}.items())]
 
 
-def jobs_to_run(args: argparse.Namespace, beliefs: dict[str, str]) -> list[tuple]:
+def jobs_to_run(args: argparse.Namespace, beliefs: dict[str, dict[str, str]]) -> list[tuple]:
+    """The runs still to train; ``beliefs`` maps each setting to the checkpoints its belief methods act on."""
     todo = [(REFERENCE, REFERENCE, seed) for seed in args.seeds if committed_reference(args, seed) is None]
     todo += [(setting, method, seed) for setting in args.settings for method in args.methods for seed in args.seeds]
     jobs = []
@@ -194,15 +198,17 @@ def jobs_to_run(args: argparse.Namespace, beliefs: dict[str, str]) -> list[tuple
         out = run_path(runs_folder(args), setting, method, seed, args.steps)
         if not out.exists():
             segments = args.segments / slug(args.env) / out.stem
-            jobs.append((args.env, setting, method, seed, args.steps, beliefs, str(segments), str(out)))
+            jobs.append(
+                (args.env, setting, method, seed, args.steps, beliefs.get(setting, {}), str(segments), str(out))
+            )
     return jobs
 
 
-def the_belief(args: argparse.Namespace) -> tuple[dict[str, str], dict[str, Any]]:
-    """The committed DFBT checkpoint (for Pendulum pretrained here first when missing) and its check against the
-    no-change guess: the check committed beside it while it is the same file, so a fresh clone, which has no
-    dataset, needs none (for HalfCheetah the matrix's record of that same checkpoint)."""
-    out = Path(the_belief_path(args))
+def the_belief(args: argparse.Namespace, setting: str | None = None) -> tuple[dict[str, str], dict[str, Any]]:
+    """The committed DFBT checkpoint of ``setting`` (for Pendulum pretrained here first when missing) and its check
+    against the no-change guess: the check committed beside it while it is the same file, so a fresh clone, which
+    has no dataset, needs none (for HalfCheetah the matrix's record of that same checkpoint)."""
+    out = Path(the_belief_path(args, setting))
     if not out.exists():
         if TASKS[args.env].belief is not None:
             raise SystemExit(
@@ -210,10 +216,25 @@ def the_belief(args: argparse.Namespace) -> tuple[dict[str, str], dict[str, Any]
                 "--phase 3 --pretrain-only --settings 32`, then run again"
             )
         dataset_id = ensure_dataset(args.env, args.data_root, 0)
-        pretrain(dataset_id, args.data_root, "dfbt", HORIZON, args.pretrain_updates, 1, out, 0)
+        config = belief_config(args, setting)
+        pretrain(dataset_id, args.data_root, "dfbt", HORIZON, args.pretrain_updates, 1, out, 0, config)
     check = recorded_check(out, HORIZON, args.data_root)
     assert check is not None  # the checkpoint exists, so it was checked if its record was not of it
     return {"dfbt": str(out)}, check
+
+
+def the_beliefs(args: argparse.Namespace) -> tuple[dict[str, dict[str, str]], dict[str, dict[str, Any]]]:
+    """Each of ``args.settings``' beliefs (:func:`the_belief`), and the check of each checkpoint, by its name."""
+    by_setting, checks = {}, {}
+    for setting in args.settings:
+        by_setting[setting], check = the_belief(args, setting)
+        checks[Path(by_setting[setting]["dfbt"]).name] = check
+    return by_setting, checks
+
+
+def belief_config(args: argparse.Namespace, setting: str | None) -> dict[str, Any]:
+    """The DFBT config ``setting``'s belief needs beyond the defaults (none for most settings)."""
+    return dict(TASKS[args.env].settings.get(setting, {}).get("belief_config", {})) if setting else {}
 
 
 def saved_runs(folder: Path, steps: int) -> list[dict[str, Any]]:
@@ -274,7 +295,26 @@ def figure(task: Task, rows: list[dict[str, Any]]):
     return fig
 
 
-def write_table(args: argparse.Namespace, belief_check: dict[str, Any] | None) -> None:
+def belief_lines(args: argparse.Namespace, runs: list[dict[str, Any]], checks: dict[str, dict[str, Any]]) -> list[str]:
+    """Which DFBT checkpoint each setting's belief methods act on; stops on a saved run that acted on another."""
+    used: dict[str, list[str]] = {}
+    for setting in TASKS[args.env].settings:
+        name = Path(the_belief_path(args, setting)).name
+        used.setdefault(name, []).append(setting)
+        stale = [r for r in runs if r["setting"] == setting and r.get("beliefs") and r["beliefs"]["dfbt"] != name]
+        if stale:
+            raise SystemExit(
+                f"{len(stale)} saved run(s) of {setting!r} acted on {stale[0]['beliefs']['dfbt']}, not on its belief "
+                f"{name}: delete them ({runs_folder(args)}) and train them again"
+            )
+    if len(used) == 1:
+        return [f"DFBT belief: {next(iter(used))} (committed with the results)"]
+    return [
+        "DFBT beliefs (committed with the results): " + "; ".join(f"{n} for {', '.join(s)}" for n, s in used.items())
+    ]
+
+
+def write_table(args: argparse.Namespace, checks: dict[str, dict[str, Any]]) -> None:
     task = TASKS[args.env]
     runs = saved_runs(runs_folder(args), args.steps)
     reference = reference_runs(args, runs)
@@ -295,24 +335,28 @@ def write_table(args: argparse.Namespace, belief_check: dict[str, Any] | None) -
         "deterministic episodes on seeds "
         f"10000+; R_random = {r_random:.1f} (uniform actions), R_sac = {r_sac:.1f} (delay-free SAC, same budget, "
         f"{len(reference)} seeds{matrix_runs})",
-        f"DFBT belief: {Path(the_belief_path(args)).name} (committed with the results)",
+        *belief_lines(args, runs, checks),
         "the synthetic trace is a seeded Pareto sample (see the script), not a recorded network trace",
         command=script_command(__file__),
         machine=machine_description(versions=["torch"]),
     )
     lines += markdown_table(shown, formats={"transitions/step": ".2f"}) + ["", "What each method learns on:", ""]
     lines += inputs
-    if belief_check is not None:
-        lines += ["", *belief_section({"dfbt": belief_check}, HORIZON)]
+    if checks:
+        lines += ["", *belief_section({name: {**c, "kind": "dfbt"} for name, c in checks.items()}, HORIZON)]
     write_markdown(stem.with_suffix(".md"), lines)
     save_figure(figure(task, rows), stem.with_suffix(".png"))
     print("\n".join(lines))
 
 
-def the_belief_path(args: argparse.Namespace) -> str:
+def the_belief_path(args: argparse.Namespace, setting: str | None = None) -> str:
+    config = belief_config(args, setting)
     if (committed := TASKS[args.env].belief) is not None:
+        if config:
+            raise SystemExit(f"{setting}: {args.env}'s task has one committed belief, not one with {config}")
         return str((args.folder / committed).resolve())
-    return str(args.folder / f"dfbt-h{HORIZON}-u{args.pretrain_updates}.pt")
+    variant = "".join(f"-{k.replace('_', '')}-{str(v).lower()}" for k, v in sorted(config.items()))
+    return str(args.folder / f"dfbt{variant}-h{HORIZON}-u{args.pretrain_updates}.pt")
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
@@ -343,16 +387,18 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
 
 def main(argv: list[str] | None = None) -> None:
     args = parse_args(argv)
-    check = None
     if not args.table_only:
-        beliefs, check = the_belief(args)
+        beliefs, checks = the_beliefs(args)
         jobs = jobs_to_run(args, beliefs)
         print(f"{len(jobs)} run(s) to train, {args.jobs} at a time", flush=True)
         with ProcessPoolExecutor(args.jobs) as pool:
             list(pool.map(run_one, jobs))
-    elif (belief := Path(the_belief_path(args))).is_file():
-        check = recorded_check(belief, HORIZON, args.data_root)  # the committed record: no dataset needed
-    write_table(args, check)
+    args.settings = list(TASKS[args.env].settings)  # the table shows every setting's belief
+    checks = {}
+    for path in {Path(the_belief_path(args, setting)) for setting in args.settings}:
+        if path.is_file():  # the committed record: no dataset needed
+            checks[path.name] = recorded_check(path, HORIZON, args.data_root)
+    write_table(args, dict(sorted(checks.items())))
 
 
 if __name__ == "__main__":

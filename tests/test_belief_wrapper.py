@@ -196,3 +196,39 @@ def test_a_missing_checkpoint_hint_pretrains_the_kind_its_name_names(tmp_path, n
     assert f"sb3-dfbt pretrain --dataset sb3-dfbt/pendulum-mixed-v0 --model {kind} --horizon 8 --out {path}" in str(
         missing.value
     )
+
+
+def test_a_belief_that_reads_rewards_is_refused_under_an_action_delay(tmp_path):
+    """With κ > 0 the window's last κ rows are actions whose rewards have not happened (0 under the mask)."""
+    from stable_baselines3.common.vec_env import DummyVecEnv
+
+    from sb3_dfbt.belief.checkpoint import save_belief
+    from sb3_dfbt.wrappers.vec_belief import VecBeliefObservation
+
+    th.manual_seed(0)
+    reads, blind = (DFBT(3, 1, horizon=8, d_model=16, n_layers=1, n_heads=2, use_rewards=u) for u in (True, False))
+    for belief in (reads, blind):
+        with th.no_grad():
+            belief.head.weight.normal_()
+    late = lambda: DelayedObservation(gym.make("Pendulum-v1"), (1, 6), action_delay=2)  # noqa: E731
+    # Why: the forecast the agent acts on (number d_t + κ) changes with the unknown rows' "rewards".
+    env = late()
+    x, _ = env.reset(seed=0)
+    for _ in range(4):
+        x, *_ = env.step(env.action_space.sample())
+    d = int(x["delay"][0])
+    other = {**x, "rewards": x["rewards"].copy()}
+    other["rewards"][d - 2 : d] = -5.0  # any value: they are not known yet
+    for belief, moves in ((reads, True), (blind, False)):
+        wrapper = BeliefObservation(DelayedObservation(gym.make("Pendulum-v1"), (1, 6)), belief)
+        assert (not np.array_equal(wrapper.forecast(x)[-1], wrapper.forecast(other)[-1])) is moves
+    with pytest.raises(ValueError, match=r"reads the window's rewards, but with action_delay=2.*use_rewards=false"):
+        BeliefObservation(late(), reads)
+    save_belief(reads, tmp_path / "reads.pt")
+    with pytest.raises(ValueError, match=r"the belief at .*reads\.pt reads the window's rewards"):
+        BeliefObservation(late(), str(tmp_path / "reads.pt"))
+    with pytest.raises(ValueError, match=r"action_delay=2"):
+        VecBeliefObservation(DummyVecEnv([late, late]), reads)
+    assert BeliefObservation(late(), blind).belief is blind and VecBeliefObservation(DummyVecEnv([late]), blind)
+    assert BeliefObservation(DelayedObservation(gym.make("Pendulum-v1"), (1, 6)), reads).belief is reads  # κ = 0
+    assert reads.reads_rewards and not blind.reads_rewards and not CountingBelief(1, 2, horizon=8).reads_rewards

@@ -36,7 +36,7 @@ def test_tiny_runs_are_saved_skipped_when_done_and_tabled(tmp_path, capsys):
     assert bench.jobs_to_run(args, beliefs={}) == []  # a finished run is not trained again
     saved = json.loads(next((tmp_path / "runs" / "pendulum-v1").glob("u-1-16--10-loss--bpql--*")).read_text())
     assert saved["loss"] == 0.1 and saved["dropped_transitions"] >= 0
-    bench.write_table(args, None)
+    bench.write_table(args, {})
     table = (tmp_path / "pendulum-v1.md").read_text()
     assert "| U(1,16), 10% loss | BPQL |" in table and "dropped" in table and "stale" in table
     assert (tmp_path / "pendulum-v1.png").stat().st_size > 0
@@ -50,7 +50,7 @@ def test_the_halfcheetah_task_is_one_lossy_gamma_setting_on_the_matrixs_committe
     assert bench.the_belief_path(args) == str(tmp_path / "paper_matrix" / "halfcheetah-v5" / "dfbt-h32-u20000.pt")
     with pytest.raises(SystemExit, match="paper_matrix.py --phase 3 --pretrain-only --settings 32"):
         bench.the_belief(args)  # no checkpoint there: the command that makes it, before any run
-    jobs = bench.jobs_to_run(args, beliefs={"dfbt": "belief.pt"})
+    jobs = bench.jobs_to_run(args, beliefs={s: {"dfbt": "belief.pt"} for s in args.settings})
     assert len(jobs) == 3 + 5 * 3 and {j[0] for j in jobs} == {"HalfCheetah-v5"}
     assert bench.TASKS["HalfCheetah-v5"].eval_every == 5_000  # the matrix's curve interval, and segment
     assert all("/halfcheetah-v5/" in j[-1] and j[-1].endswith("--50000.json") for j in jobs)
@@ -69,7 +69,7 @@ def test_halfcheetah_takes_its_references_from_the_matrixs_committed_runs_of_the
     for seed in (0, 2):  # seed 1's is missing here: that one is trained
         name = f"sac-no-delay_none_ordered_s{seed}_50000steps.json"
         shutil.copy(committed / name, mine / name)
-    jobs = bench.jobs_to_run(args, beliefs={"dfbt": "belief.pt"})
+    jobs = bench.jobs_to_run(args, beliefs={s: {"dfbt": "belief.pt"} for s in args.settings})
     assert [(j[1], j[3]) for j in jobs if j[2] == bench.REFERENCE] == [(bench.REFERENCE, 1)]
     matrix_run = json.loads((mine / "sac-no-delay_none_ordered_s0_50000steps.json").read_text())
     assert (matrix_run["steps"], matrix_run["sac_kwargs"], matrix_run["episodes"]) == (
@@ -159,9 +159,48 @@ def test_git_keeps_the_tables_inputs_the_runs_and_the_belief(tmp_path):
         pytest.skip("needs git and this checkout's .git")  # an installed package: no .gitignore to check
     bench = load_benchmark("realistic_delays")
     folder = bench.FOLDER.relative_to(repo)
-    belief = folder / f"dfbt-h{bench.HORIZON}-u3000.pt"
+    belief, blind = (folder / f"{name}-h{bench.HORIZON}-u3000.pt" for name in ("dfbt", "dfbt-userewards-false"))
     kept = [folder / "runs" / "pendulum-v1" / "x--seed0--10000.json", belief, belief.with_suffix(".check.json")]
+    kept += [blind, blind.with_suffix(".check.json")]
     ignored = [bench.SEGMENTS.relative_to(repo) / "pendulum-v1" / "x--seed0--10000" / "state.json"]
     paths = [str(p) for p in (*kept, *ignored)]
     out = subprocess.run([git, "check-ignore", "--no-index", *paths], cwd=repo, capture_output=True, text=True)
     assert out.stdout.split() == [str(p) for p in ignored]
+
+
+def test_the_action_delay_acts_on_a_belief_without_reward_tokens_and_older_runs_are_refused(tmp_path, monkeypatch):
+    """The window's last κ rows have no rewards yet: that setting's belief methods get a belief that reads none."""
+    bench = load_benchmark("realistic_delays")
+    args = bench.parse_args(["--folder", str(tmp_path), "--methods", "DFBT-SAC", "BPQL", "--seeds", "0"])
+    late = "U(1,16), action delay 2"
+    assert (
+        bench.belief_config(args, late) == {"use_rewards": False}
+        and bench.belief_config(args, "Gamma(8, 2, max 32)") == {}
+    )
+    assert Path(bench.the_belief_path(args, late)).name == "dfbt-userewards-false-h32-u3000.pt"
+    assert Path(bench.the_belief_path(args, "Gamma(8, 2, max 32)")).name == "dfbt-h32-u3000.pt"
+    made = []
+
+    def pretrain(dataset, root, kind, horizon, updates, threads, out, seed, config=None):
+        made.append((out.name, config))
+        out.write_bytes(b"ckpt")
+
+    monkeypatch.setattr(bench, "pretrain", pretrain)
+    monkeypatch.setattr(bench, "ensure_dataset", lambda env, root, seed: "sb3-dfbt/pendulum-mixed-v0")
+    monkeypatch.setattr(bench, "recorded_check", lambda path, horizon, root: {"path": str(path)})
+    beliefs, checks = bench.the_beliefs(args)
+    assert sorted(made) == [("dfbt-h32-u3000.pt", {}), ("dfbt-userewards-false-h32-u3000.pt", {"use_rewards": False})]
+    assert sorted(checks) == ["dfbt-h32-u3000.pt", "dfbt-userewards-false-h32-u3000.pt"]
+    jobs = {(j[1], j[2]): j[5] for j in bench.jobs_to_run(args, beliefs)}
+    assert jobs[late, "DFBT-SAC"] == {"dfbt": str(tmp_path / "dfbt-userewards-false-h32-u3000.pt")}
+    assert jobs["Gamma(8, 2, max 32)", "DFBT-SAC"] == {"dfbt": str(tmp_path / "dfbt-h32-u3000.pt")}
+    lines = bench.belief_lines(args, [], checks)
+    assert lines == [
+        "DFBT beliefs (committed with the results): dfbt-h32-u3000.pt for Gamma(8, 2, max 32), U(1,16), 10% loss, "
+        "Bursty, 20% loss when bad, synthetic heavy-tailed trace; dfbt-userewards-false-h32-u3000.pt for "
+        "U(1,16), action delay 2"
+    ]
+    before = {"setting": late, "method": "DFBT-SAC", "beliefs": {"dfbt": "dfbt-h32-u3000.pt"}}
+    with pytest.raises(SystemExit, match=r"1 saved run\(s\) of 'U\(1,16\), action delay 2' acted on dfbt-h32-u3000.pt"):
+        bench.belief_lines(args, [before], checks)  # from before the refusal: its forecasts read unknown rewards
+    assert bench.belief_lines(args, [{**before, "method": "BPQL", "beliefs": {}}], checks) == lines

@@ -597,8 +597,9 @@ def test_the_realistic_delays_recipe_trains_dfbt_sac_on_halfcheetah_from_the_com
     (pretrain, train) = page_commands("byo-realistic-commands")
     belief = entry["env_wrapper"][1]["sb3_dfbt.BeliefObservation"]["belief"]
     assert pretrain[pretrain.index("--out") + 1] == belief and pretrain[pretrain.index("--horizon") + 1] == "33"
-    # A tiny belief of the pretrain command's horizon stands in for the dataset's (minutes to collect).
-    save_belief(DFBT(17, 6, horizon=33, d_model=16, n_layers=1, n_heads=2), tmp_path / belief)
+    assert pretrain[pretrain.index("--config") + 1] == "use_rewards=false"  # the κ rows' rewards are unknown
+    # A tiny belief of the pretrain command's config stands in for the dataset's (minutes to collect).
+    save_belief(DFBT(17, 6, horizon=33, d_model=16, n_layers=1, n_heads=2, use_rewards=False), tmp_path / belief)
     (tmp_path / "realistic.yml").write_text(page_block("byo-realistic-yml"))
     run_command([*train, "-n", "300", "--hyperparams", "learning_starts:100"], tmp_path)
     run = tmp_path / "logs" / "dfbt_sac" / "HalfCheetah-v5_1"

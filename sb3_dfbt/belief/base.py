@@ -126,6 +126,11 @@ class BeliefModel(nn.Module):
         self.register_buffer("rew_std", th.ones(()))
         self.checkpoint_metadata = {}
 
+    @property
+    def reads_rewards(self) -> bool:
+        """Whether forecasts read the window's rewards (then every reward row under the mask must be known)."""
+        return False
+
     # -- normalisation ------------------------------------------------------------------------
     @classmethod
     def default_config(cls) -> dict[str, Any]:

@@ -77,6 +77,10 @@ class DFBT(BeliefModel):
         nn.init.zeros_(self.head.weight)  # start at "the state does not change"
         nn.init.zeros_(self.head.bias)
 
+    @property
+    def reads_rewards(self) -> bool:
+        return bool(self.config["use_rewards"])
+
     def _heads(self, s: th.Tensor, a: th.Tensor, r: th.Tensor) -> tuple[th.Tensor, th.Tensor | None]:
         L = a.shape[1]
         # token_i = W_s s_k + sum_{j<K} W_j [a_{k+i-j}, r_{k+i-j}] + p_i   (rows before the window are 0)

@@ -101,13 +101,15 @@ def resolve_belief(
     device: str = "auto",
     env_id: str | None = None,
     allow_env_mismatch: bool = False,
+    action_delay: int = 0,
 ) -> tuple[BeliefModel, th.device, str | None]:
     """The belief model for an env, from a model or a checkpoint path, checked to fit it.
 
     Returns ``(model in eval mode on its device, device, checkpoint path or None)``. A missing
     checkpoint raises ``FileNotFoundError`` with the commands that make it (for ``env_id``, and
     the belief kind the file name names, see :func:`belief_kind`). A belief pretrained on another
-    env than ``env_id`` is refused unless ``allow_env_mismatch`` (see :func:`check_belief_env`).
+    env than ``env_id`` is refused unless ``allow_env_mismatch`` (see :func:`check_belief_env`), and
+    one that reads rewards under an ``action_delay`` (see :func:`check_belief_action_delay`).
     """
     torch_device = th.device(("cuda" if th.cuda.is_available() else "cpu") if device == "auto" else device)
     path = str(belief) if isinstance(belief, (str, os.PathLike)) else None
@@ -132,7 +134,27 @@ def resolve_belief(
             f"observation delay H plus its action delay κ): pretrain one with --horizon {horizon} or more"
         )
     check_belief_env(belief, env_id, horizon, path, allow_env_mismatch)
+    check_belief_action_delay(belief, action_delay, path)
     return belief.to(torch_device).eval(), torch_device, path
+
+
+def check_belief_action_delay(belief: BeliefModel, action_delay: int, path: str | None = None) -> None:
+    """Refuse a belief that reads rewards when the env has an action delay κ > 0.
+
+    With κ > 0 the window's last κ rows are actions already chosen but not yet applied: their
+    rewards have not happened, so those rows hold 0. A belief that reads rewards would take
+    them as rewards of 0 and forecast the state the decision meets from rewards that never
+    were (on Pendulum-v1 its L1 error grows from 0.05 to 0.8). A belief without reward tokens
+    forecasts it from the actions alone.
+    """
+    if action_delay > 0 and belief.reads_rewards:
+        name = f"the belief at {path}" if path else f"this {type(belief).__name__}"
+        raise ValueError(
+            f"{name} reads the window's rewards, but with action_delay={action_delay} the last {action_delay} "
+            "rows are actions whose rewards have not happened yet, so its forecasts would be wrong. Use a belief "
+            "without reward tokens: `sb3-dfbt pretrain ... --config use_rewards=false` (or DFBT(..., "
+            "use_rewards=False))"
+        )
 
 
 def forecast_batch(
@@ -218,6 +240,7 @@ class BeliefObservation(gym.Wrapper[np.ndarray, np.ndarray, DelayedObs, np.ndarr
             device,
             env_id=base_env_id(env),
             allow_env_mismatch=allow_env_mismatch,
+            action_delay=delayed.action_delay,
         )
         self.delayed_env = delayed
         self.observation_space = base_space

@@ -41,7 +41,7 @@ class VecBeliefObservation(VecEnvWrapper):
         base_space = dict_space["observation"]
         act_dim, horizon = int(venv.get_attr("act_dim")[0]), int(max(venv.get_attr("window_length")))
         self.belief, self.device, self.belief_path = resolve_belief(
-            belief, base_space.shape[0], act_dim, horizon, device
+            belief, base_space.shape[0], act_dim, horizon, device, action_delay=max(venv.get_attr("action_delay"))
         )
         for env_id in sorted({env_id for env_id in _env_ids(venv) if env_id is not None}):
             check_belief_env(self.belief, env_id, horizon, self.belief_path, allow_env_mismatch)
