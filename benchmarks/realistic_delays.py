@@ -343,7 +343,12 @@ def write_table(args: argparse.Namespace, checks: dict[str, dict[str, Any]]) -> 
     lines += markdown_table(shown, formats={"transitions/step": ".2f"}) + ["", "What each method learns on:", ""]
     lines += inputs
     if checks:
-        lines += ["", *belief_section({name: {**c, "kind": "dfbt"} for name, c in checks.items()}, HORIZON)]
+        configs = {Path(the_belief_path(args, s)).name: belief_config(args, s) for s in task.settings}
+        kinds = {
+            n: "DFBT" + (" (no reward tokens)" if configs.get(n, {}).get("use_rewards") is False else "")
+            for n in checks
+        }
+        lines += ["", *belief_section({name: {**c, "kind": kinds[name]} for name, c in checks.items()}, HORIZON)]
     write_markdown(stem.with_suffix(".md"), lines)
     save_figure(figure(task, rows), stem.with_suffix(".png"))
     print("\n".join(lines))
