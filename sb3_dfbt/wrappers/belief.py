@@ -144,8 +144,9 @@ def check_belief_action_delay(belief: BeliefModel, action_delay: int, path: str 
     With κ > 0 the window's last κ rows are actions already chosen but not yet applied: their
     rewards have not happened, so those rows hold 0. A belief that reads rewards would take
     them as rewards of 0 and forecast the state the decision meets from rewards that never
-    were (on Pendulum-v1 its L1 error grows from 0.05 to 0.8). A belief without reward tokens
-    forecasts it from the actions alone.
+    were (measured on Pendulum-v1 at U(1,16) with κ = 2: L1 0.79 from that state, against 0.05
+    for a DFBT without reward tokens). A belief without reward tokens forecasts it from the
+    actions alone.
     """
     if action_delay > 0 and belief.reads_rewards:
         name = f"the belief at {path}" if path else f"this {type(belief).__name__}"
