@@ -393,7 +393,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
 def main(argv: list[str] | None = None) -> None:
     args = parse_args(argv)
     if not args.table_only:
-        beliefs, checks = the_beliefs(args)
+        beliefs, _ = the_beliefs(args)  # pretrained and checked before any run starts
         jobs = jobs_to_run(args, beliefs)
         print(f"{len(jobs)} run(s) to train, {args.jobs} at a time", flush=True)
         with ProcessPoolExecutor(args.jobs) as pool:
