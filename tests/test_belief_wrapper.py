@@ -198,6 +198,17 @@ def test_a_missing_checkpoint_hint_pretrains_the_kind_its_name_names(tmp_path, n
     )
 
 
+def test_a_missing_checkpoint_hint_under_an_action_delay_pretrains_a_dfbt_without_reward_tokens(tmp_path):
+    """The hint's belief must pass the refusal below: the κ rows' rewards have not happened yet."""
+    path = tmp_path / "beliefs" / "Pendulum-v1-dfbt-h10.pt"
+    with pytest.raises(FileNotFoundError) as missing:
+        BeliefObservation(DelayedObservation(gym.make("Pendulum-v1"), 8, action_delay=2), str(path))
+    assert f"--model dfbt --horizon 10 --config use_rewards=false --out {path}" in str(missing.value)
+    with pytest.raises(FileNotFoundError) as missing:
+        BeliefObservation(DelayedObservation(gym.make("Pendulum-v1"), 8, action_delay=2), str(tmp_path / "mlp.pt"))
+    assert "--model mlp --horizon 10 --out" in str(missing.value)  # a recursive belief reads no rewards
+
+
 def test_a_belief_that_reads_rewards_is_refused_under_an_action_delay(tmp_path):
     """With κ > 0 the window's last κ rows are actions whose rewards have not happened (0 under the mask)."""
     from stable_baselines3.common.vec_env import DummyVecEnv

@@ -60,16 +60,28 @@ def model_name(belief: BeliefModel) -> str:
     return next((short for short, name in MODEL_NAMES.items() if name == cls), cls)
 
 
-def pretrain_commands(env_id: str, horizon: int, out: str | os.PathLike, model: str = "dfbt") -> str:
-    """The two shell commands that make a ``model`` checkpoint (``dfbt``, ``mlp``, ``rnn``, ``ar``) for ``env_id``."""
+def pretrain_commands(
+    env_id: str, horizon: int, out: str | os.PathLike, model: str = "dfbt", action_delay: int = 0
+) -> str:
+    """The two shell commands that make a ``model`` checkpoint (``dfbt``, ``mlp``, ``rnn``, ``ar``) for ``env_id``.
+
+    Under an ``action_delay`` a DFBT is pretrained without reward tokens (see :func:`check_belief_action_delay`).
+    """
+    config = " --config use_rewards=false" if model == "dfbt" and action_delay > 0 else ""
     return (
         f"sb3-dfbt collect --env {env_id} --kind mixed\n"
-        f"sb3-dfbt pretrain --dataset {dataset_name(env_id, 'mixed')} --model {model} --horizon {horizon} --out {out}"
+        f"sb3-dfbt pretrain --dataset {dataset_name(env_id, 'mixed')} --model {model} --horizon {horizon}{config} "
+        f"--out {out}"
     )
 
 
 def check_belief_env(
-    belief: BeliefModel, env_id: str | None, horizon: int, path: str | None, allow_env_mismatch: bool = False
+    belief: BeliefModel,
+    env_id: str | None,
+    horizon: int,
+    path: str | None,
+    allow_env_mismatch: bool = False,
+    action_delay: int = 0,
 ) -> None:
     """Refuse a belief pretrained on another env than ``env_id`` (the wrapped task's id), unless allowed.
 
@@ -87,7 +99,7 @@ def check_belief_env(
     raise ValueError(
         f"{path or 'the belief'} was pretrained on {recorded}, but the env is {env_id}: its forecasts follow "
         f"{recorded}'s dynamics, even where the sizes match. Pretrain a belief on {env_id} data:\n"
-        + pretrain_commands(env_id, horizon, out, kind)
+        + pretrain_commands(env_id, horizon, out, kind, action_delay)
         + f"\nor, if you mean to use this belief on {env_id}, pass allow_env_mismatch=True "
         "(`allow_env_mismatch: true` in an rl-zoo3 env_wrapper's BeliefObservation kwargs)"
     )
@@ -118,7 +130,7 @@ def resolve_belief(
             raise FileNotFoundError(
                 f"no belief checkpoint at {path}. Make it (collecting takes about 10 minutes on one CPU core with the "
                 "default budgets, see `sb3-dfbt collect --help`) with:\n"
-                + pretrain_commands(env_id or "<base env id>", horizon, path, belief_kind(path) or "dfbt")
+                + pretrain_commands(env_id or "<base env id>", horizon, path, belief_kind(path) or "dfbt", action_delay)
             )
         belief = load_belief(path, obs_dim=obs_dim, act_dim=act_dim, min_horizon=horizon, device=torch_device)
     elif not isinstance(belief, BeliefModel):
@@ -133,7 +145,7 @@ def resolve_belief(
             f"the belief's horizon {belief.horizon} is shorter than the env's window {horizon} (its largest "
             f"observation delay H plus its action delay κ): pretrain one with --horizon {horizon} or more"
         )
-    check_belief_env(belief, env_id, horizon, path, allow_env_mismatch)
+    check_belief_env(belief, env_id, horizon, path, allow_env_mismatch, action_delay)
     check_belief_action_delay(belief, action_delay, path)
     return belief.to(torch_device).eval(), torch_device, path
 

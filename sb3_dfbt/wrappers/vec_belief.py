@@ -40,11 +40,12 @@ class VecBeliefObservation(VecEnvWrapper):
             raise TypeError("VecBeliefObservation needs Dict DelayedObservation envs (flatten=False)")
         base_space = dict_space["observation"]
         act_dim, horizon = int(venv.get_attr("act_dim")[0]), int(max(venv.get_attr("window_length")))
+        action_delay = max(venv.get_attr("action_delay"))
         self.belief, self.device, self.belief_path = resolve_belief(
-            belief, base_space.shape[0], act_dim, horizon, device, action_delay=max(venv.get_attr("action_delay"))
+            belief, base_space.shape[0], act_dim, horizon, device, action_delay=action_delay
         )
         for env_id in sorted({env_id for env_id in _env_ids(venv) if env_id is not None}):
-            check_belief_env(self.belief, env_id, horizon, self.belief_path, allow_env_mismatch)
+            check_belief_env(self.belief, env_id, horizon, self.belief_path, allow_env_mismatch, action_delay)
         super().__init__(venv, observation_space=base_space)
 
     def _forecast(self, x: dict[str, np.ndarray]) -> tuple[np.ndarray, list[np.ndarray]]:
