@@ -223,13 +223,29 @@ def the_belief(args: argparse.Namespace, setting: str | None = None) -> tuple[di
     return {"dfbt": str(out)}, check
 
 
-def the_beliefs(args: argparse.Namespace) -> tuple[dict[str, dict[str, str]], dict[str, dict[str, Any]]]:
-    """Each of ``args.settings``' beliefs (:func:`the_belief`), and the check of each checkpoint, by its name."""
-    by_setting, checks = {}, {}
-    for setting in args.settings:
-        by_setting[setting], check = the_belief(args, setting)
-        checks[Path(by_setting[setting]["dfbt"]).name] = check
-    return by_setting, checks
+def settings_by_belief(args: argparse.Namespace) -> dict[str, list[str]]:
+    """Each DFBT checkpoint of the task (by path) and the settings whose belief methods act on it."""
+    used: dict[str, list[str]] = {}
+    for setting in TASKS[args.env].settings:
+        used.setdefault(the_belief_path(args, setting), []).append(setting)
+    return used
+
+
+def the_beliefs(args: argparse.Namespace) -> dict[str, dict[str, str]]:
+    """The checkpoints each of ``args.settings`` acts on, each pretrained where missing and checked once
+    (:func:`the_belief`)."""
+    by_setting = {}
+    for settings in settings_by_belief(args).values():
+        if chosen := [s for s in settings if s in args.settings]:
+            beliefs, _ = the_belief(args, chosen[0])
+            by_setting.update(dict.fromkeys(chosen, beliefs))
+    return by_setting
+
+
+def table_checks(args: argparse.Namespace) -> dict[str, dict[str, Any]]:
+    """The recorded check of each of the task's checkpoints that exists, by name (no dataset needed)."""
+    paths = sorted(Path(p) for p in settings_by_belief(args))
+    return {p.name: check for p in paths if p.is_file() and (check := recorded_check(p, HORIZON, args.data_root))}
 
 
 def belief_config(args: argparse.Namespace, setting: str | None) -> dict[str, Any]:
@@ -295,17 +311,15 @@ def figure(task: Task, rows: list[dict[str, Any]]):
     return fig
 
 
-def belief_lines(args: argparse.Namespace, runs: list[dict[str, Any]], checks: dict[str, dict[str, Any]]) -> list[str]:
+def belief_lines(args: argparse.Namespace, runs: list[dict[str, Any]]) -> list[str]:
     """Which DFBT checkpoint each setting's belief methods act on; stops on a saved run that acted on another."""
-    used: dict[str, list[str]] = {}
-    for setting in TASKS[args.env].settings:
-        name = Path(the_belief_path(args, setting)).name
-        used.setdefault(name, []).append(setting)
-        stale = [r for r in runs if r["setting"] == setting and r.get("beliefs") and r["beliefs"]["dfbt"] != name]
+    used = {Path(path).name: settings for path, settings in settings_by_belief(args).items()}
+    for name, settings in used.items():
+        stale = [r for r in runs if r["setting"] in settings and r.get("beliefs") and r["beliefs"]["dfbt"] != name]
         if stale:
             raise SystemExit(
-                f"{len(stale)} saved run(s) of {setting!r} acted on {stale[0]['beliefs']['dfbt']}, not on its belief "
-                f"{name}: delete them ({runs_folder(args)}) and train them again"
+                f"{len(stale)} saved run(s) of {stale[0]['setting']!r} acted on {stale[0]['beliefs']['dfbt']}, not "
+                f"on its belief {name}: delete them ({runs_folder(args)}) and train them again"
             )
     if len(used) == 1:
         return [f"DFBT belief: {next(iter(used))} (committed with the results)"]
@@ -335,7 +349,7 @@ def write_table(args: argparse.Namespace, checks: dict[str, dict[str, Any]]) -> 
         "deterministic episodes on seeds "
         f"10000+; R_random = {r_random:.1f} (uniform actions), R_sac = {r_sac:.1f} (delay-free SAC, same budget, "
         f"{len(reference)} seeds{matrix_runs})",
-        *belief_lines(args, runs, checks),
+        *belief_lines(args, runs),
         "the synthetic trace is a seeded Pareto sample (see the script), not a recorded network trace",
         command=script_command(__file__),
         machine=machine_description(versions=["torch"]),
@@ -343,7 +357,7 @@ def write_table(args: argparse.Namespace, checks: dict[str, dict[str, Any]]) -> 
     lines += markdown_table(shown, formats={"transitions/step": ".2f"}) + ["", "What each method learns on:", ""]
     lines += inputs
     if checks:
-        configs = {Path(the_belief_path(args, s)).name: belief_config(args, s) for s in task.settings}
+        configs = {Path(p).name: belief_config(args, settings[0]) for p, settings in settings_by_belief(args).items()}
         kinds = {
             n: "DFBT" + (" (no reward tokens)" if configs.get(n, {}).get("use_rewards") is False else "")
             for n in checks
@@ -393,17 +407,11 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
 def main(argv: list[str] | None = None) -> None:
     args = parse_args(argv)
     if not args.table_only:
-        beliefs, _ = the_beliefs(args)  # pretrained and checked before any run starts
-        jobs = jobs_to_run(args, beliefs)
+        jobs = jobs_to_run(args, the_beliefs(args))  # each belief pretrained and checked before any run starts
         print(f"{len(jobs)} run(s) to train, {args.jobs} at a time", flush=True)
         with ProcessPoolExecutor(args.jobs) as pool:
             list(pool.map(run_one, jobs))
-    args.settings = list(TASKS[args.env].settings)  # the table shows every setting's belief
-    checks = {}
-    for path in {Path(the_belief_path(args, setting)) for setting in args.settings}:
-        if path.is_file():  # the committed record: no dataset needed
-            checks[path.name] = recorded_check(path, HORIZON, args.data_root)
-    write_table(args, dict(sorted(checks.items())))
+    write_table(args, table_checks(args))  # every setting's belief, also those of settings not run now
 
 
 if __name__ == "__main__":

@@ -188,13 +188,14 @@ def test_the_action_delay_acts_on_a_belief_without_reward_tokens_and_older_runs_
     monkeypatch.setattr(bench, "pretrain", pretrain)
     monkeypatch.setattr(bench, "ensure_dataset", lambda env, root, seed: "sb3-dfbt/pendulum-mixed-v0")
     monkeypatch.setattr(bench, "recorded_check", lambda path, horizon, root: {"path": str(path)})
-    beliefs, checks = bench.the_beliefs(args)
+    beliefs = bench.the_beliefs(args)
     assert sorted(made) == [("dfbt-h32-u3000.pt", {}), ("dfbt-userewards-false-h32-u3000.pt", {"use_rewards": False})]
+    checks = bench.table_checks(args)
     assert sorted(checks) == ["dfbt-h32-u3000.pt", "dfbt-userewards-false-h32-u3000.pt"]
     jobs = {(j[1], j[2]): j[5] for j in bench.jobs_to_run(args, beliefs)}
     assert jobs[late, "DFBT-SAC"] == {"dfbt": str(tmp_path / "dfbt-userewards-false-h32-u3000.pt")}
     assert jobs["Gamma(8, 2, max 32)", "DFBT-SAC"] == {"dfbt": str(tmp_path / "dfbt-h32-u3000.pt")}
-    lines = bench.belief_lines(args, [], checks)
+    lines = bench.belief_lines(args, [])
     assert lines == [
         "DFBT beliefs (committed with the results): dfbt-h32-u3000.pt for Gamma(8, 2, max 32), U(1,16), 10% loss, "
         "Bursty, 20% loss when bad, synthetic heavy-tailed trace; dfbt-userewards-false-h32-u3000.pt for "
@@ -202,5 +203,5 @@ def test_the_action_delay_acts_on_a_belief_without_reward_tokens_and_older_runs_
     ]
     before = {"setting": late, "method": "DFBT-SAC", "beliefs": {"dfbt": "dfbt-h32-u3000.pt"}}
     with pytest.raises(SystemExit, match=r"1 saved run\(s\) of 'U\(1,16\), action delay 2' acted on dfbt-h32-u3000.pt"):
-        bench.belief_lines(args, [before], checks)  # from before the refusal: its forecasts read unknown rewards
-    assert bench.belief_lines(args, [{**before, "method": "BPQL", "beliefs": {}}], checks) == lines
+        bench.belief_lines(args, [before])  # from before the refusal: its forecasts read unknown rewards
+    assert bench.belief_lines(args, [{**before, "method": "BPQL", "beliefs": {}}]) == lines
