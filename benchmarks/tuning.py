@@ -236,6 +236,17 @@ def prepare_study(name: str) -> None:
             study.enqueue_trial(spec_params, user_attrs={"enqueued": "the shipped config"})
 
 
+def worker_seeds(name: str, workers: int) -> list[int]:
+    """Each worker's TPE seed: its own, so two workers never propose the same start-up trials, and new at every run.
+
+    The seeds come from the committed journal's trial count, which only grows: seeded from anything a fresh
+    machine lacks (the git-ignored worker logs), a resumed study's sampler restarted from its first seed and
+    proposed its earlier start-up trials again.
+    """
+    first = 100 * len(load_study(name).trials)
+    return [first + worker for worker in range(workers)]
+
+
 def _die_with_parent() -> None:
     # Linux: a worker gets SIGTERM when this process dies, so a killed study leaves no orphan training on.
     if sys.platform.startswith("linux"):
@@ -266,9 +277,7 @@ def run(name: str, workers: int) -> None:
         shutil.copyfile(ROOT / study.belief, belief)
         env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONUNBUFFERED": "1"}
         procs = []
-        for worker in range(workers):
-            # Each worker's TPE has its own seed, so two workers never propose the same start-up trials.
-            seed = worker + 100 * (len(list(scratch.glob("worker-*.log"))) // max(workers, 1))
+        for worker, seed in enumerate(worker_seeds(name, workers)):
             log = (scratch / f"worker-{worker}-seed{seed}.log").open("w")
             zoo = study.zoo_args(storage_of(name), name, scratch / "logs", seed)
             procs.append(

@@ -69,6 +69,20 @@ def test_trials_a_killed_worker_left_running_are_marked_failed(tuning):
     assert tuning.finished("pendulum-d16") == (1, 0, -200.0)
 
 
+def test_worker_seeds_are_new_at_every_run_and_come_from_the_committed_journal(tuning):
+    tuning.storage_of("halfcheetah-d32").parent.mkdir(parents=True)
+    tuning.prepare_study("halfcheetah-d32")  # trial 0: the shipped config, enqueued
+    first = tuning.worker_seeds("halfcheetah-d32", 2)
+    study = tuning.load_study("halfcheetah-d32")
+    study.tell(study.ask(), 484.0)
+    study.ask()  # a trial the next run's worker starts, killed with the session
+    tuning.fail_abandoned_trials("halfcheetah-d32")
+    # A fresh machine has no worker logs in the git-ignored scratch folder: only the journal says what ran before.
+    assert not tuning.SCRATCH.exists()
+    resumed = tuning.worker_seeds("halfcheetah-d32", 2)
+    assert first == [100, 101] and resumed == [200, 201]
+
+
 def test_rank_correlation_is_spearmans_rho():
     bench = load_benchmark("tuning")
     assert bench.rank_correlation([1, 2, 3, 4], [1, 2, 3, 4]) == 1.0
