@@ -82,8 +82,15 @@ RESULTS = HERE / "results"
 #: The compared methods (the table needs all of them): the methods of sb3_dfbt.evaluation.methods but
 #: "DFBT-SAC" (the class default, which is one of the two explicit actor inputs), the no-delay ones ("SAC (no
 #: delay)" is R_sac), and those only the paper matrix runs (benchmarks/paper_matrix.py: ADRL, the other beliefs,
-#: fine-tuning), and the target variants of issue #30 (measured in studies of their own; --methods runs them).
-PAPER_MATRIX_ONLY = ("ADRL", "DFBT-SAC (fine-tuned)", "SAC on GRU belief", "SAC on AR belief")
+#: fine-tuning, the HalfCheetah study's candidate), and the target variants of issue #30 (measured in studies of
+#: their own; --methods runs them).
+PAPER_MATRIX_ONLY = (
+    "ADRL",
+    "DFBT-SAC (fine-tuned)",
+    "SAC on GRU belief",
+    "SAC on AR belief",
+    "DFBT-SAC (halfcheetah-d32 trial 1)",
+)
 METHODS = [m for m in ALL_METHODS if m not in ("DFBT-SAC", *NO_DELAY, *PAPER_MATRIX_ONLY, *TARGET_VARIANTS)]
 CHOICES = [m for m in ALL_METHODS if m not in NO_DELAY]  # the methods a delay setting applies to
 #: Measured side by side: started together for each (delay, seed).

@@ -40,7 +40,15 @@ PHASE1_METHODS = (
 #: or retrace target. "DFBT-SAC (cut)" (the paper's actor inputs) came after the no-delay rows: there SAC with the
 #: cut 8-step target came close to 1-step SAC on its first seed, the mixture did not. The DFBT checkpoints are
 #: the regenerated ones, labelled in the table.
-PHASE3_METHODS = ("DFBT-SAC(1) (acted)", "DFBT-SAC (mixture, acted)", "DFBT-SAC (retrace, acted)", "DFBT-SAC (cut)")
+#: "DFBT-SAC (halfcheetah-d32 trial 1)" is the HalfCheetah Δ32 study's best trial at 25k (benchmarks/tuning.py),
+#: checked here at the full budget.
+PHASE3_METHODS = (
+    "DFBT-SAC(1) (acted)",
+    "DFBT-SAC (mixture, acted)",
+    "DFBT-SAC (retrace, acted)",
+    "DFBT-SAC (cut)",
+    "DFBT-SAC (halfcheetah-d32 trial 1)",
+)
 REFERENCE = "SAC (no delay)"
 #: DFBT-SAC's 8-step target alone (SB3 SAC with n_steps=8, no delay, no belief): does it cost the controller?
 EIGHT_STEP_SAC = "SAC (no delay, 8-step)"
