@@ -60,8 +60,15 @@ from sb3_dfbt.cli import main as cli
 from sb3_dfbt.cli import parse_delay_arg
 from sb3_dfbt.data import WindowDataset, load_episodes
 from sb3_dfbt.evaluation import normalized_return, random_returns, save_references
+from sb3_dfbt.evaluation.methods import (
+    HALFCHEETAH_D32_CANDIDATES,
+    NEEDS_BELIEF,
+    NO_DELAY,
+    TARGET_VARIANTS,
+    study_candidate,
+    train_and_evaluate,
+)
 from sb3_dfbt.evaluation.methods import METHODS as ALL_METHODS
-from sb3_dfbt.evaluation.methods import NEEDS_BELIEF, NO_DELAY, TARGET_VARIANTS, train_and_evaluate
 from sb3_dfbt.files import write_text_atomic
 from sb3_dfbt.report import (
     header,
@@ -89,7 +96,7 @@ PAPER_MATRIX_ONLY = (
     "DFBT-SAC (fine-tuned)",
     "SAC on GRU belief",
     "SAC on AR belief",
-    "DFBT-SAC (halfcheetah-d32 trial 1)",
+    *map(study_candidate, HALFCHEETAH_D32_CANDIDATES),
 )
 METHODS = [m for m in ALL_METHODS if m not in ("DFBT-SAC", *NO_DELAY, *PAPER_MATRIX_ONLY, *TARGET_VARIANTS)]
 CHOICES = [m for m in ALL_METHODS if m not in NO_DELAY]  # the methods a delay setting applies to

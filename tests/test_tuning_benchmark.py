@@ -121,14 +121,15 @@ def test_budget_ranks_the_matrix_cells_at_each_evaluation_against_their_final_sc
     assert (tuning.FOLDER / "halfcheetah-d32" / "budget.png").stat().st_size > 0
 
 
-def test_the_matrix_candidate_is_the_halfcheetah_studys_trial_as_rl_zoo3_ran_it():
-    """HALFCHEETAH_D32_TRIAL1: the yml's HalfCheetah-Delay32-v5 entry with the committed journal's trial 1 over it."""
-    from sb3_dfbt.evaluation.methods import HALFCHEETAH_D32_TRIAL1, method_spec
+def test_the_matrix_candidates_are_the_halfcheetah_studys_trials_as_rl_zoo3_ran_them():
+    """Each candidate: the yml's HalfCheetah-Delay32-v5 entry with the committed journal's trial over it."""
+    from sb3_dfbt.evaluation.methods import HALFCHEETAH_D32_CANDIDATES, method_spec, study_candidate
 
     bench = load_benchmark("tuning")  # the real journal, committed
-    trial = bench.load_study("halfcheetah-d32").trials[1]
-    assert trial.value == pytest.approx(1184.8, abs=0.1)
+    trials = bench.load_study("halfcheetah-d32").trials
+    assert [round(trials[n].value, 1) for n in HALFCHEETAH_D32_CANDIDATES] == [1184.8, 1034.5]
     yml = bench.shipped_kwargs("HalfCheetah-Delay32-v5")
-    ran = {**yml, **bench.tuned_kwargs(trial.params)}  # rl-zoo3 puts the sampled parameters over the entry's
-    assert dict(HALFCHEETAH_D32_TRIAL1) == ran
-    assert dict(method_spec("DFBT-SAC (halfcheetah-d32 trial 1)").kwargs) == ran
+    for n, kwargs in HALFCHEETAH_D32_CANDIDATES.items():
+        ran = {**yml, **bench.tuned_kwargs(trials[n].params)}  # rl-zoo3 puts the sampled parameters over the entry's
+        assert dict(kwargs) == ran
+        assert dict(method_spec(study_candidate(n)).kwargs) == ran

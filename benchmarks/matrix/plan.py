@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 from delayed_control import delay_label, setting_label  # a sibling script: benchmarks/ is on sys.path
 
+from sb3_dfbt.evaluation.methods import study_candidate
 from sb3_dfbt.report import slug
 
 #: ``benchmarks/``, the scripts' folder (this package sits in it).
@@ -40,14 +41,15 @@ PHASE1_METHODS = (
 #: or retrace target. "DFBT-SAC (cut)" (the paper's actor inputs) came after the no-delay rows: there SAC with the
 #: cut 8-step target came close to 1-step SAC on its first seed, the mixture did not. The DFBT checkpoints are
 #: the regenerated ones, labelled in the table.
-#: "DFBT-SAC (halfcheetah-d32 trial 1)" is the HalfCheetah Δ32 study's best trial at 25k (benchmarks/tuning.py),
-#: checked here at the full budget.
+#: The HalfCheetah Δ32 study's candidates (benchmarks/tuning.py: the best trials at 25k) are checked here at the full
+#: budget, the cheapest first.
 PHASE3_METHODS = (
     "DFBT-SAC(1) (acted)",
     "DFBT-SAC (mixture, acted)",
     "DFBT-SAC (retrace, acted)",
     "DFBT-SAC (cut)",
-    "DFBT-SAC (halfcheetah-d32 trial 1)",
+    study_candidate(8),
+    study_candidate(1),
 )
 REFERENCE = "SAC (no delay)"
 #: DFBT-SAC's 8-step target alone (SB3 SAC with n_steps=8, no delay, no belief): does it cost the controller?

@@ -30,8 +30,9 @@ method                                              agent and the env it learns 
 ``DFBT-SAC (tuned, Pendulum Δ16)``                  the shipped ``Pendulum-Delay16-v1`` config (``PENDULUM_D16_TUNED``:
                                                     the Optuna study's winner, N = 12, mixture, acted, its own SAC
                                                     settings)
-``DFBT-SAC (halfcheetah-d32 trial 1)``              a candidate: the HalfCheetah Δ32 study's best trial so far
-                                                    (``HALFCHEETAH_D32_TRIAL1``: N = 16, mixture, its own SAC settings)
+``DFBT-SAC (halfcheetah-d32 trial 1)``, ``... 8``   candidates from the HalfCheetah Δ32 study
+                                                    (``HALFCHEETAH_D32_CANDIDATES``: the mixture, N = 16 and 13, their
+                                                    own SAC settings)
 ``DFBT-SAC (fine-tuned)``                           ``DFBT-SAC (forecast)`` with online belief fine-tuning (the paper's
                                                     Table 4)
 ``A-SAC``                                           SB3 SAC on ``DelayedObservation(flatten=True)``
@@ -167,29 +168,60 @@ PENDULUM_D16_TUNED: Mapping[str, Any] = MappingProxyType(
         "policy_kwargs": {"net_arch": [400, 300]},
     }
 )
-#: The ``halfcheetah-d32`` Optuna study's best trial so far (trial 1: 1185 at 25k env steps, against the shipped
-#: config's 484), as DFBTSAC arguments: ``hyperparams/dfbt_sac.yml``'s MuJoCo entry with the trial's parameters over
-#: it, exactly as rl-zoo3 ran it (a test keeps the three equal). A candidate, checked at the paper matrix's 50k:
-#: nothing ships from 25k.
-HALFCHEETAH_D32_TRIAL1: Mapping[str, Any] = MappingProxyType(
+#: Candidates from the ``halfcheetah-d32`` Optuna study (benchmarks/tuning.py, 25k env steps per trial), by trial,
+#: as DFBTSAC arguments: ``hyperparams/dfbt_sac.yml``'s MuJoCo entry with the trial's parameters over it, exactly as
+#: rl-zoo3 ran it (a test keeps them equal to the committed journal). Checked at the paper matrix's 50k: nothing
+#: ships from 25k. Trial 1 scored 1185 and trial 8 1034, against the shipped config's 484; trial 8's small network
+#: trains about 10× faster.
+HALFCHEETAH_D32_CANDIDATES: Mapping[int, Mapping[str, Any]] = MappingProxyType(
     {
-        "learning_rate": 0.0002437679519894711,
-        "actor_learning_rate": 2.9792428677807744e-05,
-        "gamma": 0.9977118863315245,
-        "batch_size": 512,
-        "tau": 0.006401079286161535,
-        "train_freq": 6,
-        "gradient_steps": 6,
-        "policy_delay": 1,
-        "policy_delay_mode": "catch_up",
-        "buffer_size": 1_000_000,
-        "learning_starts": 5000,
-        "n_steps": 16,
-        "n_step_correction": "mixture",
-        "actor_input": "forecast",
-        "policy_kwargs": {"net_arch": [400, 300]},
+        1: MappingProxyType(
+            {
+                "learning_rate": 0.0002437679519894711,
+                "actor_learning_rate": 2.9792428677807744e-05,
+                "gamma": 0.9977118863315245,
+                "batch_size": 512,
+                "tau": 0.006401079286161535,
+                "train_freq": 6,
+                "gradient_steps": 6,
+                "policy_delay": 1,
+                "policy_delay_mode": "catch_up",
+                "buffer_size": 1_000_000,
+                "learning_starts": 5000,
+                "n_steps": 16,
+                "n_step_correction": "mixture",
+                "actor_input": "forecast",
+                "policy_kwargs": {"net_arch": [400, 300]},
+            }
+        ),
+        8: MappingProxyType(
+            {
+                "learning_rate": 0.00043209375269405626,
+                "actor_learning_rate": 0.0002148838052497101,
+                "gamma": 0.9967325550385746,
+                "batch_size": 128,
+                "tau": 0.07061308006443641,
+                "train_freq": 6,
+                "gradient_steps": 6,
+                "policy_delay": 3,
+                "policy_delay_mode": "catch_up",
+                "buffer_size": 1_000_000,
+                "learning_starts": 5000,
+                "n_steps": 13,
+                "n_step_correction": "mixture",
+                "actor_input": "forecast",
+                "policy_kwargs": {"net_arch": [64, 64]},
+            }
+        ),
     }
 )
+
+
+def study_candidate(trial: int) -> str:
+    """The method name of the ``halfcheetah-d32`` study's candidate ``trial``."""
+    return f"DFBT-SAC (halfcheetah-d32 trial {trial})"
+
+
 _AUGMENTED = "the augmented state x_t (flattened)"
 _TRUE_STATE = "the true state s_t (no delay)"
 #: Every method, in the order of ``METHODS``. ``actor_input`` is given only where the method names it.
@@ -253,7 +285,7 @@ METHOD_SPECS: Mapping[str, MethodSpec] = MappingProxyType(
             ),
             # Not a variant of the shared SAC settings: the tuned config brings its own (the demo runs it).
             _dfbt_sac("DFBT-SAC (tuned, Pendulum Δ16)", **PENDULUM_D16_TUNED),
-            _dfbt_sac("DFBT-SAC (halfcheetah-d32 trial 1)", **HALFCHEETAH_D32_TRIAL1),
+            *(_dfbt_sac(study_candidate(n), **kwargs) for n, kwargs in HALFCHEETAH_D32_CANDIDATES.items()),
             # The mixture correction of DFBT-SAC's target, with no delay and no belief (issue #30's diagnostic).
             MethodSpec(
                 "SAC (no delay, 8-step mixture)",
