@@ -327,7 +327,9 @@ def trial_rows(study) -> list[dict[str, Any]]:
         # A pruned trial's value is its last evaluation (Optuna stores none for it).
         last = t.intermediate_values[max(t.intermediate_values)] if t.intermediate_values else None
         value = t.value if t.state == optuna.trial.TrialState.COMPLETE else last
-        rows.append({"trial": t.number, "state": t.state.name.lower(), "value": value, **t.params})
+        # Wall-clock minutes: what the config costs to train (one thread; this machine ran one other job beside it).
+        minutes = t.duration.total_seconds() / 60 if t.duration is not None else None
+        rows.append({"trial": t.number, "state": t.state.name.lower(), "value": value, "minutes": minutes, **t.params})
     return sorted(rows, key=lambda r: (r["state"] != "complete", -(r["value"] if r["value"] is not None else -np.inf)))
 
 
@@ -356,7 +358,8 @@ def report(name: str) -> None:
         f"DFBT-SAC study {name}: {spec.env_id}" + (f" ({spec.env_kwargs})" if spec.env_kwargs else ""),
         f"{len(study.trials)} trials ({', '.join(f'{n} {s}' for s, n in states.items() if n)}), "
         f"{spec.steps} env steps each, objective: mean return of {spec.eval_episodes} evaluation episodes at the "
-        f"last of {spec.n_evaluations} evaluations (rl-zoo3's TrialEvalCallback); TPE, median pruner",
+        f"last of {spec.n_evaluations} evaluations (rl-zoo3's TrialEvalCallback); TPE, median pruner; minutes: "
+        "the trial's wall-clock time (one thread, beside one other job on this 2-core machine)",
         f"storage: study.log (Optuna journal); trials' command: {study.user_attrs.get('command', '?')}".replace(
             str(ROOT) + os.sep, ""
         ),
