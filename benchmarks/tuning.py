@@ -10,7 +10,8 @@ shares (one worker per core), committed as ``results/tuning/<study>/study.log``:
 
 ``run`` is resumable: a study stops at its trial count (``--max-total-trials``), and trials left running by a
 killed worker are marked failed before new workers start (they are retried as new trials). The sampler is
-rl-zoo3's TPE with its median pruner after 10 start-up trials. The search space is
+rl-zoo3's TPE with its median pruner after 10 start-up trials (no pruner for halfcheetah-d32, whose early
+evaluations rank configs no better than chance: see its ``Study``). The search space is
 ``sb3_dfbt.zoo.samplers.sample_dfbt_sac_params``: rl-zoo3's SAC knobs plus ``n_steps`` in 1..min(Δ, 16),
 ``n_step_correction``, ``actor_input``, the actor's learning-rate ratio and ``policy_delay``.
 
@@ -90,12 +91,14 @@ class Study:
     env_kwargs: dict[str, str] = field(default_factory=dict)  # rl-zoo3's --env-kwargs, as it parses them
     #: The shipped config in the sampler's own parameters, enqueued as trial 0, so the study measures the default too.
     shipped_params: dict[str, Any] | None = None
+    #: rl-zoo3's ``--pruner``: ``"median"`` (its median pruner, from the first evaluation on) or ``"none"``.
+    pruner: str = "median"
 
     def zoo_args(self, storage: Path, name: str, log_folder: Path, seed: int) -> list[str]:
         args = [
             "--algo", "dfbt_sac", "--env", self.env_id, "--conf-file", str(CONFIG), "-n", str(self.steps),
             "-optimize", "--max-total-trials", str(self.trials), "--n-jobs", "1",
-            "--sampler", "tpe", "--pruner", "median", "--n-startup-trials", "10",
+            "--sampler", "tpe", "--pruner", self.pruner, "--n-startup-trials", "10",
             "--n-evaluations", str(self.n_evaluations), "--eval-episodes", str(self.eval_episodes),
             "--storage", str(storage), "--study-name", name, "--log-folder", str(log_folder),
             "--seed", str(seed), "--no-optim-plots",
@@ -159,6 +162,11 @@ STUDIES = {
         steps=HALFCHEETAH_STEPS,
         eval_episodes=5,  # 1000-step episodes; HalfCheetah's return varies little between start states
         shipped_params=HALFCHEETAH_SHIPPED,
+        # No pruning from trial 16 on. The median pruner may stop a trial at its first evaluation (8.3k steps, 3.3k
+        # updates) and its second (16.7k), where budget.md ranks the matrix's DFBT-SAC cells no better than chance
+        # (ρ 0.23 at 10k, 0.08 at 15k). It pruned trials 13 and 14 there. Trial 8 (1034 at 25k) read −76 and −139 at
+        # those two.
+        pruner="none",
     ),
 }
 
@@ -224,13 +232,19 @@ def prepare_study(name: str) -> None:
     import optuna
 
     study = optuna.create_study(storage=journal(name), study_name=name, direction="maximize", load_if_exists=True)
-    if "command" not in study.user_attrs:
-        spec, here = STUDIES[name], storage_of(name).relative_to(ROOT)
-        zoo = spec.zoo_args(here, name, SCRATCH.relative_to(ROOT) / name / "logs", 0)
-        zoo[zoo.index("--conf-file") + 1] = str(CONFIG.relative_to(ROOT))
-        study.set_user_attr(
-            "command", f"python benchmarks/tuning.py run {name}: python -m rl_zoo3.train {' '.join(zoo)}"
-        )
+    spec, here = STUDIES[name], storage_of(name).relative_to(ROOT)
+    zoo = spec.zoo_args(here, name, SCRATCH.relative_to(ROOT) / name / "logs", 0)
+    zoo[zoo.index("--conf-file") + 1] = str(CONFIG.relative_to(ROOT))
+    command = f"python benchmarks/tuning.py run {name}: python -m rl_zoo3.train {' '.join(zoo)}"
+    recorded = study.user_attrs.get("command")
+    if recorded != command:
+        if recorded is not None:  # the study's settings changed part-way: keep which trials ran under which
+            earlier = [
+                *study.user_attrs.get("earlier_commands", []),
+                {"trials": len(study.trials), "command": recorded},
+            ]
+            study.set_user_attr("earlier_commands", earlier)
+        study.set_user_attr("command", command)
     if spec_params := STUDIES[name].shipped_params:
         if not study.trials:
             study.enqueue_trial(spec_params, user_attrs={"enqueued": "the shipped config"})
@@ -358,10 +372,14 @@ def report(name: str) -> None:
         f"DFBT-SAC study {name}: {spec.env_id}" + (f" ({spec.env_kwargs})" if spec.env_kwargs else ""),
         f"{len(study.trials)} trials ({', '.join(f'{n} {s}' for s, n in states.items() if n)}), "
         f"{spec.steps} env steps each, objective: mean return of {spec.eval_episodes} evaluation episodes at the "
-        f"last of {spec.n_evaluations} evaluations (rl-zoo3's TrialEvalCallback); TPE, median pruner; minutes: "
+        f"last of {spec.n_evaluations} evaluations (rl-zoo3's TrialEvalCallback); TPE, pruner {spec.pruner}; minutes: "
         "the trial's wall-clock time (one thread, beside one other job on this 2-core machine)",
         f"storage: study.log (Optuna journal); trials' command: {study.user_attrs.get('command', '?')}".replace(
             str(ROOT) + os.sep, ""
+        ),
+        *(
+            f"trials 0–{e['trials'] - 1} ran under an earlier command: {e['command']}"
+            for e in study.user_attrs.get("earlier_commands", [])
         ),
         command=script_command(__file__),
         machine=machine_description(versions=["torch", "optuna"]),

@@ -55,6 +55,28 @@ def test_a_new_study_records_a_relative_command_and_enqueues_the_shipped_config(
     )
 
 
+def test_a_study_whose_command_changes_part_way_keeps_which_trials_ran_under_the_earlier_one(tuning, monkeypatch):
+    import dataclasses
+
+    assert tuning.STUDIES["halfcheetah-d32"].pruner == "none" and tuning.STUDIES["pendulum-d16"].pruner == "median"
+    monkeypatch.setitem(
+        tuning.STUDIES, "halfcheetah-d32", dataclasses.replace(tuning.STUDIES["halfcheetah-d32"], pruner="median")
+    )
+    tuning.storage_of("halfcheetah-d32").parent.mkdir(parents=True)
+    tuning.prepare_study("halfcheetah-d32")
+    study = tuning.load_study("halfcheetah-d32")
+    study.tell(study.ask(), 484.0)
+    monkeypatch.setitem(
+        tuning.STUDIES, "halfcheetah-d32", dataclasses.replace(tuning.STUDIES["halfcheetah-d32"], pruner="none")
+    )
+    tuning.prepare_study("halfcheetah-d32")
+    tuning.prepare_study("halfcheetah-d32")  # unchanged since: nothing more recorded
+    attrs = tuning.load_study("halfcheetah-d32").user_attrs
+    assert "--pruner none" in attrs["command"]
+    [earlier] = attrs["earlier_commands"]
+    assert earlier["trials"] == 1 and "--pruner median" in earlier["command"]
+
+
 def test_trials_a_killed_worker_left_running_are_marked_failed(tuning):
     import optuna
 
