@@ -50,6 +50,7 @@ PHASE3_METHODS = (
     "DFBT-SAC (cut)",
     study_candidate(8),
     study_candidate(1),
+    study_candidate(18),
 )
 REFERENCE = "SAC (no delay)"
 #: DFBT-SAC's 8-step target alone (SB3 SAC with n_steps=8, no delay, no belief): does it cost the controller?

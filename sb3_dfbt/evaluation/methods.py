@@ -30,9 +30,9 @@ method                                              agent and the env it learns 
 ``DFBT-SAC (tuned, Pendulum Δ16)``                  the shipped ``Pendulum-Delay16-v1`` config (``PENDULUM_D16_TUNED``:
                                                     the Optuna study's winner, N = 12, mixture, acted, its own SAC
                                                     settings)
-``DFBT-SAC (halfcheetah-d32 trial 1)``, ``... 8``   candidates from the HalfCheetah Δ32 study
-                                                    (``HALFCHEETAH_D32_CANDIDATES``: the mixture, N = 16 and 13, their
-                                                    own SAC settings)
+``DFBT-SAC (halfcheetah-d32 trial N)``              candidates from the HalfCheetah Δ32 study, trials 1, 18 and 8
+                                                    (``HALFCHEETAH_D32_CANDIDATES``: the mixture, N = 16, 15 and 13,
+                                                    their own SAC settings)
 ``DFBT-SAC (fine-tuned)``                           ``DFBT-SAC (forecast)`` with online belief fine-tuning (the paper's
                                                     Table 4)
 ``A-SAC``                                           SB3 SAC on ``DelayedObservation(flatten=True)``
@@ -171,8 +171,8 @@ PENDULUM_D16_TUNED: Mapping[str, Any] = MappingProxyType(
 #: Candidates from the ``halfcheetah-d32`` Optuna study (benchmarks/tuning.py, 25k env steps per trial), by trial,
 #: as DFBTSAC arguments: ``hyperparams/dfbt_sac.yml``'s MuJoCo entry with the trial's parameters over it, exactly as
 #: rl-zoo3 ran it (a test keeps them equal to the committed journal). Checked at the paper matrix's 50k: nothing
-#: ships from 25k. Trial 1 scored 1185 and trial 8 1034, against the shipped config's 484; trial 8's small network
-#: trains about 10× faster.
+#: ships from 25k. Trial 18 scored 1348, trial 1 1185 and trial 8 1034, against the shipped config's 484; trial 8's
+#: small network trains about 10× faster.
 HALFCHEETAH_D32_CANDIDATES: Mapping[int, Mapping[str, Any]] = MappingProxyType(
     {
         1: MappingProxyType(
@@ -189,6 +189,25 @@ HALFCHEETAH_D32_CANDIDATES: Mapping[int, Mapping[str, Any]] = MappingProxyType(
                 "buffer_size": 1_000_000,
                 "learning_starts": 5000,
                 "n_steps": 16,
+                "n_step_correction": "mixture",
+                "actor_input": "forecast",
+                "policy_kwargs": {"net_arch": [400, 300]},
+            }
+        ),
+        18: MappingProxyType(
+            {
+                "learning_rate": 0.00024279308138655298,
+                "actor_learning_rate": 2.46370248883468e-05,
+                "gamma": 0.994095347299329,
+                "batch_size": 512,
+                "tau": 0.00818017764522113,
+                "train_freq": 7,
+                "gradient_steps": 7,
+                "policy_delay": 2,
+                "policy_delay_mode": "catch_up",
+                "buffer_size": 1_000_000,
+                "learning_starts": 5000,
+                "n_steps": 15,
                 "n_step_correction": "mixture",
                 "actor_input": "forecast",
                 "policy_kwargs": {"net_arch": [400, 300]},
