@@ -22,10 +22,13 @@ objective against ``n_steps`` (``importance.png``, ``n_steps.png``).
 ``budget`` says why a reduced budget ranks like the full one: Spearman's ρ over the paper matrix's finished cells
 between the score at each budget and the score at 50k (``budget.md``).
 
-``check`` trains the best trial's config and the shipped one (``hyperparams/dfbt_sac.yml``'s entry) with
-:func:`sb3_dfbt.evaluation.methods.train_and_evaluate` on seeds the study never used (rl-zoo3 seeds no trial,
-and these are 1000+), beside delay-free SAC on the same seeds and budget, and scores them normalised:
-(R − R_random) / (R_sac − R_random). Each finished run is a JSON in ``check/``; the same command skips it.
+``check`` trains the best trial's config (or ``--trial N``'s) and the config the study started from, each as
+rl-zoo3 ran it (the yml entry with the trial's parameters over it), with
+:func:`sb3_dfbt.evaluation.methods.train_and_evaluate` on seeds the study never trained on (1000+; the workers'
+seeds start at ``WORKER_SEEDS``), beside SAC on the same belief and delay-free SAC on the same seeds and budget,
+and scores them normalised: (R − R_random) / (R_sac − R_random). HalfCheetah's check runs at the paper matrix's
+protocol (50k steps, 5000 random steps first). Each finished run is a JSON in ``check/``; the same command skips
+it, and a killed run resumes from its last segment (git-ignored).
 """
 
 from __future__ import annotations
@@ -69,6 +72,9 @@ FOLDER = HERE / "results" / "tuning"
 SCRATCH = HERE / "runs" / "tuning"  # the zoo's own logs and saved trial agents: git-ignored
 CONFIG = ROOT / "hyperparams" / "dfbt_sac.yml"
 CHECK_SEEDS = (1000, 1001, 1002, 1003, 1004)
+#: The first seed of a study's workers (their TPE's and, through rl-zoo3, their envs'): far from ``CHECK_SEEDS`` and
+#: from the paper matrix's 0–2, which check candidates at 50k. Earlier runs used 0, 1, 100, ... and 700, 1600.
+WORKER_SEEDS = 1_000_000
 REFERENCE = "SAC (no delay)"  # R_sac: delay-free SAC, same seeds and budget
 BELIEF_SAC = "SAC on DFBT belief"  # SB3 SAC acting on the same DFBT belief (SB3 defaults)
 #: What a config's yml entry holds that is not an algorithm argument.
@@ -93,6 +99,11 @@ class Study:
     shipped_params: dict[str, Any] | None = None
     #: rl-zoo3's ``--pruner``: ``"median"`` (its median pruner, from the first evaluation on) or ``"none"``.
     pruner: str = "median"
+    #: ``check``'s budget (``None``: the trials' own) and the SAC settings under every checked config (the
+    #: references' protocol), and its learning-curve interval, which is also where a killed check run resumes from.
+    check_steps: int | None = None
+    check_sac_kwargs: dict[str, Any] = field(default_factory=dict)
+    check_eval_every: int = 2_000
 
     def zoo_args(self, storage: Path, name: str, log_folder: Path, seed: int) -> list[str]:
         args = [
@@ -167,6 +178,11 @@ STUDIES = {
         # (ρ 0.23 at 10k, 0.08 at 15k). It pruned trials 13 and 14 there. Trial 8 (1034 at 25k) read −76 and −139 at
         # those two.
         pruner="none",
+        # The winner is checked at the paper matrix's protocol: 50k steps, 5000 random steps first, a curve point
+        # every 5000 (check_table then compares it with the matrix's own cells).
+        check_steps=50_000,
+        check_sac_kwargs={"learning_starts": 5000},
+        check_eval_every=5_000,
     ),
 }
 
@@ -255,9 +271,10 @@ def worker_seeds(name: str, workers: int) -> list[int]:
 
     The seeds come from the committed journal's trial count, which only grows: seeded from anything a fresh
     machine lacks (the git-ignored worker logs), a resumed study's sampler restarted from its first seed and
-    proposed its earlier start-up trials again.
+    proposed its earlier start-up trials again. rl-zoo3 also seeds the trials' envs with it, so the seeds start at
+    ``WORKER_SEEDS``, away from those ``check`` trains on.
     """
-    first = 100 * len(load_study(name).trials)
+    first = WORKER_SEEDS + 100 * len(load_study(name).trials)
     return [first + worker for worker in range(workers)]
 
 
@@ -433,8 +450,8 @@ def n_steps_figure(rows: list[dict[str, Any]], title: str):
     return fig
 
 
-def _check_run(args: tuple[str, str, int, dict[str, Any], str]) -> None:
-    name, label, seed, kwargs, out = args
+def _check_run(args: tuple[str, str, int, dict[str, Any], str, int | None]) -> None:
+    name, label, seed, kwargs, out, trial = args
     import torch as th
 
     from sb3_dfbt.evaluation.methods import train_and_evaluate
@@ -447,43 +464,62 @@ def _check_run(args: tuple[str, str, int, dict[str, Any], str]) -> None:
         method,
         spec.delay,
         seed,
-        spec.steps,
+        spec.check_steps or spec.steps,
         beliefs={"dfbt": str(ROOT / spec.belief)},
         arrival=spec.arrival,
         episodes=10,
-        sac_kwargs=kwargs or None,
+        sac_kwargs={**spec.check_sac_kwargs, **kwargs} or None,
+        eval_every=spec.check_eval_every,
+        resume_dir=SCRATCH / name / "check-segments" / Path(out).stem,  # git-ignored; resumed after a kill
+        segment=spec.check_eval_every,
     )
-    result.update(label=label, sac_kwargs=kwargs)
+    result.update(label=label, sac_kwargs=kwargs, trial=trial)
     write_text_atomic(out, json.dumps(result, indent=1, default=float))
     print(f"{name}: {label} seed {seed}: {np.mean(result['returns']):.1f}", flush=True)
 
 
-def check(name: str, seeds: Sequence[int], jobs: int) -> None:
-    spec = STUDIES[name]
-    best = load_study(name).best_trial
-    # file prefix -> (label, DFBTSAC kwargs); "shipped" is the config the study started from, not today's yml entry
-    configs = {
-        "tuned": (f"tuned (trial {best.number})", tuned_kwargs(best.params)),
+def check_configs(name: str, trial: int | None = None) -> dict[str, tuple[str, dict[str, Any], int | None]]:
+    """File prefix -> (label, DFBTSAC kwargs, study trial) of what ``check`` trains: the study's best trial (or
+    ``trial``), the config the study started from, SAC on the same belief and delay-free SAC.
+
+    A trial's kwargs are what rl-zoo3 ran: the yml entry with the trial's parameters over it. "shipped" is the
+    config the study started from (its enqueued trial 0), not today's yml entry.
+    """
+    spec, study = STUDIES[name], load_study(name)
+    chosen = study.best_trial if trial is None else study.trials[trial]
+    yml = shipped_kwargs(spec.env_id)
+    return {
+        "tuned": (f"tuned (trial {chosen.number})", {**yml, **tuned_kwargs(chosen.params)}, chosen.number),
         "shipped": (
             "shipped before the study",
-            tuned_kwargs(spec.shipped_params) if spec.shipped_params else shipped_kwargs(spec.env_id),
+            {**yml, **tuned_kwargs(spec.shipped_params)} if spec.shipped_params else yml,
+            None,
         ),
         # issue #30's bar: DFBT-SAC at least as good as plain SAC acting on the same belief
-        "SAC-on-DFBT-belief": (BELIEF_SAC, {}),
-        "SAC": (REFERENCE, {}),
+        "SAC-on-DFBT-belief": (BELIEF_SAC, {}, None),
+        "SAC": (REFERENCE, {}, None),
     }
+
+
+def check(name: str, seeds: Sequence[int], jobs: int, trial: int | None = None) -> None:
+    configs = check_configs(name, trial)
     folder = FOLDER / name / "check"
     folder.mkdir(parents=True, exist_ok=True)
     todo = []
-    for prefix, (label, kwargs) in configs.items():
+    for prefix, (label, kwargs, number) in configs.items():
         for seed in seeds:
             out = folder / f"{prefix}-seed{seed}.json"
             if not out.exists():
-                todo.append((name, label, seed, kwargs, str(out)))
+                todo.append((name, label, seed, kwargs, str(out), number))
+            elif (saved := json.loads(out.read_text()).get("trial")) is not None and saved != number:
+                raise SystemExit(
+                    f"{out.name} checked trial {saved}, not trial {number}: move the check/ folder aside to check "
+                    f"trial {number}, or pass --trial {saved}"
+                )
     print(f"{name}: {len(todo)} check run(s) to train, {jobs} at a time", flush=True)
     with ProcessPoolExecutor(jobs) as pool:
         list(pool.map(_check_run, todo))
-    check_table(name, configs, seeds)
+    check_table(name, {prefix: (label, kwargs) for prefix, (label, kwargs, _) in configs.items()}, seeds)
 
 
 def check_table(name: str, configs: dict[str, tuple[str, dict[str, Any]]], seeds: Sequence[int]) -> None:
@@ -518,7 +554,8 @@ def check_table(name: str, configs: dict[str, tuple[str, dict[str, Any]]], seeds
     write_csv(folder.parent / "check.csv", shown)
     lines = header(
         f"Study {name}: the best config against the one shipped before the study, on unseen seeds",
-        f"DFBT-SAC on {spec.base_env}, delay {spec.delay} ({spec.arrival}), {spec.steps} env steps, seeds "
+        f"DFBT-SAC on {spec.base_env}, delay {spec.delay} ({spec.arrival}), {spec.check_steps or spec.steps} env "
+        f"steps{f' (SAC settings under each: {spec.check_sac_kwargs})' if spec.check_sac_kwargs else ''}, seeds "
         f"{', '.join(map(str, seeds))} (the study seeded no trial); final score over 10 deterministic episodes; "
         f"R_random = {r_random:.1f} (uniform actions), R_sac = {r_sac:.1f} (delay-free SAC, same seeds and budget; "
         "its returns per seed: " + ", ".join(f"{np.mean(r['returns']):.1f}" for r in by_label[REFERENCE]) + ")",
@@ -653,6 +690,7 @@ def main() -> None:
         if action == "check":
             p.add_argument("--seeds", type=int, nargs="+", default=list(CHECK_SEEDS))
             p.add_argument("--jobs", type=int, default=2)
+            p.add_argument("--trial", type=int, help="check this trial rather than the study's best")
     args = parser.parse_args()
     if args.action == "run":
         run(args.study, args.workers)
@@ -661,7 +699,7 @@ def main() -> None:
     elif args.action == "budget":
         budget(args.study)
     else:
-        check(args.study, args.seeds, args.jobs)
+        check(args.study, args.seeds, args.jobs, args.trial)
 
 
 if __name__ == "__main__":

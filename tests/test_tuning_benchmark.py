@@ -102,7 +102,9 @@ def test_worker_seeds_are_new_at_every_run_and_come_from_the_committed_journal(t
     # A fresh machine has no worker logs in the git-ignored scratch folder: only the journal says what ran before.
     assert not tuning.SCRATCH.exists()
     resumed = tuning.worker_seeds("halfcheetah-d32", 2)
-    assert first == [100, 101] and resumed == [200, 201]
+    base = tuning.WORKER_SEEDS
+    assert first == [base + 100, base + 101] and resumed == [base + 200, base + 201]
+    assert not set(first + resumed) & {*tuning.CHECK_SEEDS, 0, 1, 2}
 
 
 def test_rank_correlation_is_spearmans_rho():
@@ -155,3 +157,24 @@ def test_the_matrix_candidates_are_the_halfcheetah_studys_trials_as_rl_zoo3_ran_
         ran = {**yml, **bench.tuned_kwargs(trials[n].params)}  # rl-zoo3 puts the sampled parameters over the entry's
         assert dict(kwargs) == ran
         assert dict(method_spec(study_candidate(n)).kwargs) == ran
+
+
+def test_the_halfcheetah_check_trains_configs_as_rl_zoo3_ran_them_and_refuses_another_trials_runs(tuning):
+    import shutil
+
+    real = tuning.HERE / "results" / "tuning" / "halfcheetah-d32" / "study.log"  # the committed journal
+    tuning.storage_of("halfcheetah-d32").parent.mkdir(parents=True)
+    shutil.copyfile(real, tuning.storage_of("halfcheetah-d32"))
+    configs = tuning.check_configs("halfcheetah-d32", trial=1)
+    label, kwargs, number = configs["tuned"]
+    assert (label, number) == ("tuned (trial 1)", 1)
+    # the yml's keys the sampler leaves alone come with it, as rl-zoo3 ran the trial
+    assert kwargs["learning_starts"] == 5000 and kwargs["policy_delay_mode"] == "catch_up" and kwargs["n_steps"] == 16
+    assert configs["shipped"][1]["n_steps"] == 8 and configs["shipped"][1]["learning_starts"] == 5000
+    spec = tuning.STUDIES["halfcheetah-d32"]
+    assert (spec.check_steps, spec.check_sac_kwargs) == (50_000, {"learning_starts": 5000})
+    folder = tuning.FOLDER / "halfcheetah-d32" / "check"
+    folder.mkdir()
+    (folder / "tuned-seed1000.json").write_text(json.dumps({"trial": 1, "returns": [0.0]}))
+    with pytest.raises(SystemExit, match="checked trial 1, not trial 18: .* or pass --trial 1"):
+        tuning.check("halfcheetah-d32", [1000], jobs=1, trial=18)
