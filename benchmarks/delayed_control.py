@@ -89,7 +89,7 @@ RESULTS = HERE / "results"
 #: The compared methods (the table needs all of them): the methods of sb3_dfbt.evaluation.methods but
 #: "DFBT-SAC" (the class default, which is one of the two explicit actor inputs), the no-delay ones ("SAC (no
 #: delay)" is R_sac), and those only the paper matrix runs (benchmarks/paper_matrix.py: ADRL, the other beliefs,
-#: fine-tuning, the HalfCheetah study's candidate), and the target variants of issue #30 (measured in studies of
+#: fine-tuning, the HalfCheetah study's candidates), and the target variants of issue #30 (measured in studies of
 #: their own; --methods runs them).
 PAPER_MATRIX_ONLY = (
     "ADRL",

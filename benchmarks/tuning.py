@@ -556,7 +556,8 @@ def check_table(name: str, configs: dict[str, tuple[str, dict[str, Any]]], seeds
         f"Study {name}: the best config against the one shipped before the study, on unseen seeds",
         f"DFBT-SAC on {spec.base_env}, delay {spec.delay} ({spec.arrival}), {spec.check_steps or spec.steps} env "
         f"steps{f' (SAC settings under each: {spec.check_sac_kwargs})' if spec.check_sac_kwargs else ''}, seeds "
-        f"{', '.join(map(str, seeds))} (the study seeded no trial); final score over 10 deterministic episodes; "
+        f"{', '.join(map(str, seeds))} (rl-zoo3 seeds a trial's envs with its worker's seed: since 2026-12-23 those "
+        f"start at {WORKER_SEEDS}); final score over 10 deterministic episodes; "
         f"R_random = {r_random:.1f} (uniform actions), R_sac = {r_sac:.1f} (delay-free SAC, same seeds and budget; "
         "its returns per seed: " + ", ".join(f"{np.mean(r['returns']):.1f}" for r in by_label[REFERENCE]) + ")",
         command=script_command(__file__),
