@@ -151,7 +151,7 @@ def test_the_matrix_candidates_are_the_halfcheetah_studys_trials_as_rl_zoo3_ran_
 
     bench = load_benchmark("tuning")  # the real journal, committed
     trials = bench.load_study("halfcheetah-d32").trials
-    assert [round(trials[n].value, 1) for n in HALFCHEETAH_D32_CANDIDATES] == [1184.8, 1348.3, 1034.5]
+    assert [round(trials[n].value, 1) for n in HALFCHEETAH_D32_CANDIDATES] == [1034.5, 1184.8, 1348.3]
     yml = bench.shipped_kwargs("HalfCheetah-Delay32-v5")
     for n, kwargs in HALFCHEETAH_D32_CANDIDATES.items():
         ran = {**yml, **bench.tuned_kwargs(trials[n].params)}  # rl-zoo3 puts the sampled parameters over the entry's

@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 from delayed_control import delay_label, setting_label  # a sibling script: benchmarks/ is on sys.path
 
-from sb3_dfbt.evaluation.methods import study_candidate
+from sb3_dfbt.evaluation.methods import HALFCHEETAH_D32_CANDIDATES, study_candidate
 from sb3_dfbt.report import slug
 
 #: ``benchmarks/``, the scripts' folder (this package sits in it).
@@ -48,9 +48,7 @@ PHASE3_METHODS = (
     "DFBT-SAC (mixture, acted)",
     "DFBT-SAC (retrace, acted)",
     "DFBT-SAC (cut)",
-    study_candidate(8),
-    study_candidate(1),
-    study_candidate(18),
+    *map(study_candidate, HALFCHEETAH_D32_CANDIDATES),
 )
 REFERENCE = "SAC (no delay)"
 #: DFBT-SAC's 8-step target alone (SB3 SAC with n_steps=8, no delay, no belief): does it cost the controller?

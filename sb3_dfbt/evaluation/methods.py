@@ -172,9 +172,28 @@ PENDULUM_D16_TUNED: Mapping[str, Any] = MappingProxyType(
 #: as DFBTSAC arguments: ``hyperparams/dfbt_sac.yml``'s MuJoCo entry with the trial's parameters over it, exactly as
 #: rl-zoo3 ran it (a test keeps them equal to the committed journal). Checked at the paper matrix's 50k: nothing
 #: ships from 25k. Trial 18 scored 1348, trial 1 1185 and trial 8 1034, against the shipped config's 484; trial 8's
-#: small network trains about 10× faster.
+#: small network trains about 10× faster. In the order the paper matrix runs them: the cheapest first.
 HALFCHEETAH_D32_CANDIDATES: Mapping[int, Mapping[str, Any]] = MappingProxyType(
     {
+        8: MappingProxyType(
+            {
+                "learning_rate": 0.00043209375269405626,
+                "actor_learning_rate": 0.0002148838052497101,
+                "gamma": 0.9967325550385746,
+                "batch_size": 128,
+                "tau": 0.07061308006443641,
+                "train_freq": 6,
+                "gradient_steps": 6,
+                "policy_delay": 3,
+                "policy_delay_mode": "catch_up",
+                "buffer_size": 1_000_000,
+                "learning_starts": 5000,
+                "n_steps": 13,
+                "n_step_correction": "mixture",
+                "actor_input": "forecast",
+                "policy_kwargs": {"net_arch": [64, 64]},
+            }
+        ),
         1: MappingProxyType(
             {
                 "learning_rate": 0.0002437679519894711,
@@ -211,25 +230,6 @@ HALFCHEETAH_D32_CANDIDATES: Mapping[int, Mapping[str, Any]] = MappingProxyType(
                 "n_step_correction": "mixture",
                 "actor_input": "forecast",
                 "policy_kwargs": {"net_arch": [400, 300]},
-            }
-        ),
-        8: MappingProxyType(
-            {
-                "learning_rate": 0.00043209375269405626,
-                "actor_learning_rate": 0.0002148838052497101,
-                "gamma": 0.9967325550385746,
-                "batch_size": 128,
-                "tau": 0.07061308006443641,
-                "train_freq": 6,
-                "gradient_steps": 6,
-                "policy_delay": 3,
-                "policy_delay_mode": "catch_up",
-                "buffer_size": 1_000_000,
-                "learning_starts": 5000,
-                "n_steps": 13,
-                "n_step_correction": "mixture",
-                "actor_input": "forecast",
-                "policy_kwargs": {"net_arch": [64, 64]},
             }
         ),
     }
