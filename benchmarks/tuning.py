@@ -506,8 +506,9 @@ def check(name: str, seeds: Sequence[int], jobs: int, trial: int | None = None) 
     folder = FOLDER / name / "check"
     folder.mkdir(parents=True, exist_ok=True)
     todo = []
-    for prefix, (label, kwargs, number) in configs.items():
-        for seed in seeds:
+    # seed by seed, so that a check stopped part-way leaves every config on the same seeds to compare
+    for seed in seeds:
+        for prefix, (label, kwargs, number) in configs.items():
             out = folder / f"{prefix}-seed{seed}.json"
             if not out.exists():
                 todo.append((name, label, seed, kwargs, str(out), number))

@@ -178,3 +178,33 @@ def test_the_halfcheetah_check_trains_configs_as_rl_zoo3_ran_them_and_refuses_an
     (folder / "tuned-seed1000.json").write_text(json.dumps({"trial": 1, "returns": [0.0]}))
     with pytest.raises(SystemExit, match="checked trial 1, not trial 18: .* or pass --trial 1"):
         tuning.check("halfcheetah-d32", [1000], jobs=1, trial=18)
+
+
+def test_the_check_trains_seed_by_seed_so_that_a_stopped_check_compares_like_with_like(tuning, monkeypatch):
+    import shutil
+
+    real = tuning.HERE / "results" / "tuning" / "halfcheetah-d32" / "study.log"
+    tuning.storage_of("halfcheetah-d32").parent.mkdir(parents=True)
+    shutil.copyfile(real, tuning.storage_of("halfcheetah-d32"))
+    trained = []
+
+    class Inline:  # the pool, run in this process: records the order the runs would train in
+        def __init__(self, jobs):
+            pass
+
+        def __enter__(self):
+            return self
+
+        def __exit__(self, *exc):
+            return False
+
+        def map(self, fn, todo):
+            trained.extend((run[1], run[2]) for run in todo)
+            return []
+
+    monkeypatch.setattr(tuning, "ProcessPoolExecutor", Inline)
+    monkeypatch.setattr(tuning, "check_table", lambda *args: None)
+    tuning.check("halfcheetah-d32", [1000, 1001], jobs=1, trial=18)
+    labels = [label for label, _ in trained[:4]]
+    assert labels == ["tuned (trial 18)", "shipped before the study", "SAC on DFBT belief", "SAC (no delay)"]
+    assert [seed for _, seed in trained] == [1000] * 4 + [1001] * 4
