@@ -159,12 +159,16 @@ def test_the_matrix_candidates_are_the_halfcheetah_studys_trials_as_rl_zoo3_ran_
         assert dict(method_spec(study_candidate(n)).kwargs) == ran
 
 
-def test_the_halfcheetah_check_trains_configs_as_rl_zoo3_ran_them_and_refuses_another_trials_runs(tuning):
+def _copy_committed_journal(tuning, name: str) -> None:
+    """Put the committed journal of study ``name`` where the (redirected) benchmark reads it."""
     import shutil
 
-    real = tuning.HERE / "results" / "tuning" / "halfcheetah-d32" / "study.log"  # the committed journal
-    tuning.storage_of("halfcheetah-d32").parent.mkdir(parents=True)
-    shutil.copyfile(real, tuning.storage_of("halfcheetah-d32"))
+    tuning.storage_of(name).parent.mkdir(parents=True)
+    shutil.copyfile(tuning.HERE / "results" / "tuning" / name / "study.log", tuning.storage_of(name))
+
+
+def test_the_halfcheetah_check_trains_configs_as_rl_zoo3_ran_them_and_refuses_another_trials_runs(tuning):
+    _copy_committed_journal(tuning, "halfcheetah-d32")
     configs = tuning.check_configs("halfcheetah-d32", trial=1)
     label, kwargs, number = configs["tuned"]
     assert (label, number) == ("tuned (trial 1)", 1)
@@ -181,14 +185,10 @@ def test_the_halfcheetah_check_trains_configs_as_rl_zoo3_ran_them_and_refuses_an
 
 
 def test_the_check_trains_seed_by_seed_so_that_a_stopped_check_compares_like_with_like(tuning, monkeypatch):
-    import shutil
-
-    real = tuning.HERE / "results" / "tuning" / "halfcheetah-d32" / "study.log"
-    tuning.storage_of("halfcheetah-d32").parent.mkdir(parents=True)
-    shutil.copyfile(real, tuning.storage_of("halfcheetah-d32"))
+    _copy_committed_journal(tuning, "halfcheetah-d32")
     trained = []
 
-    class Inline:  # the pool, run in this process: records the order the runs would train in
+    class RecordingPool:  # stands in for the process pool: records the order the runs would train in, trains none
         def __init__(self, jobs):
             pass
 
@@ -202,7 +202,7 @@ def test_the_check_trains_seed_by_seed_so_that_a_stopped_check_compares_like_wit
             trained.extend((run[1], run[2]) for run in todo)
             return []
 
-    monkeypatch.setattr(tuning, "ProcessPoolExecutor", Inline)
+    monkeypatch.setattr(tuning, "ProcessPoolExecutor", RecordingPool)
     monkeypatch.setattr(tuning, "check_table", lambda *args: None)
     tuning.check("halfcheetah-d32", [1000, 1001], jobs=1, trial=18)
     labels = [label for label, _ in trained[:4]]
