@@ -28,7 +28,8 @@ rl-zoo3 ran it (the yml entry with the trial's parameters over it), with
 seeds start at ``WORKER_SEEDS``), beside SAC on the same belief and delay-free SAC on the same seeds and budget,
 and scores them normalised: (R − R_random) / (R_sac − R_random). HalfCheetah's check runs at the paper matrix's
 protocol (50k steps, 5000 random steps first). Each finished run is a JSON in ``check/``; the same command skips
-it, and a killed run resumes from its last segment (git-ignored).
+it, and a killed run resumes from its last segment (git-ignored). ``check --table-only`` trains nothing: it tables
+the seeds that every config has finished, for a look at a check still under way.
 """
 
 from __future__ import annotations
@@ -501,10 +502,20 @@ def check_configs(name: str, trial: int | None = None) -> dict[str, tuple[str, d
     }
 
 
-def check(name: str, seeds: Sequence[int], jobs: int, trial: int | None = None) -> None:
+def check(name: str, seeds: Sequence[int], jobs: int, trial: int | None = None, table_only: bool = False) -> None:
+    """Train the missing check runs of ``seeds`` (``jobs`` at a time), then write the table. With ``table_only``,
+    train nothing: the table covers those of ``seeds`` that every config has finished."""
     configs = check_configs(name, trial)
     folder = FOLDER / name / "check"
     folder.mkdir(parents=True, exist_ok=True)
+    if table_only:
+        done = [s for s in seeds if all((folder / f"{prefix}-seed{s}.json").exists() for prefix in configs)]
+        if not done:
+            raise SystemExit(
+                f"{name}: no seed of {list(seeds)} has a finished run for every config in {folder.name}/: run "
+                "`check` without --table-only to train them"
+            )
+        seeds = done
     todo = []
     # seed by seed, so that a check stopped part-way leaves every config on the same seeds to compare
     for seed in seeds:
@@ -517,9 +528,10 @@ def check(name: str, seeds: Sequence[int], jobs: int, trial: int | None = None) 
                     f"{out.name} checked trial {saved}, not trial {number}: move the check/ folder aside to check "
                     f"trial {number}, or pass --trial {saved}"
                 )
-    print(f"{name}: {len(todo)} check run(s) to train, {jobs} at a time", flush=True)
-    with ProcessPoolExecutor(jobs) as pool:
-        list(pool.map(_check_run, todo))
+    if todo:
+        print(f"{name}: {len(todo)} check run(s) to train, {jobs} at a time", flush=True)
+        with ProcessPoolExecutor(jobs) as pool:
+            list(pool.map(_check_run, todo))
     check_table(name, {prefix: (label, kwargs) for prefix, (label, kwargs, _) in configs.items()}, seeds)
 
 
@@ -693,6 +705,11 @@ def main() -> None:
             p.add_argument("--seeds", type=int, nargs="+", default=list(CHECK_SEEDS))
             p.add_argument("--jobs", type=int, default=2)
             p.add_argument("--trial", type=int, help="check this trial rather than the study's best")
+            p.add_argument(
+                "--table-only",
+                action="store_true",
+                help="train nothing: tabulate the seeds whose runs every config has finished",
+            )
     args = parser.parse_args()
     if args.action == "run":
         run(args.study, args.workers)
@@ -701,7 +718,7 @@ def main() -> None:
     elif args.action == "budget":
         budget(args.study)
     else:
-        check(args.study, args.seeds, args.jobs, args.trial)
+        check(args.study, args.seeds, args.jobs, args.trial, args.table_only)
 
 
 if __name__ == "__main__":

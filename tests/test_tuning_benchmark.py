@@ -208,3 +208,18 @@ def test_the_check_trains_seed_by_seed_so_that_a_stopped_check_compares_like_wit
     labels = [label for label, _ in trained[:4]]
     assert labels == ["tuned (trial 18)", "shipped before the study", "SAC on DFBT belief", "SAC (no delay)"]
     assert [seed for _, seed in trained] == [1000] * 4 + [1001] * 4
+
+
+def test_a_table_only_check_trains_nothing_and_tables_the_seeds_every_config_has_finished(tuning, monkeypatch):
+    _copy_committed_journal(tuning, "halfcheetah-d32")
+    monkeypatch.setattr(tuning, "ProcessPoolExecutor", None)  # any training would fail here
+    tabled = []
+    monkeypatch.setattr(tuning, "check_table", lambda name, configs, seeds: tabled.append(list(seeds)))
+    with pytest.raises(SystemExit, match="no seed of \\[1000, 1001\\] has a finished run .* without --table-only"):
+        tuning.check("halfcheetah-d32", [1000, 1001], jobs=1, trial=18, table_only=True)
+    folder = tuning.FOLDER / "halfcheetah-d32" / "check"
+    for prefix, (_, _, number) in tuning.check_configs("halfcheetah-d32", trial=18).items():
+        (folder / f"{prefix}-seed1001.json").write_text(json.dumps({"trial": number, "returns": [0.0]}))
+    (folder / "tuned-seed1000.json").write_text(json.dumps({"trial": 18, "returns": [0.0]}))  # seed 1000 unfinished
+    tuning.check("halfcheetah-d32", [1000, 1001], jobs=1, trial=18, table_only=True)
+    assert tabled == [[1001]]
