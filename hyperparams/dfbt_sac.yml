@@ -111,6 +111,9 @@ HalfCheetah-Delay8-v5:
     - sb3_dfbt.BeliefObservation:
         belief: beliefs/HalfCheetah-v5-dfbt-h8.pt
 
+# Delta 32: its study (benchmarks/results/tuning/halfcheetah-d32) ranked the mixture with N = 15 first at 25k; on 5
+# unseen seeds at 50k it led this config on 4 of them and on the mean, within the spread (1758 against 1526, std
+# about 800 each), at 2.5x the time per step, so the paper's config stays. The study's report has its entry.
 HalfCheetah-Delay32-v5:
   <<: *mujoco
   n_steps: 8
