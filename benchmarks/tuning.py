@@ -502,6 +502,11 @@ def check_configs(name: str, trial: int | None = None) -> dict[str, tuple[str, d
     }
 
 
+def check_run_file(name: str, prefix: str, seed: int) -> Path:
+    """Where ``check`` writes the finished run of config ``prefix`` on ``seed``, and its table reads it."""
+    return FOLDER / name / "check" / f"{prefix}-seed{seed}.json"
+
+
 def check(name: str, seeds: Sequence[int], jobs: int, trial: int | None = None, table_only: bool = False) -> None:
     """Train the missing check runs of ``seeds`` (``jobs`` at a time), then write the table. With ``table_only``,
     train nothing: the table covers those of ``seeds`` that every config has finished."""
@@ -509,7 +514,7 @@ def check(name: str, seeds: Sequence[int], jobs: int, trial: int | None = None, 
     folder = FOLDER / name / "check"
     folder.mkdir(parents=True, exist_ok=True)
     if table_only:
-        done = [s for s in seeds if all((folder / f"{prefix}-seed{s}.json").exists() for prefix in configs)]
+        done = [s for s in seeds if all(check_run_file(name, prefix, s).exists() for prefix in configs)]
         if not done:
             raise SystemExit(
                 f"{name}: no seed of {list(seeds)} has a finished run for every config in {folder.name}/: run "
@@ -520,7 +525,7 @@ def check(name: str, seeds: Sequence[int], jobs: int, trial: int | None = None, 
     # seed by seed, so that a check stopped part-way leaves every config on the same seeds to compare
     for seed in seeds:
         for prefix, (label, kwargs, number) in configs.items():
-            out = folder / f"{prefix}-seed{seed}.json"
+            out = check_run_file(name, prefix, seed)
             if not out.exists():
                 todo.append((name, label, seed, kwargs, str(out), number))
             elif (saved := json.loads(out.read_text()).get("trial")) is not None and saved != number:
@@ -540,7 +545,7 @@ def check_table(name: str, configs: dict[str, tuple[str, dict[str, Any]]], seeds
     folder = FOLDER / name / "check"
     by_label = {}
     for prefix, (label, _) in configs.items():
-        runs = [json.loads((folder / f"{prefix}-seed{seed}.json").read_text()) for seed in seeds]
+        runs = [json.loads(check_run_file(name, prefix, seed).read_text()) for seed in seeds]
         by_label[label] = runs  # each run keeps the kwargs it trained with (sac_kwargs)
     r_sac = float(np.mean([np.mean(r["returns"]) for r in by_label[REFERENCE]]))
     r_random = float(np.mean(random_returns(spec.base_env, 10)))
